@@ -1,0 +1,92 @@
+"""Rigid-body physics backends behind one small interface.
+
+Both backends integrate the same forces: rotor thrust along body +z and rotor torques from
+:meth:`Airframe.wrench_body`, gravity, and linear drag ``-drag_kg_s · v``, at ``physics_hz``.
+:class:`NumpyPhysics` steps ``n`` drones as arrays with semi-implicit Euler (velocities first, then
+positions with the new velocities; orientation by the exponential map of the new body rate),
+which is also how Bullet integrates, so the two agree to well under a centimetre over a second.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from simbridge.airframe import Airframe
+from skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
+
+
+class Physics(Protocol):
+    """State arrays are world ENU / body FLU, SI units, shapes (n, 3) or (n, 4)."""
+
+    n: int
+    pos_m: np.ndarray
+    quat_xyzw: np.ndarray
+    vel_m_s: np.ndarray
+    omega_b_rad_s: np.ndarray
+    accel_m_s2: np.ndarray  # world-frame acceleration over the last physics step
+
+    def set_state(self, idx: np.ndarray, pos_m: np.ndarray, quat_xyzw: np.ndarray, vel_m_s: np.ndarray,
+                  omega_b_rad_s: np.ndarray) -> None: ...
+
+    def step(self, rpm: np.ndarray, substeps: int) -> np.ndarray:
+        """Hold ``rpm`` (n, 4) for ``substeps`` physics steps; return positions (n, substeps + 1, 3)."""
+        ...
+
+
+class NumpyPhysics:
+    """``n`` independent drones integrated as numpy arrays (the batched training engine)."""
+
+    def __init__(self, airframe: Airframe, n: int, physics_hz: int) -> None:
+        self.airframe = airframe
+        self.n = n
+        self.dt = 1.0 / physics_hz
+        self.pos_m = np.zeros((n, 3))
+        self.quat_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+        self.vel_m_s = np.zeros((n, 3))
+        self.omega_b_rad_s = np.zeros((n, 3))
+        self.accel_m_s2 = np.zeros((n, 3))
+        self._inertia = airframe.inertia_diag_kg_m2
+        self._gravity = np.array([0.0, 0.0, -GRAVITY_M_S2])
+
+    def set_state(self, idx: np.ndarray, pos_m: np.ndarray, quat_xyzw: np.ndarray, vel_m_s: np.ndarray,
+                  omega_b_rad_s: np.ndarray) -> None:
+        self.pos_m[idx] = pos_m
+        self.quat_xyzw[idx] = quat_xyzw
+        self.vel_m_s[idx] = vel_m_s
+        self.omega_b_rad_s[idx] = omega_b_rad_s
+        self.accel_m_s2[idx] = 0.0
+
+    def step(self, rpm: np.ndarray, substeps: int) -> np.ndarray:
+        af, dt = self.airframe, self.dt
+        ix, iy, iz = self._inertia
+        thrust_n, torque_b = af.wrench_body(rpm)
+        thrust_acc = thrust_n / af.mass_kg
+        drag = af.drag_kg_s / af.mass_kg
+        path = np.empty((self.n, substeps + 1, 3))
+        path[:, 0] = self.pos_m
+        q, v, p = self.quat_xyzw, self.vel_m_s, self.pos_m
+        wx, wy, wz = self.omega_b_rad_s.T.copy()
+        tx, ty, tz = torque_b.T
+        accel = np.empty_like(v)
+        for k in range(substeps):
+            x, y, z, w = q.T
+            # Body z axis in world (third column of R): the thrust direction.
+            accel[:, 0] = thrust_acc * 2.0 * (x * z + w * y)
+            accel[:, 1] = thrust_acc * 2.0 * (y * z - w * x)
+            accel[:, 2] = thrust_acc * (1.0 - 2.0 * (x * x + y * y)) - GRAVITY_M_S2
+            accel -= drag * v
+            v = v + accel * dt
+            p = p + v * dt
+            # Euler's equations with the gyroscopic term, diagonal inertia.
+            wx, wy, wz = (wx + dt * (tx - (iz - iy) * wy * wz) / ix,
+                          wy + dt * (ty - (ix - iz) * wz * wx) / iy,
+                          wz + dt * (tz - (iy - ix) * wx * wy) / iz)
+            q = quat_multiply(q, quat_from_rotvec(np.stack([wx, wy, wz], axis=1) * dt))
+            q /= np.sqrt((q * q).sum(axis=1, keepdims=True))
+            path[:, k + 1] = p
+        self.quat_xyzw, self.vel_m_s, self.pos_m = q, v, p
+        self.omega_b_rad_s = np.stack([wx, wy, wz], axis=1)
+        self.accel_m_s2 = accel
+        return path

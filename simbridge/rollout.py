@@ -1,0 +1,104 @@
+"""Flying one policy through episodes of a world, with what evaluation and plots need recorded.
+
+A policy is anything with the small :class:`Policy` interface: it is told when an episode starts,
+then gets, each control step, the 13-d drone state, the 20-d privileged vector only if it declares
+``privileged = True``, and a camera :class:`~simbridge.world.Frame` only if it declares
+``needs_camera = True``; it keeps whatever history it wants and returns 4 rotor actions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from simbridge.sim import CRASH_CAUSES, PRIV_SLICE, STATE_SLICE, GateDodgeSim
+
+
+class Policy(Protocol):
+    privileged: bool
+    needs_camera: bool
+
+    def reset(self) -> None: ...
+
+    def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: object | None) -> np.ndarray: ...
+
+
+class ObsPolicy:
+    """Adapter for a function of the full privileged observation (n, 33) -> (n, 4), e.g. scripted."""
+
+    privileged = True
+    needs_camera = False
+
+    def __init__(self, fn) -> None:  # noqa: ANN001 - any callable
+        self.fn = fn
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: object | None) -> np.ndarray:
+        return np.asarray(self.fn(np.concatenate([state, privileged])[None]))[0]
+
+
+@dataclass
+class EpisodeResult:
+    gates_passed: int
+    gate_times_s: list[float]
+    crash_cause: str  # "none" when it finished or ran out of time
+    success: bool
+    duration_s: float
+    projectiles_fired: int
+    projectiles_avoided: int
+    path: np.ndarray | None = None  # (T, 3) when recorded
+    projectile_tracks: list[np.ndarray] = field(default_factory=list)
+
+    @property
+    def gate_intervals_s(self) -> list[float]:
+        """Times between consecutive gate passes."""
+        return list(np.diff(self.gate_times_s)) if len(self.gate_times_s) > 1 else []
+
+
+def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
+                course: tuple[np.ndarray, np.ndarray] | None = None, record: bool = False) -> EpisodeResult:
+    """Reset env 0 of ``sim`` (on ``course`` if given) and fly until the episode ends."""
+    if sim.n != 1:
+        raise ValueError("run_episode flies one drone; use a sim with n == 1")
+    sim.reset(rng, courses=None if course is None else (course[0][None], course[1][None]))
+    policy.reset()
+    obs = sim.observe()[0]
+    gate_times: list[float] = []
+    path = [sim.physics.pos_m[0].copy()] if record else None
+    tracks: dict[int, list[np.ndarray]] = {}
+    finished: list[np.ndarray] = []
+    avoided = 0
+    render = getattr(sim, "render_frame", None)
+    while True:
+        frame = render() if policy.needs_camera and render is not None else None
+        if policy.needs_camera and render is None:
+            raise ValueError("this policy needs a camera; fly it in the PyBullet world")
+        action = policy.act(obs[STATE_SLICE], obs[PRIV_SLICE] if policy.privileged else None, frame)
+        o, _, term, trunc, ev = sim.step(np.asarray(action)[None], rng)
+        obs = o[0]
+        avoided += int(ev.avoided[0])
+        if ev.gate_passed[0]:
+            gate_times.append(float(sim.t_s[0]))
+        if record:
+            path.append(sim.physics.pos_m[0].copy())
+            active = sim.proj.active[0]
+            pp = sim.projectile_positions()[0]
+            for k in range(active.size):
+                key = k
+                if active[k]:
+                    tracks.setdefault(key, []).append(pp[k].copy())
+                elif key in tracks:
+                    finished.append(np.array(tracks.pop(key)))
+        if term[0] or trunc[0]:
+            break
+    finished.extend(np.array(t) for t in tracks.values())
+    return EpisodeResult(
+        gates_passed=int(sim.gates_passed[0]), gate_times_s=gate_times,
+        crash_cause=CRASH_CAUSES[int(ev.crash_cause[0])], success=bool(ev.success[0]),
+        duration_s=float(sim.t_s[0]), projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided,
+        path=np.array(path) if record else None, projectile_tracks=finished,
+    )

@@ -1,0 +1,81 @@
+"""Loading frozen pydantic configs from YAML/JSON files with ``key.sub=value`` overrides.
+
+Shared by the simulator, the training code and the companion so every ``--config`` flag behaves
+the same: the file is read first, then each override replaces one (possibly nested) field, then the
+whole model is validated. A bad value fails with the field's dotted name and the allowed range.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+from pydantic import BaseModel, ValidationError
+
+M = TypeVar("M", bound=BaseModel)
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not validate; the message names the field."""
+
+
+def _format_validation_error(exc: ValidationError, model: type[BaseModel]) -> str:
+    lines = [f"invalid {model.__name__}:"]
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"]) or "(root)"
+        lines.append(f"  {loc}: {err['msg']} (got {err.get('input')!r})")
+    return "\n".join(lines)
+
+
+def read_mapping(path: str | Path) -> dict[str, Any]:
+    """Read a YAML or JSON file that holds one mapping."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    text = path.read_text()
+    data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    if data is None:
+        return {}
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(data).__name__}")
+    return dict(data)
+
+
+def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str, Any]:
+    """Apply ``a.b=value`` strings; values are parsed as YAML (numbers, bools, lists)."""
+    out = json.loads(json.dumps(data))  # deep copy of plain data
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} is not of the form key=value")
+        key, raw = item.split("=", 1)
+        parts = [p for p in key.strip().split(".") if p]
+        if not parts:
+            raise ConfigError(f"override {item!r} has an empty key")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r}: {p} is not a section")
+        node[parts[-1]] = yaml.safe_load(raw)
+    return out
+
+
+def build_config(model: type[M], data: Mapping[str, Any] | None = None) -> M:
+    """Validate plain data into ``model``, raising :class:`ConfigError` naming bad fields."""
+    try:
+        return model.model_validate(dict(data or {}))
+    except ValidationError as exc:
+        raise ConfigError(_format_validation_error(exc, model)) from None
+
+
+def load_config(
+    model: type[M], path: str | Path | None = None, overrides: Iterable[str] = (), base: BaseModel | None = None
+) -> M:
+    """File (optional) + overrides -> validated model. ``base`` supplies defaults other than the model's."""
+    data: dict[str, Any] = base.model_dump(mode="json") if base is not None else {}
+    if path is not None:
+        data.update(read_mapping(path))
+    return build_config(model, apply_overrides(data, overrides))

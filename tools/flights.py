@@ -1,0 +1,41 @@
+"""Plain functions behind the flying commands (tests call these too)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from simbridge.config import WorldConfig
+from simbridge.course import generate_courses
+from simbridge.plotting import FlightTrace, plot_trace
+from simbridge.rewards import RewardConfig
+from simbridge.rollout import EpisodeResult, ObsPolicy, run_episode
+from simbridge.scripted import ScriptedController
+from skywire.config import load_config
+
+
+def layout_course(world: WorldConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The course of a layout seed (the same seed always gives the same gates)."""
+    c, y = generate_courses(world.course, np.random.default_rng(seed), 1)
+    return c[0], y[0]
+
+
+def fly_scripted(seed: int = 0, gui: bool = False, projectiles: bool = True, out: str | None = "run.png",
+                 config_path: str | None = None, overrides: tuple[str, ...] = ()) -> tuple[EpisodeResult, str | None]:
+    from simbridge.world import PyBulletWorld
+
+    world = load_config(WorldConfig, config_path, overrides).with_projectiles(projectiles)
+    sim = PyBulletWorld(world, RewardConfig.for_phase(3 if projectiles else 2), gui=gui)
+    try:
+        course = layout_course(world, seed)
+        res = run_episode(sim, ObsPolicy(ScriptedController(world.airframe)), np.random.default_rng(seed), course,
+                          record=True)
+    finally:
+        sim.close()
+    path = None
+    if out:
+        crashes = [res.path[-1]] if res.crash_cause != "none" else []
+        trace = FlightTrace(course[0], course[1], world.course.gate_opening_m / 2 + world.course.gate_frame_width_m,
+                            [res.path], res.projectile_tracks, crashes,
+                            title=f"scripted controller, seed {seed}: {res.gates_passed}/{world.course.n_gates} gates")
+        path = str(plot_trace(trace, out))
+    return res, path
