@@ -42,7 +42,7 @@ class RewardConfig(BaseModel):
     def for_phase(cls, phase: int, **overrides: float) -> RewardConfig:
         """The curriculum's constants (paper's where it gives them)."""
         base: dict[str, float] = {
-            1: dict(phase=1, passed=0.0, crashed=5.0, dist=10.0, alive=0.5, position=0.5, rate=0.02),
+            1: dict(phase=1, passed=0.0, crashed=5.0, dist=10.0, alive=1.0, position=0.5, rate=0.02),
             2: dict(phase=2, passed=100.0, crashed=5.0, dist=10.0),
             3: dict(phase=3, passed=100.0, crashed=50.0, dist=10.0, projectile=2.0),
         }[phase]

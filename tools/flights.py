@@ -4,19 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from policies.evaluate import layout_course
 from simbridge.config import WorldConfig
-from simbridge.course import generate_courses
 from simbridge.plotting import FlightTrace, plot_trace
 from simbridge.rewards import RewardConfig
 from simbridge.rollout import EpisodeResult, ObsPolicy, run_episode
 from simbridge.scripted import ScriptedController
 from skywire.config import load_config
-
-
-def layout_course(world: WorldConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The course of a layout seed (the same seed always gives the same gates)."""
-    c, y = generate_courses(world.course, np.random.default_rng(seed), 1)
-    return c[0], y[0]
 
 
 def fly_scripted(seed: int = 0, gui: bool = False, projectiles: bool = True, out: str | None = "run.png",

@@ -1,0 +1,181 @@
+"""Network definitions, shared by training, evaluation, the companion's torch runtime and ONNX export.
+
+Torch only: this module must not import simbridge or pybullet (the companion imports it on a drone).
+
+Shapes (DESIGN.md):
+
+- μ (extrinsics encoder): privileged vector R^20 → 256 → 128 → z ∈ R^8, GELU.
+- policy head: [s_t (13), z (8)] → 128 → 64 → 32 → 16 → 4, GELU.
+- student / DDM: a history of k steps of [s_t ⊕ embedding] → TCN (3 dilated conv layers, 128 ch)
+  or Transformer encoder (6 layers, width 128) → mean pool → MLP head.
+
+Inputs are in SI units (see ``simbridge.sim``); every network divides them by fixed scales first, so
+the same weights work wherever the observation is built (sim, SITL, a real drone).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+STATE_DIM = 13
+PRIV_DIM = 20
+Z_DIM = 8
+ACTION_DIM = 4
+EMBED_DIM = 128
+
+# Fixed input scales: v (m/s), ω (rad/s), rpy (rad), previous action.
+STATE_SCALE = [3.0] * 3 + [5.0] * 3 + [1.0] * 3 + [1.0] * 4
+# Gate rel. position (m), rel. rpy (rad); per projectile: rel. position (m), distance (m), rel. velocity (m/s).
+PRIV_SCALE = [3.0] * 3 + [1.0] * 3 + ([3.0] * 4 + [5.0] * 3) * 2
+
+
+def mlp(sizes: list[int], last_act: bool = False) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(nn.GELU())
+    return nn.Sequential(*layers)
+
+
+class Scale(nn.Module):
+    """Divide by fixed per-feature scales (a buffer: saved with the weights, exported to ONNX)."""
+
+    def __init__(self, scale: list[float]) -> None:
+        super().__init__()
+        self.register_buffer("inv_scale", 1.0 / torch.tensor(scale, dtype=torch.float32))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x * self.inv_scale
+
+
+class ExtrinsicsEncoder(nn.Module):
+    """μ: privileged vector (…, 20) → z (…, 8)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = Scale(PRIV_SCALE)
+        self.net = mlp([PRIV_DIM, 256, 128, Z_DIM])
+
+    def forward(self, priv: torch.Tensor) -> torch.Tensor:
+        return self.net(self.scale(priv))
+
+
+class PolicyHead(nn.Module):
+    """[s_t, z] → 16-d latent (``features``) → 4 actions (``out``); split so PPO can own the last layer."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.scale = Scale(STATE_SCALE)
+        self.features = mlp([STATE_DIM + Z_DIM, 128, 64, 32, 16], last_act=True)
+        self.out = nn.Linear(16, ACTION_DIM)
+
+    def latent(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.features(torch.cat([self.scale(state), z], dim=-1))
+
+    def forward(self, state: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.out(self.latent(state, z))
+
+
+class TeacherPolicy(nn.Module):
+    """Privileged teacher: (state (…, 13), privileged (…, 20)) → action mean (…, 4), unclipped."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.mu = ExtrinsicsEncoder()
+        self.head = PolicyHead()
+
+    def forward(self, state: torch.Tensor, priv: torch.Tensor) -> torch.Tensor:
+        return self.head(state, self.mu(priv))
+
+    def extrinsics(self, priv: torch.Tensor) -> torch.Tensor:
+        return self.mu(priv)
+
+
+# --- history models (students and the Drone Dynamics Module) ------------------------------------------
+
+class TCNEncoder(nn.Module):
+    """3 dilated causal conv layers (128 ch, kernel 3, dilation 1, 2, 4) over (B, k, d) → (B, k, 128)."""
+
+    def __init__(self, in_dim: int, width: int = 128) -> None:
+        super().__init__()
+        self.convs = nn.ModuleList()
+        self.pads = []
+        for i, dil in enumerate((1, 2, 4)):
+            self.convs.append(nn.Conv1d(in_dim if i == 0 else width, width, kernel_size=3, dilation=dil))
+            self.pads.append(2 * dil)
+        self.act = nn.GELU()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = x.transpose(1, 2)
+        for conv, pad in zip(self.convs, self.pads):
+            h = self.act(conv(nn.functional.pad(h, (pad, 0))))
+        return h.transpose(1, 2)
+
+
+class TransformerEncoder(nn.Module):
+    """Linear embed + learned positions + 6 pre-norm encoder layers (width 128, 4 heads) → (B, k, 128).
+
+    The attention is written out (no ``nn.MultiheadAttention``), so ONNX export never meets the
+    fused fast path and the exported graph is the same maths as training.
+    """
+
+    def __init__(self, in_dim: int, history: int, width: int = 128, layers: int = 6, heads: int = 4) -> None:
+        super().__init__()
+        self.embed = nn.Linear(in_dim, width)
+        self.pos = nn.Parameter(torch.zeros(1, history, width))
+        nn.init.normal_(self.pos, std=0.02)
+        self.blocks = nn.ModuleList([_Block(width, heads) for _ in range(layers)])
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.embed(x) + self.pos[:, -x.shape[1]:]
+        for blk in self.blocks:
+            h = blk(h)
+        return self.norm(h)
+
+
+class _Block(nn.Module):
+    def __init__(self, width: int, heads: int) -> None:
+        super().__init__()
+        self.heads = heads
+        self.n1 = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        self.n2 = nn.LayerNorm(width)
+        self.ff = nn.Sequential(nn.Linear(width, 2 * width), nn.GELU(), nn.Linear(2 * width, width))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, k, d = x.shape
+        h = self.heads
+        q, kk, v = self.qkv(self.n1(x)).reshape(b, k, 3, h, d // h).permute(2, 0, 3, 1, 4)
+        att = torch.softmax(q @ kk.transpose(-1, -2) / math.sqrt(d // h), dim=-1)
+        y = (att @ v).transpose(1, 2).reshape(b, k, d)
+        x = x + self.proj(y)
+        return x + self.ff(self.n2(x))
+
+
+# --- exportable wrappers: forward(*inputs) -> outputs, in skywire.models.IO_NAMES order --------------
+
+class TeacherExport(nn.Module):
+    """(state, privileged) -> (action, z)."""
+
+    def __init__(self, teacher: TeacherPolicy) -> None:
+        super().__init__()
+        self.teacher = teacher
+
+    def forward(self, state: torch.Tensor, priv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        z = self.teacher.mu(priv)
+        return self.teacher.head(state, z), z
+
+
+def build_exportable(name: str, blob: dict) -> nn.Module:
+    """The module for a shipped artifact (its ``.pt`` blob), with the runtime's calling convention."""
+    if name in ("teacher", "teacher-head"):
+        teacher = TeacherPolicy()
+        teacher.load_state_dict(blob["state_dict"])
+        return TeacherExport(teacher) if name == "teacher" else teacher.head
+    raise ValueError(f"no exportable network named {name!r}")

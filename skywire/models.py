@@ -1,0 +1,24 @@
+"""Names of the shipped model artifacts and of their inputs/outputs (the contract between export and runtimes).
+
+Every network ships as ``policies/zoo/<name>.pt`` (torch state dict + metadata) and
+``policies/zoo/<name>.onnx`` (opset :data:`ONNX_OPSET`); both take and return float32 arrays with
+these names and shapes (B = batch, k = history length).
+"""
+
+from __future__ import annotations
+
+ONNX_OPSET = 17
+
+# name -> (input names, output names)
+IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    # state (B, 13), privileged (B, 20) -> action (B, 4), extrinsics z (B, 8)
+    "teacher": (("state", "privileged"), ("action", "z")),
+    # image (B, 3, H, W) in [0, 1] -> detection maps, embedding (B, 128)
+    "detector": (("image",), ("detections", "embedding")),
+    # history (B, k, 13 + 128) -> action (B, 4)
+    "student-tcn": (("history",), ("action",)),
+    "student-transformer": (("history",), ("action",)),
+    # history (B, k, 13 + 128) -> z (B, 8); the teacher's head then maps (state, z) to the action
+    "ddm": (("history",), ("z",)),
+    "teacher-head": (("state", "z"), ("action",)),
+}
