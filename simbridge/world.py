@@ -213,5 +213,22 @@ class PyBulletWorld(GateDodgeSim):
         return Frame(rgb=rgb, boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
                      classes=np.asarray(classes, np.int64), time_s=float(self.t_s[0]))
 
+    def render_chase(self, width: int = 320, height: int = 240, back_m: float = 1.2, up_m: float = 0.5,
+                     fov_deg: float = 60.0) -> np.ndarray:
+        """RGB frame (H, W, 3) from a chase camera behind and above the drone, along its heading (videos)."""
+        b = self.bullet
+        pb = b._pb
+        b.place_projectiles(self.projectile_positions()[0], self.proj.active[0])
+        pos = self.physics.pos_m[0]
+        r = quat_to_matrix(self.physics.quat_xyzw[0])
+        yaw = float(np.arctan2(r[1, 0], r[0, 0]))
+        fwd = np.array([np.cos(yaw), np.sin(yaw), 0.0])
+        eye = pos - back_m * fwd + np.array([0.0, 0.0, up_m])
+        view = pb.computeViewMatrix(eye.tolist(), (pos + 0.5 * fwd).tolist(), [0, 0, 1], physicsClientId=b.client)
+        proj = pb.computeProjectionMatrixFOV(fov_deg, width / height, 0.05, 60.0, physicsClientId=b.client)
+        _, _, rgba, _, _ = pb.getCameraImage(width, height, view, proj, renderer=pb.ER_TINY_RENDERER,
+                                             flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=b.client)
+        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+
     def close(self) -> None:
         self.bullet.close()

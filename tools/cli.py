@@ -146,5 +146,215 @@ def bench_env_cmd(seconds: float, as_json: bool) -> None:
             click.echo(f"{k:32s} {v}")
 
 
+# --- SITL over MAVLink ------------------------------------------------------------------------------------
+
+def _protocol_options(f):  # noqa: ANN001, ANN201 - click decorator: the evaluator's protocol
+    f = click.option("--seed-base", default=0, show_default=True, help="First layout seed.")(f)
+    f = click.option("--seconds", default=30.0, show_default=True, help="Simulated seconds per layout.")(f)
+    f = click.option("--layouts", default=20, show_default=True, help="Number of fixed layout seeds.")(f)
+    f = click.option("--projectiles/--no-projectiles", default=True, show_default=True)(f)
+    return f
+
+
+def _fly_policy_choices() -> list[str]:
+    from companion.runtime import POLICIES
+
+    return list(POLICIES)
+
+
+@main.command("sitl")
+@click.option("--seed", type=int, default=None, help="Serve this one seeded course (= --seed-base N --layouts 1).")
+@_protocol_options
+@click.option("--host", default="127.0.0.1", show_default=True, help="Listen address (loopback by default).")
+@click.option("--port", default=4560, show_default=True, help="MAVLink TCP port (0: a free one).")
+@click.option("--camera/--no-camera", default=False, show_default=True, help="Serve the camera stream.")
+@click.option("--camera-port", default=5600, show_default=True, help="Camera stream TCP port (0: a free one).")
+@click.option("--jpeg-quality", type=click.IntRange(1, 100), default=None, help="JPEG camera frames (default raw).")
+@click.option("--realtime", is_flag=True, help="Pace to the wall clock instead of lockstep.")
+@click.option("--companion-timeout", default=2.0, show_default=True, help="Companion silence (s) that ends the run.")
+@click.option("--connect-timeout", default=60.0, show_default=True, help="Wait this long for the companion (s).")
+@click.option("--signing-key", default=None, help="MAVLink 2 signing key: 64 hex characters or a file.")
+@click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write onboard + chase video (.mp4).")
+@click.option("--results-json", type=click.Path(dir_okay=False), default=None, help="Write per-episode results here.")
+@click.option("--ready-file", type=click.Path(dir_okay=False), default=None,
+              help="Write the listening ports here (JSON) once bound.")
+@click.option("--json", "as_json", is_flag=True, help="Print the results as one JSON object.")
+@_world_options
+def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int, host: str, port: int,
+             camera: bool, camera_port: int, jpeg_quality: int | None, realtime: bool, companion_timeout: float,
+             connect_timeout: float, signing_key: str | None, record: str | None, results_json: str | None,
+             ready_file: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
+    from simbridge.bridge import BridgeConfig, serve
+    from simbridge.config import WorldConfig
+    from skywire.config import build_config, load_config
+
+    if seed is not None:
+        seed_base, layouts = seed, 1
+    world = load_config(WorldConfig, config_path, overrides)
+    cfg = build_config(BridgeConfig, {
+        "host": host, "port": port, "camera": camera, "camera_port": camera_port, "camera_jpeg_quality": jpeg_quality,
+        "realtime": realtime, "companion_timeout_s": companion_timeout, "connect_timeout_s": connect_timeout,
+        "layouts": layouts, "seconds": seconds, "seed_base": seed_base, "projectiles": projectiles,
+        "signing_key": signing_key, "record": record})
+    try:
+        code, res = serve(world, cfg, results_json=results_json, ready_file=ready_file)
+    except OSError as exc:
+        raise click.UsageError(str(exc)) from None
+    if as_json:
+        _echo_json(res)
+    else:
+        st = res["stats"]
+        click.echo(f"{len(res['episodes'])} episodes, {st['sim_s']:.1f} sim s in {st['wall_s']:.1f} s "
+                   f"({st['realtime_factor']:.1f}x real time)" + (f"; error: {res['error']}" if res["error"] else ""))
+    sys.exit(code)
+
+
+@main.command("companion")
+@click.option("--connect", default=None, help="pymavlink connection string [default: tcp:127.0.0.1:4560].")
+@click.option("--policy", "policy_name", default=None, help="Policy to fly [default: teacher].")
+@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default=None, help="[default: onnx]")
+@click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
+@click.option("--camera", default=None, help="sim:tcp:HOST:PORT, an OpenCV device index, a file or an RTSP URL.")
+@click.option("--failsafe", type=click.Choice(["cut", "hover"]), default=None, help="Safe action [default: cut].")
+@click.option("--signing-key", default=None, help="MAVLink 2 signing key: 64 hex characters or a file.")
+@click.option("--tlog", type=click.Path(dir_okay=False), default=None, help="Write a .tlog of the link.")
+@click.option("--stats-json", type=click.Path(dir_okay=False), default=None, help="Write statistics here at exit.")
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as one JSON object at exit.")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CompanionConfig YAML/JSON file.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a CompanionConfig field.")
+def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | None, zoo: str | None,
+                  camera: str | None, failsafe: str | None, signing_key: str | None, tlog: str | None,
+                  stats_json: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """Onboard companion: decode the link, run the policy at the control rate, command the rotors."""
+    from companion.app import run_companion
+    from companion.config import CompanionConfig
+    from skywire.config import build_config, read_mapping
+
+    data = read_mapping(config_path) if config_path else {}
+    given = {"connect": connect, "policy": policy_name, "runtime": runtime, "zoo": zoo, "camera": camera,
+             "failsafe": failsafe, "signing_key": signing_key, "tlog": tlog, "stats_json": stats_json}
+    data.update({k: v for k, v in given.items() if v is not None})
+    from skywire.config import apply_overrides
+
+    cfg = build_config(CompanionConfig, apply_overrides(data, overrides))
+    code, stats = run_companion(cfg)
+    if as_json:
+        _echo_json(stats)
+    sys.exit(code)
+
+
+@main.command("fly")
+@click.option("--policy", "policy_name", default="teacher", show_default=True,
+              help="Policy the companion flies (see `skydodge companion`).")
+@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default="onnx", show_default=True)
+@click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
+@_protocol_options
+@click.option("--camera/--no-camera", default=False, show_default=True, help="Stream the camera to the companion.")
+@click.option("--record", type=click.Path(dir_okay=False), default=None,
+              help="Write an mp4 of the onboard camera beside a chase view.")
+@click.option("--port", default=0, show_default=True, help="MAVLink TCP port (0: a free one).")
+@click.option("--signing-key", default=None, help="Sign the link (MAVLink 2): 64 hex characters or a file.")
+@click.option("--tlog", type=click.Path(dir_okay=False), default=None, help="The companion writes a .tlog here.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+@_world_options
+@click.pass_context
+def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int,
+            seconds: float, seed_base: int, camera: bool, record: str | None, port: int, signing_key: str | None,
+            tlog: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
+    from policies.evaluate import EvalConfig, format_table
+    from skywire.config import build_config
+    from tools.sitl import SitlError, fly
+
+    cfg = build_config(EvalConfig, {"layouts": layouts, "seconds": seconds, "seed_base": seed_base,
+                                    "projectiles": projectiles})
+    try:
+        res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides, camera=camera,
+                  record=record, signing_key=signing_key, port=port, tlog=tlog,
+                  verbose=ctx.find_root().params.get("verbose", 0))
+    except SitlError as exc:
+        click.echo(f"fly failed: {exc}", err=True)
+        sys.exit(1)
+    if as_json:
+        _echo_json(res)
+    else:
+        click.echo(format_table(res, f"{policy_name} ({runtime}, over MAVLink)"))
+        w = res["wire"]["bridge"]
+        click.echo(f"wire              {w['steps']} physics steps, {w['realtime_factor']:.1f}x real time")
+        if record:
+            click.echo(f"video written to {record}")
+
+
+@main.command("replay")
+@click.argument("log_path", metavar="LOG", type=click.Path(exists=True, dir_okay=False))
+@click.option("--policy", "policy_name", default=None, help="Recompute every tick with this policy and compare.")
+@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default="onnx", show_default=True)
+@click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def replay_cmd(log_path: str, policy_name: str | None, runtime: str, zoo: str | None, as_json: bool) -> None:
+    """Feed a recorded .tlog back through the companion's decode path and report what it decoded."""
+    from pathlib import Path
+
+    from companion.app import replay
+    from companion.config import CompanionConfig
+
+    policy = None
+    cfg = CompanionConfig(runtime=runtime)
+    if policy_name:
+        from companion.runtime import make_policy
+
+        policy = make_policy(policy_name, runtime, Path(zoo) if zoo else None)
+        cfg = CompanionConfig(policy=policy_name, runtime=runtime)
+    rep = replay(log_path, cfg, policy)
+    if as_json:
+        _echo_json(rep)
+    else:
+        for k, v in rep.items():
+            click.echo(f"{k:22s} {v}")
+
+
+@main.command("export")
+@click.option("--policy", "policy_name", default="teacher", show_default=True, help="Policy whose networks to export.")
+@click.option("--zoo", type=click.Path(file_okay=False), default=None,
+              help="Folder holding the .pt checkpoints (default: shipped zoo).")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Where to write ONNX + cards.")
+@click.option("--tol", default=1e-5, show_default=True, help="Max abs torch vs onnxruntime difference allowed.")
+@click.option("--json", "as_json", is_flag=True, help="Print the cards as one JSON object.")
+def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_json: bool) -> None:
+    """Export a policy's networks to ONNX (fixed I/O names, pinned opset), with parity check and card."""
+    from companion.runtime import default_zoo
+    from policies.export import ExportError, export_policy
+
+    try:
+        cards = export_policy(policy_name, zoo or default_zoo(), out_dir, tol)
+    except (ExportError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    if as_json:
+        _echo_json({c["name"]: c for c in cards})
+    else:
+        for c in cards:
+            click.echo(f"{c['name']:14s} -> {out_dir}/{c['file']}  opset {c['opset']}  "
+                       f"max abs diff {c['parity']['max_abs_diff']:.2e}")
+
+
+@bench.command("sitl")
+@click.option("--seconds", default=10.0, show_default=True, help="Simulated seconds per measured flight.")
+@click.option("--zoo", type=click.Path(file_okay=False), default=None,
+              help="Weights folder (default: shipped zoo; a random teacher when it has none).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench_sitl_cmd(seconds: float, zoo: str | None, as_json: bool) -> None:
+    """SITL over MAVLink: lockstep real-time factor, companion tick latency and memory per runtime."""
+    from tools.sitl import bench_sitl
+
+    res = bench_sitl(seconds=seconds, zoo=zoo)
+    if as_json:
+        _echo_json(res)
+    else:
+        for k, v in res.items():
+            click.echo(f"{k:24s} {v}")
+
+
 if __name__ == "__main__":
     main()

@@ -1,0 +1,333 @@
+"""The companion's main loop: link in, policy at the control rate, rotor commands out.
+
+Per HIL_SENSOR sample the companion answers with one HIL_ACTUATOR_CONTROLS carrying the sample's
+``time_usec`` (the bridge's lockstep waits for exactly that): at a control tick it decodes the
+state (:mod:`companion.state`), takes the SITL-only privileged vector only for a runtime that
+declares ``privileged = True``, a camera frame only for one that declares ``needs_camera``, runs
+the policy and converts the action to rotor commands ``u = hover + a · (1 - hover)``; between
+ticks it holds the last command (zero-order hold). A SKYDODGE_EPISODE resets the policy's history.
+Anything it cannot trust goes to :class:`~companion.failsafe.Failsafe`.
+
+:meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
+of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.config import CompanionConfig
+from companion.failsafe import Failsafe
+from companion.link import Link, LinkClosed
+from companion.state import Episode, Sample, StateDecoder
+from companion.telemetry import TickTimer, rss_mb
+from skywire import mavlink as mv
+
+log = logging.getLogger(__name__)
+
+EXIT_OK, EXIT_LINK_LOST, EXIT_SETUP = 0, 3, 4
+
+
+class Companion:
+    """The onboard loop. ``open()`` loads the policy and connects, ``run()`` flies, ``close()``."""
+
+    def __init__(self, cfg: CompanionConfig, policy: Any | None = None, link: Link | None = None) -> None:
+        self.cfg = cfg
+        self.policy = policy
+        self.key = mv.parse_signing_key(cfg.signing_key)
+        self.link = link
+        self.camera = None
+        self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz)
+        self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
+        self.timer = TickTimer()
+        self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
+        self._pk_act = self.encoder.packer("HIL_ACTUATOR_CONTROLS")
+        self._pk_hb = self.encoder.packer("HEARTBEAT")
+        d = mv.dialect()
+        self._mode_armed = d.MAV_MODE_FLAG_SAFETY_ARMED | d.MAV_MODE_FLAG_HIL_ENABLED
+        self._mode_disarmed = d.MAV_MODE_FLAG_HIL_ENABLED
+        self._flags = d.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP if cfg.lockstep else 0
+        self._run_end = d.SKYDODGE_EVENT_RUN_END
+        self._ev_names = {getattr(d, n): n[len("SKYDODGE_EVENT_"):].lower() for n in dir(d)
+                          if n.startswith("SKYDODGE_EVENT_") and isinstance(getattr(d, n), int)}
+        self._hb_static = (d.MAV_TYPE_ONBOARD_CONTROLLER, d.MAV_AUTOPILOT_INVALID)
+        self._state_active, self._state_critical = d.MAV_STATE_ACTIVE, d.MAV_STATE_CRITICAL
+        self.prev_action = np.zeros(4)
+        self.held: tuple[float, float, float, float] | None = None
+        self.run_ended = False
+        self.samples = 0
+        self.ticks = 0
+        self.episodes = 0
+        self.events: Counter[str] = Counter()
+        self.commands_sent = 0
+        self.last_sample: Sample | None = None
+        self.exit_reason = ""
+
+    # --- lifecycle ------------------------------------------------------------------------------------------
+    def open(self) -> Companion:
+        cfg = self.cfg
+        if self.policy is None:  # load before connecting: the bridge's timeout starts at the first sample
+            from companion.runtime import make_policy
+
+            self.policy = make_policy(cfg.policy, cfg.runtime, Path(cfg.zoo) if cfg.zoo else None, cfg.threads)
+        if getattr(self.policy, "needs_camera", False) and not cfg.camera:
+            raise ValueError(f"policy {cfg.policy!r} needs a camera: pass --camera")
+        if self.link is None:
+            self.link = Link(cfg.connect, cfg.system_id, cfg.component_id, self.key, cfg.tlog,
+                             cfg.connect_timeout_s).open()
+        if cfg.camera:
+            from companion.camera import open_camera
+
+            self.camera = open_camera(cfg.camera, cfg.connect_timeout_s)
+        log.info("companion: policy %s (%s), link %s%s", cfg.policy, cfg.runtime, cfg.connect,
+                 f", camera {cfg.camera}" if cfg.camera else "")
+        return self
+
+    def close(self) -> None:
+        if self.camera is not None:
+            self.camera.close()
+            self.camera = None
+        if self.link is not None:
+            self.link.close()
+
+    def __enter__(self) -> Companion:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- one message -------------------------------------------------------------------------------------------
+    def handle(self, m: Any) -> bytes:
+        """Decode one message and return the frames to send in answer (b"" for most)."""
+        r = self.decoder.on_message(m)
+        if isinstance(r, Sample):
+            self.samples += 1
+            self.last_sample = r
+            if r.tick:
+                self._tick(r)
+            return self._actuator(r.time_usec)
+        if isinstance(r, Episode):
+            self.episodes += 1
+            if self.policy is not None:
+                self.policy.reset()
+            self.prev_action = np.zeros(4)
+            self.held = None
+            log.info("episode: layout %d (seed %d) episode %d", r.layout, r.layout_seed, r.episode)
+        elif m.get_type() == "SKYDODGE_EVENT":
+            name = self._ev_names.get(m.type, str(m.type))
+            self.events[name] += 1
+            if m.type == self._run_end:
+                self.run_ended = True
+                log.info("bridge: end of run")
+        return b""
+
+    def _tick(self, sample: Sample) -> None:
+        cfg, pol = self.cfg, self.policy
+        t0 = time.perf_counter()
+        self.ticks += 1
+        try:
+            state, why = self.decoder.state(sample, self.prev_action, int(cfg.state_max_age_s * 1e6))
+            if state is None:
+                self._fail(f"stale state: {why}")
+                return
+            priv = None
+            if pol.privileged:
+                priv = self.decoder.privileged_for(sample)
+                if priv is None:
+                    self._fail(f"no privileged vector: none for sample {sample.time_usec} us (SITL-only)")
+                    return
+            frame = None
+            if self.camera is not None:
+                if pol.needs_camera:
+                    frame = self.camera.frame_for(sample.time_usec, cfg.camera_timeout_s,
+                                                  int(cfg.camera_max_age_s * 1e6))
+                    if frame is None:
+                        self._fail(f"no camera frame: none for sample {sample.time_usec} us")
+                        return
+                else:
+                    self.camera.poll()  # keep the stream drained
+            action = np.asarray(pol.act(state, priv, frame), dtype=np.float64).reshape(-1)
+            if action.shape != (4,) or not np.all(np.isfinite(action)):
+                self._fail(f"bad policy output: {action!r}")
+                return
+            a = np.clip(action, -1.0, 1.0)
+            h = cfg.hover_command
+            self.held = tuple((h + a * (1.0 - h)).tolist())
+            self.prev_action = a
+            self.failsafe.clear()
+        finally:
+            self.timer.add(time.perf_counter() - t0)
+
+    def _fail(self, reason: str) -> None:
+        self.failsafe.trigger(reason)
+        self.held = None
+
+    def _actuator(self, time_usec: int) -> bytes:
+        if self.held is None or self.failsafe.active:
+            u, armed = self.failsafe.command()
+        else:
+            u, armed = self.held, True
+        self.commands_sent += 1
+        return self._pk_act(time_usec, u, self._mode_armed if armed else self._mode_disarmed, self._flags)
+
+    def heartbeat(self) -> bytes:
+        armed = self.held is not None and not (self.failsafe.active and self.failsafe.mode == "cut")
+        return self._pk_hb(*self._hb_static, self._mode_armed if armed else self._mode_disarmed, 0,
+                           self._state_critical if self.failsafe.active else self._state_active, 3)
+
+    # --- the loop -------------------------------------------------------------------------------------------------
+    def run(self) -> int:
+        cfg, link = self.cfg, self.link
+        last_imu = time.monotonic()
+        next_hb = 0.0
+        next_fs = 0.0
+        seen = 0
+        try:
+            link.send(self.heartbeat())
+            while True:
+                now = time.monotonic()
+                starved = now - last_imu > cfg.imu_timeout_s
+                wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
+                msgs = link.recv(min(wait, cfg.heartbeat_period_s))
+                out = b"".join(self.handle(m) for m in msgs)
+                now = time.monotonic()
+                if self.samples != seen:
+                    seen = self.samples
+                    last_imu = now
+                elif now - last_imu > cfg.imu_timeout_s:
+                    self.failsafe.trigger(f"no IMU: no HIL_SENSOR for {now - last_imu:.2f} s")
+                    self.held = None
+                    if now >= next_fs:  # keep commanding the safe action while starved
+                        next_fs = now + cfg.failsafe_period_s
+                        t = self.last_sample.time_usec if self.last_sample is not None else 0
+                        out += self._actuator(t)
+                    if now - last_imu > cfg.link_timeout_s:
+                        self.exit_reason = f"no HIL_SENSOR for {cfg.link_timeout_s:g} s: link lost"
+                        log.error("%s", self.exit_reason)
+                        return EXIT_LINK_LOST
+                if now >= next_hb:
+                    next_hb = now + cfg.heartbeat_period_s
+                    out += self.heartbeat()
+                if out:
+                    link.send(out)
+                if self.run_ended and cfg.exit_on_run_end:
+                    self.exit_reason = "run end"
+                    return EXIT_OK
+        except LinkClosed as exc:
+            if self.run_ended:
+                self.exit_reason = "run end"
+                return EXIT_OK
+            self.exit_reason = str(exc)
+            log.error("link lost: %s", exc)
+            return EXIT_LINK_LOST
+
+    def stats(self) -> dict[str, Any]:
+        link = self.link
+        return {
+            "policy": self.cfg.policy, "runtime": self.cfg.runtime, "exit_reason": self.exit_reason,
+            "samples": self.samples, "ticks": self.ticks, "episodes": self.episodes, "commands": self.commands_sent,
+            "events": dict(self.events), "tick_ms": self.timer.summary_ms(),
+            "failsafe": {"entries": self.failsafe.entries, "by_reason": self.failsafe.by_reason},
+            "bad_data": link.bad_data if link else 0, "messages_in": link.messages_in if link else 0,
+            "signing": link.signing_stats() if link else {},
+            "camera_frames": getattr(self.camera, "frames", 0),
+            "messages_by_type": dict(self.decoder.counts),
+        } | rss_mb()
+
+
+def run_companion(cfg: CompanionConfig) -> tuple[int, dict[str, Any]]:
+    """Open, fly until the run ends or the link is lost, write the stats; returns (exit code, stats)."""
+    comp = Companion(cfg)
+    try:
+        comp.open()
+    except (ConnectionError, FileNotFoundError, ValueError) as exc:
+        log.error("companion setup failed: %s", exc)
+        comp.close()
+        return EXIT_SETUP, {"exit_reason": f"setup failed: {exc}"}
+    try:
+        code = comp.run()
+    except KeyboardInterrupt:
+        comp.exit_reason = "interrupted"
+        code = EXIT_LINK_LOST
+    finally:
+        stats = comp.stats()
+        comp.close()
+    if cfg.stats_json:
+        Path(cfg.stats_json).write_text(json.dumps(stats, indent=1))
+    log.info("companion stats: %s", json.dumps(stats))
+    return code, stats
+
+
+def replay(path: str | Path, cfg: CompanionConfig | None = None, policy: Any | None = None) -> dict[str, Any]:
+    """Feed a recorded .tlog through the companion's decode path; report what it decoded.
+
+    With a ``policy``, every control tick is recomputed exactly as in flight and the commands are
+    compared with the recorded HIL_ACTUATOR_CONTROLS (``max_abs_command_diff``).
+    """
+    cfg = cfg or CompanionConfig()
+    link = Link(str(path)).open()
+    comp = Companion(cfg, policy=policy, link=link)
+    recorded: dict[int, list[float]] = {}
+    replayed: dict[int, list[float]] = {}
+    states: list[np.ndarray] = []
+    parser = mv.FrameParser()
+    t_first = t_last = None
+    try:
+        while True:
+            try:
+                msgs = link.recv(0.0)
+            except LinkClosed:
+                break
+            for m in msgs:
+                t = m.get_type()
+                if t == "HIL_ACTUATOR_CONTROLS":  # what the companion sent when it flew
+                    recorded[m.time_usec] = list(m.controls[:4])
+                    continue
+                if t == "HIL_SENSOR":
+                    t_first = m.time_usec if t_first is None else t_first
+                    t_last = m.time_usec
+                if policy is not None:
+                    out = comp.handle(m)
+                    for fr in parser.feed(out):
+                        if fr.name == "HIL_ACTUATOR_CONTROLS":
+                            f = mv.FrameParser.decode(fr)
+                            replayed[f["time_usec"]] = list(f["controls"][:4])
+                else:
+                    r = comp.decoder.on_message(m)
+                    if isinstance(r, Sample):
+                        comp.samples += 1
+                        if r.tick:
+                            comp.ticks += 1
+                            s, _ = comp.decoder.state(r, np.zeros(4), int(cfg.state_max_age_s * 1e6))
+                            if s is not None:
+                                states.append(s)
+                    elif isinstance(r, Episode):
+                        comp.episodes += 1
+                    elif t == "SKYDODGE_EVENT":
+                        comp.events[comp._ev_names.get(m.type, str(m.type))] += 1
+    finally:
+        link.close()
+    report: dict[str, Any] = {
+        "log": str(path), "messages": link.messages_in, "bad_data": link.bad_data,
+        "messages_by_type": dict(comp.decoder.counts) | {"HIL_ACTUATOR_CONTROLS": len(recorded)},
+        "samples": comp.samples, "ticks": comp.ticks, "episodes": comp.episodes, "events": dict(comp.events),
+        "sim_time_s": None if t_first is None else round((t_last - t_first) * 1e-6, 4),
+        "recorded_commands": len(recorded),
+    }
+    if states:
+        arr = np.stack(states)
+        report["state_min"] = np.round(arr.min(axis=0), 3).tolist()
+        report["state_max"] = np.round(arr.max(axis=0), 3).tolist()
+    if policy is not None:
+        common = sorted(set(recorded) & set(replayed))
+        diff = max((max(abs(a - b) for a, b in zip(recorded[t], replayed[t])) for t in common), default=None)
+        report.update({"replayed_commands": len(replayed), "compared_commands": len(common),
+                       "max_abs_command_diff": diff, "failsafe_entries": comp.failsafe.entries})
+    return report

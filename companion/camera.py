@@ -1,0 +1,140 @@
+"""Camera sources: the SITL stream or any OpenCV ``VideoCapture`` (device index, file, RTSP URL).
+
+``open_camera(spec)``:
+
+- ``sim:tcp:HOST:PORT`` — the bridge's camera stream (:mod:`skywire.camera_stream`), frames
+  stamped in simulation time;
+- ``0``, ``1`` … — an OpenCV device index;
+- anything else — a file or URL handed to ``cv2.VideoCapture`` (``rtsp://…``, ``video.mp4``).
+  These frames carry no simulation time: they are stamped with the time of the sample they are
+  read for, and a source that stops delivering is reported as missing.
+
+Frames are :class:`CameraFrame` (``rgb`` H x W x 3 uint8, ``time_s``), the same attributes the
+in-process rollout hands a vision policy.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from skywire.camera_stream import FrameReader
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class CameraFrame:
+    rgb: np.ndarray
+    time_usec: int
+    frame_id: int
+
+    @property
+    def time_s(self) -> float:
+        return self.time_usec * 1e-6
+
+
+class SimStreamCamera:
+    """Client of the bridge's camera stream."""
+
+    def __init__(self, host: str, port: int, connect_timeout_s: float = 30.0) -> None:
+        self.host, self.port = host, port
+        self.connect_timeout_s = connect_timeout_s
+        self.sock: socket.socket | None = None
+        self.reader: FrameReader | None = None
+        self.latest: CameraFrame | None = None
+        self.frames = 0
+
+    def open(self) -> SimStreamCamera:
+        deadline = time.monotonic() + self.connect_timeout_s
+        while True:
+            try:
+                self.sock = socket.create_connection((self.host, self.port), timeout=2.0)
+                break
+            except OSError as exc:
+                if time.monotonic() >= deadline:
+                    raise ConnectionError(f"cannot connect to the camera stream {self.host}:{self.port}: "
+                                          f"{exc}") from None
+                time.sleep(0.1)
+        self.sock.setblocking(False)
+        self.reader = FrameReader(self.sock)
+        return self
+
+    def poll(self) -> None:
+        """Take in whatever frames have arrived (keeps the sender's socket drained)."""
+        for hdr, rgb in self.reader.poll():
+            self.latest = CameraFrame(rgb, hdr.time_usec, hdr.frame_id)
+            self.frames += 1
+
+    def frame_for(self, time_usec: int, timeout_s: float, max_age_usec: int) -> CameraFrame | None:
+        """The frame of sample ``time_usec``: wait up to ``timeout_s`` for it, else the newest one no
+        older than ``max_age_usec``, else None."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self.poll()
+            if self.latest is not None and self.latest.time_usec >= time_usec:
+                return self.latest if self.latest.time_usec == time_usec else None
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            select.select([self.sock], [], [], left)
+        if self.latest is not None and 0 <= time_usec - self.latest.time_usec <= max_age_usec:
+            return self.latest
+        return None
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+
+class OpenCVCamera:
+    """A ``cv2.VideoCapture`` source (device index, file or URL)."""
+
+    def __init__(self, source: int | str) -> None:
+        self.source = source
+        self.cap = None
+        self.frames = 0
+        self.latest: CameraFrame | None = None
+
+    def open(self) -> OpenCVCamera:
+        import cv2
+
+        self.cap = cv2.VideoCapture(self.source)
+        if not self.cap.isOpened():
+            raise ConnectionError(f"OpenCV cannot open camera source {self.source!r}")
+        return self
+
+    def poll(self) -> None:
+        pass
+
+    def frame_for(self, time_usec: int, timeout_s: float, max_age_usec: int) -> CameraFrame | None:
+        ok, bgr = self.cap.read()
+        if not ok or bgr is None:
+            return None
+        self.latest = CameraFrame(np.ascontiguousarray(bgr[:, :, ::-1]), time_usec, self.frames)
+        self.frames += 1
+        return self.latest
+
+    def close(self) -> None:
+        if self.cap is not None:
+            self.cap.release()
+            self.cap = None
+
+
+def open_camera(spec: str, connect_timeout_s: float = 30.0) -> SimStreamCamera | OpenCVCamera:
+    """A camera source from its spec (see the module docstring); opened."""
+    if spec.startswith("sim:"):
+        rest = spec[4:]
+        if rest.startswith("tcp:"):
+            rest = rest[4:]
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"camera spec {spec!r}: expected sim:tcp:HOST:PORT")
+        return SimStreamCamera(host, int(port), connect_timeout_s).open()
+    return OpenCVCamera(int(spec) if spec.isdigit() else spec).open()

@@ -1,0 +1,207 @@
+"""The MAVLink link: one pymavlink connection factory for live links and recorded logs, plus a .tlog.
+
+:class:`Link` opens ``mavutil.mavlink_connection`` on the skydodge dialect (MAVLink 2) for any
+pymavlink connection string: ``tcp:HOST:PORT`` (the SITL bridge), ``udpin:0.0.0.0:14540``,
+``/dev/ttyACM0`` (serial, ``baud`` option), or a recorded ``.tlog`` file. Incoming bytes go
+through pymavlink's own parser (robust parsing: garbage is skipped and counted as BAD_DATA);
+on stream sockets the link reads whatever has arrived in one ``recv`` instead of pymavlink's
+byte-count-sized reads. With a signing key, pymavlink verifies every incoming frame and rejects
+unsigned or badly signed ones (counted); outgoing frames are signed by :class:`skywire.mavlink.Encoder`.
+
+The ``.tlog`` is pymavlink's format (what MAVProxy writes and ``mavlogdump.py`` reads): each
+message as an 8-byte big-endian UNIX time in µs followed by the raw frame, both directions.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+import struct
+import time
+from pathlib import Path
+from typing import Any
+
+from skywire import mavlink as mv
+
+log = logging.getLogger(__name__)
+
+
+class LinkClosed(ConnectionError):
+    """The other end hung up (or a log ended)."""
+
+
+class Link:
+    """A MAVLink 2 connection (live or a log) with an optional .tlog of everything it sees."""
+
+    def __init__(self, device: str, system_id: int = 1, component_id: int = 191, signing_key: bytes | None = None,
+                 tlog: str | Path | None = None, connect_timeout_s: float = 30.0, baud: int = 115200) -> None:
+        self.device = device
+        self.system_id = system_id
+        self.component_id = component_id
+        self.signing_key = signing_key
+        self.tlog_path = Path(tlog) if tlog else None
+        self.connect_timeout_s = connect_timeout_s
+        self.baud = baud
+        self.conn: Any = None
+        self.encoder = mv.Encoder(system_id, component_id, signing_key)
+        self.bad_data = 0
+        self.messages_in = 0
+        self._tlog = None
+        self._sock: socket.socket | None = None
+        self.is_log = device.lower().endswith((".tlog", ".mavlink", ".log")) and not device.startswith(
+            ("tcp:", "udp", "serial:"))
+
+    # --- lifecycle ----------------------------------------------------------------------------------------
+    def open(self) -> Link:
+        if self.is_log:
+            if not Path(self.device).is_file():
+                raise FileNotFoundError(f"log not found: {self.device}")
+            self.conn = mv.mavlink_connection(self.device, robust_parsing=True, notimestamps=False)
+        else:
+            self.conn = self._connect_live()
+        self.conn.mav.robust_parsing = True
+        if self.signing_key is not None and not self.is_log:
+            # Reject everything unsigned; pymavlink counts good/bad signatures and rejects.
+            self.conn.setup_signing(self.signing_key, sign_outgoing=False,
+                                    allow_unsigned_callback=lambda mav, msgid: False)
+        port = getattr(self.conn, "port", None)
+        if isinstance(port, socket.socket) and port.type == socket.SOCK_STREAM:
+            self._sock = port
+            port.setblocking(True)
+            port.settimeout(5.0)  # sends only; reads are preceded by select
+            port.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.tlog_path is not None:
+            self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
+            self._tlog = open(self.tlog_path, "wb")  # noqa: SIM115 - closed in close()
+        return self
+
+    def _connect_live(self) -> Any:
+        deadline = time.monotonic() + self.connect_timeout_s
+        kwargs: dict[str, Any] = {"source_system": self.system_id, "source_component": self.component_id}
+        if self.device.startswith("tcp:"):
+            kwargs["retries"] = 0
+        elif not self.device.startswith(("udp", "tcpin:", "uds:", "unix:", "mcast:")):
+            kwargs["baud"] = self.baud
+        while True:
+            try:
+                return mv.mavlink_connection(self.device, **kwargs)
+            except (ConnectionRefusedError, FileNotFoundError, OSError) as exc:
+                if time.monotonic() >= deadline:
+                    raise ConnectionError(f"cannot connect to {self.device} within {self.connect_timeout_s:g} s: "
+                                          f"{exc}") from None
+                time.sleep(0.1)
+
+    def close(self) -> None:
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        if self.conn is not None:
+            try:
+                self.conn.close()
+            except Exception:  # noqa: BLE001 - closing a dead link must not mask the real error
+                pass
+            self.conn = None
+
+    def __enter__(self) -> Link:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # --- receive ----------------------------------------------------------------------------------------------
+    def fileno(self) -> int | None:
+        return self._sock.fileno() if self._sock is not None else getattr(self.conn, "fd", None)
+
+    def recv(self, timeout: float) -> list[Any]:
+        """Messages that arrive within ``timeout`` s (all already buffered ones first); [] on timeout.
+
+        Raises :class:`LinkClosed` when the peer hangs up or a log ends.
+        """
+        if self.is_log:
+            m = self._next_log_message()
+            return [m] if m is not None else []
+        if self._sock is not None:
+            ready, _, _ = select.select([self._sock], [], [], timeout)
+            if not ready:
+                return []
+            try:
+                data = self._sock.recv(65536)
+            except (BlockingIOError, InterruptedError, TimeoutError):
+                return []
+            except OSError as exc:
+                raise LinkClosed(f"link to {self.device} broken: {exc}") from None
+            if not data:
+                raise LinkClosed(f"{self.device} closed the link")
+            return self._parse(data)
+        # Datagram and serial links: pymavlink's own reads.
+        fd = getattr(self.conn, "fd", None)
+        if fd is not None:
+            ready, _, _ = select.select([fd], [], [], timeout)
+            if not ready:
+                return []
+        out = []
+        while True:
+            m = self.conn.recv_msg()
+            if m is None:
+                break
+            if self._accept(m):
+                out.append(m)
+        return out
+
+    def _parse(self, data: bytes) -> list[Any]:
+        # parse_buffer returns every complete frame; only a partial one stays buffered. mavutil's
+        # post_message bookkeeping (per-sysid tables) is skipped on this hot path.
+        msgs = self.conn.mav.parse_buffer(data) or []
+        return [m for m in msgs if self._accept(m)]
+
+    def _accept(self, m: Any) -> bool:
+        if m.get_type() == "BAD_DATA":
+            self.bad_data += 1
+            if self.bad_data <= 5 or self.bad_data % 1000 == 0:
+                log.warning("link: dropped bad data (%d so far): %s", self.bad_data, getattr(m, "reason", ""))
+            return False
+        self.messages_in += 1
+        if self._tlog is not None:
+            self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
+        return True
+
+    def _next_log_message(self) -> Any | None:
+        while True:
+            m = self.conn.recv_msg()
+            if m is None:
+                raise LinkClosed(f"end of log {self.device}")
+            if m.get_type() == "BAD_DATA":
+                self.bad_data += 1
+                continue
+            self.messages_in += 1
+            return m
+
+    # --- send ---------------------------------------------------------------------------------------------------
+    def send(self, frames: bytes) -> None:
+        """Write already-packed frames (one write) and log them to the .tlog."""
+        if self.is_log:
+            return
+        try:
+            if self._sock is not None:
+                self._sock.sendall(frames)
+            else:
+                self.conn.write(frames)
+        except OSError as exc:
+            raise LinkClosed(f"link to {self.device} broken while sending: {exc}") from None
+        if self._tlog is not None:
+            usec = struct.pack(">Q", int(time.time() * 1e6))
+            # One record per frame, as pymavlink's tools expect.
+            i = 0
+            while i < len(frames):
+                plen, iflags = frames[i + 1], frames[i + 2]
+                n = mv.HEADER_LEN + plen + 2 + (mv.SIGNATURE_LEN if iflags & mv.IFLAG_SIGNED else 0)
+                self._tlog.write(usec + frames[i:i + n])
+                i += n
+
+    def signing_stats(self) -> dict[str, int]:
+        s = self.conn.mav.signing if self.conn is not None else None
+        if s is None or s.secret_key is None:
+            return {}
+        return {"good": s.goodsig_count, "bad_signature": s.badsig_count,
+                "rejected": s.reject_count, "unsigned_rejected": s.reject_count - s.badsig_count}

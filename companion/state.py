@@ -1,0 +1,146 @@
+"""Decoding the link into the policy's drone state, exactly as the simulator builds it.
+
+The policy state is ``s_t = [v (3), ω (3), roll/pitch/yaw (3), a_{t-1} (4)]`` (``simbridge.sim``
+observation ``obs[0:13]``): world ENU velocity m/s, body FLU rate rad/s, ZYX Euler angles of the
+ENU<-FLU attitude, and the previous action, clipped to the same bounds, float32.
+
+Where each part comes from:
+
+==========  ==========================================  ==============================================
+part        SITL (this bridge)                          a real deployment
+==========  ==========================================  ==============================================
+velocity    HIL_STATE_QUATERNION vx/vy/vz (ground       the flight controller's EKF: LOCAL_POSITION_NED
+            truth, NED, **integer cm/s**: quantised     (float m/s) or ODOMETRY; used here too when a
+            to 1 cm/s)                                  link sends them instead
+rate        HIL_SENSOR gyro (FRD rad/s)                 HIGHRES_IMU / SCALED_IMU, or ATTITUDE rates
+attitude    HIL_STATE_QUATERNION quaternion (NED<-FRD)  ATTITUDE_QUATERNION from the EKF
+previous    what the companion itself last sent         the same
+==========  ==========================================  ==============================================
+
+HIL_SENSOR closes a sample (the bridge sends it last); the sample is a control tick when its
+physics-step index, ``round(time_usec · physics_hz / 1e6)`` counted from the episode's first
+sample, is a multiple of ``physics_hz / ctrl_hz``. SKYDODGE_* messages are SITL-only ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from skywire.frames import frd_to_flu, matrix_to_rpy, ned_to_enu, quat_ned_frd_to_enu_flu, quat_to_matrix
+
+log = logging.getLogger(__name__)
+
+STATE_DIM = 13
+PRIV_DIM = 20
+# Clip bounds of the state: the same as simbridge.sim.OBS_HIGH[:13] (a test keeps them equal).
+STATE_HIGH = np.array([30.0] * 3 + [60.0] * 3 + [np.pi] * 3 + [1.0] * 4, dtype=np.float32)
+STATE_LOW = -STATE_HIGH
+
+
+@dataclass
+class Sample:
+    """One IMU sample (a HIL_SENSOR), with whether the policy runs on it."""
+
+    time_usec: int
+    step: int  # physics-step index of the run
+    tick: bool
+    gyro_frd: tuple[float, float, float]
+    accel_frd: tuple[float, float, float]
+
+
+@dataclass
+class Episode:
+    """A SKYDODGE_EPISODE (SITL-only): where ticks are counted from, and the rates to use."""
+
+    time_usec: int
+    layout_seed: int
+    layout: int
+    episode: int
+    physics_hz: int
+    ctrl_hz: int
+    n_gates: int
+    projectiles: bool
+
+
+class StateDecoder:
+    """Keeps the latest estimate messages and turns HIL_SENSOR samples into ticks and states."""
+
+    def __init__(self, physics_hz: int = 240, ctrl_hz: int = 24) -> None:
+        self.physics_hz = physics_hz
+        self.ctrl_hz = ctrl_hz
+        self.episode: Episode | None = None
+        self._start_step = 0
+        self.attitude: tuple[int, tuple[float, ...]] | None = None  # (time_usec, q NED<-FRD wxyz)
+        self.velocity: tuple[int, tuple[float, float, float]] | None = None  # (time_usec, v NED m/s)
+        self.privileged: tuple[int, np.ndarray, int] | None = None  # (time_usec, vector, gate index)
+        self.last_sample: Sample | None = None
+        self.counts: dict[str, int] = {}
+
+    @property
+    def substeps(self) -> int:
+        return self.physics_hz // self.ctrl_hz
+
+    def step_of(self, time_usec: int) -> int:
+        return (time_usec * self.physics_hz + 500_000) // 1_000_000
+
+    def on_message(self, m: Any) -> Sample | Episode | None:
+        """Feed one pymavlink message; returns a :class:`Sample` on HIL_SENSOR, an :class:`Episode` on
+        SKYDODGE_EPISODE, else None."""
+        t = m.get_type()
+        self.counts[t] = self.counts.get(t, 0) + 1
+        if t == "HIL_SENSOR":
+            step = self.step_of(m.time_usec)
+            s = Sample(m.time_usec, step, (step - self._start_step) % self.substeps == 0,
+                       (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))
+            self.last_sample = s
+            return s
+        if t == "HIL_STATE_QUATERNION":
+            self.attitude = (m.time_usec, tuple(m.attitude_quaternion))
+            self.velocity = (m.time_usec, (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01))
+        elif t == "ATTITUDE_QUATERNION":  # a flight controller's EKF attitude (time_boot_ms)
+            self.attitude = (m.time_boot_ms * 1000, (m.q1, m.q2, m.q3, m.q4))
+        elif t == "LOCAL_POSITION_NED":  # a flight controller's EKF velocity, float m/s
+            self.velocity = (m.time_boot_ms * 1000, (m.vx, m.vy, m.vz))
+        elif t == "SKYDODGE_PRIVILEGED":
+            self.privileged = (m.time_usec, np.asarray(m.privileged, dtype=np.float32), m.gate_index)
+        elif t == "SKYDODGE_EPISODE":
+            ep = Episode(m.time_usec, m.layout_seed, m.layout, m.episode, m.physics_hz, m.ctrl_hz, m.n_gates,
+                         bool(m.projectiles))
+            if (ep.physics_hz, ep.ctrl_hz) != (self.physics_hz, self.ctrl_hz):
+                if ep.physics_hz <= 0 or ep.ctrl_hz <= 0 or ep.physics_hz % ep.ctrl_hz:
+                    log.error("ignoring bad rates in SKYDODGE_EPISODE: %d / %d Hz", ep.physics_hz, ep.ctrl_hz)
+                else:
+                    log.warning("bridge runs %d Hz physics / %d Hz control (configured %d / %d): using the bridge's",
+                                ep.physics_hz, ep.ctrl_hz, self.physics_hz, self.ctrl_hz)
+                    self.physics_hz, self.ctrl_hz = ep.physics_hz, ep.ctrl_hz
+            self.episode = ep
+            self._start_step = self.step_of(ep.time_usec)
+            self.privileged = None
+            return ep
+        return None
+
+    def state(self, sample: Sample, prev_action: np.ndarray, max_age_usec: int) -> tuple[np.ndarray | None, str]:
+        """The 13-d state at ``sample``, or (None, why) when attitude or velocity is missing or stale."""
+        if self.attitude is None or self.velocity is None:
+            return None, "no attitude/velocity estimate yet"
+        for name, (t, _) in (("attitude", self.attitude), ("velocity", self.velocity)):
+            if sample.time_usec - t > max_age_usec:
+                return None, f"{name} estimate is {(sample.time_usec - t) / 1e3:.1f} ms old"
+        q_ned_frd_xyzw = np.array(self.attitude[1][1:] + self.attitude[1][:1], dtype=np.float64)
+        q = quat_ned_frd_to_enu_flu(q_ned_frd_xyzw / np.linalg.norm(q_ned_frd_xyzw))
+        s = np.empty(STATE_DIM)
+        s[0:3] = ned_to_enu(np.asarray(self.velocity[1], dtype=np.float64))
+        s[3:6] = frd_to_flu(np.asarray(sample.gyro_frd, dtype=np.float64))
+        s[6:9] = matrix_to_rpy(quat_to_matrix(q))
+        s[9:13] = prev_action
+        return np.clip(s, STATE_LOW, STATE_HIGH).astype(np.float32), ""
+
+    def privileged_for(self, sample: Sample) -> np.ndarray | None:
+        """The SITL-only privileged vector sent for this very sample, or None."""
+        if self.privileged is None or self.privileged[0] != sample.time_usec:
+            return None
+        return self.privileged[1]

@@ -1,0 +1,223 @@
+"""ONNX export of the shipped networks, with a parity check and a card per model.
+
+:func:`export_model` loads ``<name>.pt``, builds the module with
+:func:`policies.networks.build_exportable` (the runtime's calling convention), and writes
+``<name>.onnx`` with the fixed input/output names of :data:`skywire.models.IO_NAMES`, opset
+:data:`skywire.models.ONNX_OPSET` and a dynamic batch axis on every input and output. Then:
+
+- ``onnx.checker`` (full check, with shape inference) must pass;
+- torch and onnxruntime (CPU, 1 thread) must agree to ``tol`` (1e-5) max abs on random inputs, at
+  batch 1 and a larger batch;
+- a card is written beside the model (``<name>.card.json`` and ``<name>.card.md``): opset, I/O
+  names and shapes, the parity numbers, the source checkpoint's hash, and where clipping lives:
+  **not in the graph** — the graph returns the raw action mean, the runtimes clip to [-1, 1].
+
+Adding a network is one line in :data:`INPUT_SHAPES` (per-sample shapes of its inputs) once
+``build_exportable`` knows its name. The TorchScript exporter is used (the dynamo exporter needs
+onnxscript, which is not a dependency); PyTorch's fused multi-head-attention fast path is switched
+off during export and parity so a Transformer exports as the same maths it trains with.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import logging
+import warnings
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable
+from skywire.models import IO_NAMES, ONNX_OPSET
+
+log = logging.getLogger(__name__)
+
+DEFAULT_TOL = 1e-5
+HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
+
+# Per-sample input shapes (no batch axis) of each artifact; a blob may override them with
+# blob["meta"]["input_shapes"] = {input name: shape}.
+INPUT_SHAPES: dict[str, dict[str, tuple[int, ...]]] = {
+    "teacher": {"state": (STATE_DIM,), "privileged": (PRIV_DIM,)},
+    "teacher-head": {"state": (STATE_DIM,), "z": (Z_DIM,)},
+    "detector": {"image": (3, 120, 160)},
+    "student-tcn": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
+    "student-transformer": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
+    "ddm": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
+}
+# Random test inputs per input name (images live in [0, 1]; the rest are SI-ish values).
+_SAMPLERS: dict[str, Callable[[np.random.Generator, tuple[int, ...]], np.ndarray]] = {
+    "image": lambda rng, shape: rng.uniform(0.0, 1.0, shape),
+}
+
+
+class ExportError(RuntimeError):
+    """The exported graph fails the checker or disagrees with torch."""
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+@contextlib.contextmanager
+def _no_fused_attention():
+    """PyTorch's MHA fast path is a fused kernel; keep it out of export and parity."""
+    mha = getattr(torch.backends, "mha", None)
+    if mha is None or not hasattr(mha, "set_fastpath_enabled"):
+        yield
+        return
+    before = mha.get_fastpath_enabled()
+    mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        mha.set_fastpath_enabled(before)
+
+
+def random_inputs(shapes: Mapping[str, tuple[int, ...]], batch: int, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    out = {}
+    for name, shape in shapes.items():
+        sampler = _SAMPLERS.get(name, lambda r, s: r.normal(0.0, 2.0, s))
+        out[name] = sampler(rng, (batch,) + tuple(shape)).astype(np.float32)
+    return out
+
+
+def _torch_outputs(module: nn.Module, inputs: Mapping[str, np.ndarray], names: tuple[str, ...]) -> list[np.ndarray]:
+    with torch.no_grad():
+        out = module(*[torch.from_numpy(inputs[n]) for n in names])
+    out = out if isinstance(out, tuple) else (out,)
+    return [o.numpy() for o in out]
+
+
+def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
+                  tol: float = DEFAULT_TOL, parity_batch: int = 256, seed: int = 0,
+                  extra_card: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Export ``module`` as ``out_dir/<name>.onnx`` with the names of ``IO_NAMES[name]``; check it; write its card."""
+    import onnx
+    import onnxruntime as ort
+
+    if name not in IO_NAMES:
+        raise ValueError(f"no I/O names for {name!r} in skywire.models.IO_NAMES")
+    in_names, out_names = IO_NAMES[name]
+    if set(input_shapes) != set(in_names):
+        raise ValueError(f"{name}: input shapes given for {sorted(input_shapes)}, expected {list(in_names)}")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    onnx_path = out_dir / f"{name}.onnx"
+    module = module.eval()
+    rng = np.random.default_rng(seed)
+    example = random_inputs(input_shapes, 2, rng)
+    dynamic = {n: {0: "batch"} for n in in_names + out_names}
+    with _no_fused_attention(), warnings.catch_warnings():
+        # The TorchScript exporter announces its deprecation; it is the one that needs no onnxscript.
+        warnings.filterwarnings("ignore", category=DeprecationWarning)
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+        torch.onnx.export(module, tuple(torch.from_numpy(example[n]) for n in in_names), str(onnx_path),
+                          input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
+                          dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
+    model = onnx.load(str(onnx_path))
+    try:
+        onnx.checker.check_model(model, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"{name}: onnx.checker failed: {exc}") from None
+    opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
+    if opsets.get("ai.onnx") != ONNX_OPSET:
+        raise ExportError(f"{name}: exported opset {opsets} != {ONNX_OPSET}")
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    opts.inter_op_num_threads = 1
+    sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+    if tuple(i.name for i in sess.get_inputs()) != in_names or tuple(o.name for o in sess.get_outputs()) != out_names:
+        raise ExportError(f"{name}: graph I/O names differ from {IO_NAMES[name]}")
+    diffs = {n: 0.0 for n in out_names}
+    out_shapes: dict[str, list[int | str]] = {}
+    with _no_fused_attention():
+        for batch in (1, parity_batch):
+            feed = random_inputs(input_shapes, batch, rng)
+            ref = _torch_outputs(module, feed, in_names)
+            got = sess.run(list(out_names), feed)
+            for n, r, g in zip(out_names, ref, got):
+                if r.shape != g.shape:
+                    raise ExportError(f"{name}: output {n} has shape {g.shape} in onnxruntime, {r.shape} in torch")
+                diffs[n] = max(diffs[n], float(np.max(np.abs(r.astype(np.float64) - g.astype(np.float64)))))
+                out_shapes[n] = ["batch"] + list(r.shape[1:])
+    max_diff = max(diffs.values())
+    card = {
+        "name": name,
+        "file": onnx_path.name,
+        "onnx_sha256": _sha256(onnx_path),
+        "opset": ONNX_OPSET,
+        "exporter": f"torch.onnx (TorchScript) {torch.__version__}",
+        "inputs": [{"name": n, "shape": ["batch"] + list(input_shapes[n]), "dtype": "float32"} for n in in_names],
+        "outputs": [{"name": n, "shape": out_shapes[n], "dtype": "float32"} for n in out_names],
+        "dynamic_axes": "axis 0 (batch) of every input and output",
+        "checker": "onnx.checker.check_model(full_check=True) passed",
+        "parity": {"max_abs_diff": max_diff, "per_output": diffs, "tolerance": tol,
+                   "batches": [1, parity_batch], "inputs": f"random, seed {seed}",
+                   "reference": "torch (eval, no_grad) vs onnxruntime CPU, 1 thread", "passed": max_diff <= tol},
+        "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
+    } | dict(extra_card or {})
+    (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=1))
+    (out_dir / f"{name}.card.md").write_text(_card_md(card))
+    log.info("exported %s: opset %d, max abs diff %.2e", onnx_path, ONNX_OPSET, max_diff)
+    if max_diff > tol:
+        raise ExportError(f"{name}: torch vs onnxruntime max abs diff {max_diff:.3e} > {tol:g}")
+    return card
+
+
+def _card_md(card: Mapping[str, Any]) -> str:
+    def io(rows: list[dict[str, Any]]) -> str:
+        return ", ".join(f"`{r['name']}` {tuple(r['shape'])}" for r in rows)
+
+    p = card["parity"]
+    lines = [
+        f"# {card['name']} (ONNX)",
+        "",
+        f"- file: `{card['file']}` (sha256 `{card['onnx_sha256'][:16]}…`), opset {card['opset']}, {card['exporter']}",
+        f"- inputs: {io(card['inputs'])}; outputs: {io(card['outputs'])}; float32, dynamic batch axis",
+        f"- parity: torch vs onnxruntime max abs diff **{p['max_abs_diff']:.2e}** (tolerance {p['tolerance']:g}, "
+        f"batches {p['batches']}, {p['inputs']})",
+        f"- clipping: {card['clipping']}",
+        f"- checker: {card['checker']}",
+    ]
+    if "source" in card:
+        lines.append(f"- source: `{card['source']['file']}` (sha256 `{card['source']['sha256'][:16]}…`)")
+    return "\n".join(lines) + "\n"
+
+
+def input_shapes_for(name: str, blob: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
+    meta_shapes = (blob.get("meta") or {}).get("input_shapes") if isinstance(blob.get("meta"), dict) else None
+    if meta_shapes:
+        return {k: tuple(int(x) for x in v) for k, v in meta_shapes.items()}
+    if name not in INPUT_SHAPES:
+        raise ValueError(f"no input shapes known for {name!r}; add it to policies.export.INPUT_SHAPES")
+    return dict(INPUT_SHAPES[name])
+
+
+def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
+    """Export one shipped artifact from its ``.pt`` checkpoint; returns its card."""
+    pt_path = Path(pt_path)
+    if not pt_path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {pt_path}")
+    blob = torch.load(pt_path, map_location="cpu", weights_only=True)
+    module = build_exportable(name, blob)
+    extra = {"source": {"file": pt_path.name, "sha256": _sha256(pt_path), "kind": blob.get("kind")},
+             "meta": blob.get("meta", {})}
+    return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_card=extra)
+
+
+# Which checkpoint each exported artifact comes from (the teacher's head is a second graph of it).
+SOURCES: dict[str, str] = {"teacher": "teacher", "teacher-head": "teacher"}
+
+
+def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
+    """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards."""
+    artifacts = {"teacher": ["teacher", "teacher-head"]}.get(policy, [policy])
+    return [export_model(a, Path(zoo) / f"{SOURCES.get(a, a)}.pt", out_dir, tol) for a in artifacts]

@@ -1,0 +1,585 @@
+"""The lockstep SITL bridge: the PyBullet world behind PX4's simulator protocol over MAVLink 2.
+
+Like PX4's simulators, the bridge listens on TCP (``127.0.0.1:4560`` by default) and the companion
+connects. Per physics step (240 Hz) the bridge writes, in one ``send``:
+
+=========================  ======================================================================
+message                    content
+=========================  ======================================================================
+SKYDODGE_EPISODE           (SITL-only) before an episode's first sample: layout seed, indices, rates
+SKYDODGE_EVENT             (SITL-only) what the last control step did: gate passed, crash, projectile
+                           fired / avoided, episode end, run end
+SKYDODGE_PRIVILEGED        (SITL-only) at control ticks: the teacher's 20-d privileged vector
+HIL_STATE_QUATERNION       ground truth: attitude NED<-FRD (w, x, y, z), body rates FRD, lat/lon/alt
+                           from a flat-earth origin, NED velocity in **integer cm/s**, specific force
+                           FRD in mG
+HIL_SENSOR                 the IMU sample: ``time_usec`` = sim time, specific force FRD m/s², gyro
+                           FRD rad/s, mag FRD gauss, baro (ISA) hPa, pressure altitude m, temperature
+                           °C, ``fields_updated`` = every field but diff_pressure (0x1BFF). It closes
+                           the sample: a companion acts when it arrives.
+HEARTBEAT                  1 Hz of wall time, both ways
+=========================  ======================================================================
+
+and the companion answers every HIL_SENSOR with HIL_ACTUATOR_CONTROLS: ``time_usec`` of the
+sample it answers, ``controls[0..3]`` = rotor commands ``u ∈ [0, 1]`` (``rpm = u · max_rpm``) in
+PX4 quad-X order (0 front-right CCW, 1 rear-left CCW, 2 front-left CW, 3 rear-right CW),
+``mode & MAV_MODE_FLAG_SAFETY_ARMED`` arms (disarmed: every rotor stopped), ``flags`` bit
+``HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP`` (1) in lockstep.
+
+Timing. Sample ``i`` of the run has ``time_usec = round(i · 1e6 / physics_hz)``; a receiver
+recovers ``i`` as ``round(time_usec · physics_hz / 1e6)`` and the sample is a control tick when
+``i`` is a multiple of ``physics_hz / ctrl_hz`` (episodes always start on one). In lockstep the
+physics steps only when the actuator message for the latest sample has arrived; ``realtime`` paces
+to the wall clock and holds the latest command instead. Either way a companion that stays silent
+for ``companion_timeout_s`` (or closes the link) is reported: the run stops with an error.
+
+Task. The bridge flies the evaluator's protocol (layout seeds ``seed_base + i``, ``seconds`` of sim
+time per layout, episodes back to back on the same course with the layout's own generator, the
+running episode flown to its end) on :class:`~simbridge.world.PyBulletWorld`: ``step_physics`` per
+physics step with the held command, ``update_task`` every ``substeps`` steps with the action the
+held command implies, so the task logic is exactly the in-process one.
+
+Camera (``camera=True``): at each control tick the forward camera frame is written on its own
+channel (default ``127.0.0.1:5600``, :mod:`skywire.camera_stream`) before that tick's sensor sample.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import select
+import socket
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from simbridge.config import WorldConfig
+from simbridge.course import generate_courses
+from simbridge.rewards import RewardConfig
+from simbridge.rollout import EpisodeResult
+from simbridge.sim import CRASH_CAUSES, PRIV_SLICE
+from skywire import mavlink as mv
+from skywire.camera_stream import encode_frame
+from skywire.frames import GRAVITY_M_S2, MAG_FIELD_NED_GAUSS, pressure_hpa_from_altitude_m
+
+log = logging.getLogger(__name__)
+
+SENSOR_FIELDS_UPDATED = 0x1FFF & ~1024  # accel, gyro, mag, abs pressure, pressure alt, temperature
+EARTH_RADIUS_M = 6_378_137.0
+EXIT_OK, EXIT_COMPANION_LOST, EXIT_NO_COMPANION = 0, 3, 4
+
+
+class BridgeConfig(BaseModel):
+    """How the bridge serves: sockets, timing, the protocol of layouts, recording."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    host: str = Field("127.0.0.1", description="listen address (loopback by default)")
+    port: int = Field(4560, ge=0, le=65535, description="MAVLink TCP port; 0 picks a free one")
+    camera: bool = False
+    camera_port: int = Field(5600, ge=0, le=65535, description="camera stream TCP port; 0 picks a free one")
+    camera_jpeg_quality: int | None = Field(None, ge=1, le=100, description="JPEG frames instead of raw RGB8")
+    realtime: bool = Field(False, description="pace to the wall clock instead of lockstep")
+    connect_timeout_s: float = Field(60.0, gt=0.0, description="wait this long for the companion to connect")
+    companion_timeout_s: float = Field(2.0, gt=0.0, description="companion silence (wall time) that ends the run")
+    heartbeat_period_s: float = Field(1.0, gt=0.0)
+    linger_s: float = Field(2.0, ge=0.0, description="after the run, wait this long for the companion to hang up")
+    layouts: int = Field(1, ge=1, le=10_000)
+    seconds: float = Field(30.0, gt=0.0, description="simulated time per layout")
+    seed_base: int = Field(0, ge=0)
+    projectiles: bool = True
+    system_id: int = Field(1, ge=1, le=255)
+    component_id: int = Field(1, ge=0, le=255, description="MAV_COMP_ID_AUTOPILOT1: the bridge is the vehicle")
+    signing_key: str | None = Field(None, description="MAVLink 2 signing key: 64 hex characters or a file")
+    home_lat_deg: float = Field(47.397742, ge=-89.0, le=89.0, description="geodetic origin of the ENU world")
+    home_lon_deg: float = Field(8.545594, ge=-180.0, le=180.0)
+    home_alt_m: float = Field(488.0, ge=-500.0, le=9000.0)
+    record: str | None = Field(None, description="write onboard + chase video (.mp4) here")
+    record_chase_px: tuple[int, int] = (320, 240)
+
+
+class CompanionLost(RuntimeError):
+    """The companion closed the link or stayed silent past the timeout."""
+
+
+@dataclass
+class BridgeStats:
+    steps: int = 0
+    ticks: int = 0
+    sim_s: float = 0.0
+    wall_s: float = 0.0
+    frames_sent: int = 0
+    bytes_sent: int = 0
+    commands: int = 0
+    stale_commands: int = 0
+    future_commands: int = 0
+    not_lockstep_commands: int = 0
+    disarmed_steps: int = 0
+    companion_heartbeats: int = 0
+    camera_frames: int = 0
+    parser: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def realtime_factor(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
+
+
+def layout_course(world: WorldConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The course of a layout seed (the evaluator's :func:`policies.evaluate.layout_course`)."""
+    c, y = generate_courses(world.course, np.random.default_rng(seed), 1)
+    return c[0], y[0]
+
+
+def time_usec_of_step(step: int, physics_hz: int) -> int:
+    return (step * 1_000_000 + physics_hz // 2) // physics_hz
+
+
+def step_of_time_usec(time_usec: int, physics_hz: int) -> int:
+    return (time_usec * physics_hz + 500_000) // 1_000_000
+
+
+def sensor_sample(pos: list[float], quat_xyzw: list[float], vel: list[float], omega_flu: list[float],
+                  accel_enu: list[float], home_alt_m: float) -> dict[str, Any]:
+    """The IMU and state values of one physics step, in MAVLink's frames (NED / FRD), plain floats.
+
+    Written out with Python floats (this runs 240 times per simulated second); the tests check it
+    against :mod:`skywire.frames`.
+    """
+    x, y, z, w = quat_xyzw
+    # R = ENU<-FLU rotation matrix.
+    r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+    r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+    r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    # Specific force in FLU: R^T (a - g), g = (0, 0, -9.81) ENU.
+    ax, ay, az = accel_enu[0], accel_enu[1], accel_enu[2] + GRAVITY_M_S2
+    fx = r00 * ax + r10 * ay + r20 * az
+    fy = r01 * ax + r11 * ay + r21 * az
+    fz = r02 * ax + r12 * ay + r22 * az
+    # Earth field: NED -> ENU is (E, N, -D); then R^T into FLU.
+    mn, me, md = MAG_FIELD_NED_GAUSS
+    mx_e, my_e, mz_e = me, mn, -md
+    bx = r00 * mx_e + r10 * my_e + r20 * mz_e
+    by = r01 * mx_e + r11 * my_e + r21 * mz_e
+    bz = r02 * mx_e + r12 * my_e + r22 * mz_e
+    s = 0.7071067811865476
+    # q_NED<-FRD = q(ENU->NED) ⊗ q_ENU<-FLU ⊗ q(FRD->FLU), in closed form (w >= 0 not enforced).
+    q_ned = (s * (w + z), s * (x + y), s * (x - y), s * (w - z))  # w, x, y, z
+    alt = home_alt_m + pos[2]
+    return {
+        "accel_frd": (fx, -fy, -fz),
+        "gyro_frd": (omega_flu[0], -omega_flu[1], -omega_flu[2]),
+        "mag_frd": (bx, -by, -bz),
+        "q_ned_frd_wxyz": q_ned,
+        "vel_ned": (vel[1], vel[0], -vel[2]),
+        "alt_m": alt,
+        "abs_pressure_hpa": float(pressure_hpa_from_altitude_m(alt)),
+        "temperature_c": 15.0 - 6.5e-3 * alt,
+    }
+
+
+def _i16(v: float) -> int:
+    return max(-32768, min(32767, int(round(v))))
+
+
+class SitlBridge:
+    """Serve the protocol of layouts to one companion. ``open()`` binds, ``run()`` flies, ``close()``."""
+
+    def __init__(self, world: WorldConfig, cfg: BridgeConfig) -> None:
+        self.world = world.with_projectiles(cfg.projectiles)
+        self.cfg = cfg
+        self.key = mv.parse_signing_key(cfg.signing_key)
+        self.stats = BridgeStats()
+        self.episodes: list[EpisodeResult] = []
+        self.layout_of_episode: list[int] = []
+        self.error: str | None = None
+        self.port: int | None = None
+        self.camera_port: int | None = None
+        self._listen: socket.socket | None = None
+        self._listen_cam: socket.socket | None = None
+        self._sock: socket.socket | None = None
+        self._cam: socket.socket | None = None
+        self._sim = None
+        self._video = None
+
+    # --- sockets ---------------------------------------------------------------------------------------
+    @staticmethod
+    def _bind(host: str, port: int) -> socket.socket:
+        s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind((host, port))
+        except OSError as exc:
+            s.close()
+            raise OSError(f"cannot listen on {host}:{port} ({exc.strerror}); use --port 0 for a free port") from None
+        s.listen(1)
+        return s
+
+    def open(self) -> SitlBridge:
+        """Bind the listening sockets (the companion may connect from now on) and build the world."""
+        from simbridge.world import PyBulletWorld
+
+        cfg = self.cfg
+        self._listen = self._bind(cfg.host, cfg.port)
+        self.port = self._listen.getsockname()[1]
+        if cfg.camera:
+            self._listen_cam = self._bind(cfg.host, cfg.camera_port)
+            self.camera_port = self._listen_cam.getsockname()[1]
+        self._sim = PyBulletWorld(self.world, RewardConfig.for_phase(3 if cfg.projectiles else 2))
+        self._enc = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
+        self._parser = mv.FrameParser(self.key)
+        log.info("SITL bridge listening on %s:%d%s", cfg.host, self.port,
+                 f", camera on {cfg.host}:{self.camera_port}" if cfg.camera else "")
+        return self
+
+    def close(self) -> None:
+        for s in (self._sock, self._cam, self._listen, self._listen_cam):
+            if s is not None:
+                try:
+                    s.close()
+                except OSError:
+                    pass
+        self._sock = self._cam = self._listen = self._listen_cam = None
+        if self._video is not None:
+            self._video.release()
+            self._video = None
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+
+    def __enter__(self) -> SitlBridge:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def _accept(self) -> None:
+        """Accept the companion's MAVLink connection (and its camera connection when enabled)."""
+        deadline = time.monotonic() + self.cfg.connect_timeout_s
+        pending = [s for s in (self._listen, self._listen_cam) if s is not None]
+        while pending:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                what = "camera stream" if self._sock is not None else "MAVLink link"
+                raise CompanionLost(f"no companion connected to the {what} within {self.cfg.connect_timeout_s:g} s")
+            ready, _, _ = select.select(pending, [], [], min(left, 0.5))
+            for s in ready:
+                conn, addr = s.accept()
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                if s is self._listen:
+                    self._sock = conn
+                    log.info("companion connected from %s:%d", *addr)
+                else:
+                    self._cam = conn
+                    conn.settimeout(self.cfg.companion_timeout_s)
+                    log.info("camera client connected from %s:%d", *addr)
+                pending.remove(s)
+
+    # --- messages ------------------------------------------------------------------------------------
+    def _build_packers(self) -> None:
+        e = self._enc
+        self._pk_sensor = e.packer("HIL_SENSOR")
+        self._pk_state = e.packer("HIL_STATE_QUATERNION")
+        self._pk_priv = e.packer("SKYDODGE_PRIVILEGED")
+        self._pk_event = e.packer("SKYDODGE_EVENT")
+        self._pk_episode = e.packer("SKYDODGE_EPISODE")
+        self._pk_heartbeat = e.packer("HEARTBEAT")
+        d = mv.dialect()
+        self._armed_flag = d.MAV_MODE_FLAG_SAFETY_ARMED
+        self._lockstep_flag = d.HIL_ACTUATOR_CONTROLS_FLAGS_LOCKSTEP
+        self._hb_fields = (d.MAV_TYPE_QUADROTOR, d.MAV_AUTOPILOT_GENERIC, d.MAV_MODE_FLAG_HIL_ENABLED, 0,
+                           d.MAV_STATE_ACTIVE, 3)
+        self._ev = {n: getattr(d, f"SKYDODGE_EVENT_{n.upper()}") for n in
+                    ("gate_passed", "crash", "projectile_fired", "projectile_avoided", "episode_end", "run_end")}
+
+    def _sample_bytes(self, t_usec: int) -> bytes:
+        ph = self._sim.physics
+        s = sensor_sample(ph.pos_m[0].tolist(), ph.quat_xyzw[0].tolist(), ph.vel_m_s[0].tolist(),
+                          ph.omega_b_rad_s[0].tolist(), ph.accel_m_s2[0].tolist(), self.cfg.home_alt_m)
+        c = self.cfg
+        pos = ph.pos_m[0]
+        lat = c.home_lat_deg + math.degrees(pos[1] / EARTH_RADIUS_M)
+        lon = c.home_lon_deg + math.degrees(pos[0] / (EARTH_RADIUS_M * math.cos(math.radians(c.home_lat_deg))))
+        vn, ve, vd = s["vel_ned"]
+        ax, ay, az = s["accel_frd"]
+        gx, gy, gz = s["gyro_frd"]
+        speed = min(65535, int(round(100.0 * math.sqrt(vn * vn + ve * ve + vd * vd))))
+        mg = 1000.0 / GRAVITY_M_S2
+        state = self._pk_state(t_usec, s["q_ned_frd_wxyz"], gx, gy, gz, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                               int(round(s["alt_m"] * 1000.0)), _i16(100.0 * vn), _i16(100.0 * ve), _i16(100.0 * vd),
+                               speed, speed, _i16(ax * mg), _i16(ay * mg), _i16(az * mg))
+        mx, my, mz = s["mag_frd"]
+        sensor = self._pk_sensor(t_usec, ax, ay, az, gx, gy, gz, mx, my, mz, s["abs_pressure_hpa"], 0.0, s["alt_m"],
+                                 s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
+        return state + sensor
+
+    def _send(self, data: bytes) -> None:
+        try:
+            self._sock.sendall(data)
+        except OSError as exc:
+            raise CompanionLost(f"companion link broken while sending ({exc})") from None
+        self.stats.bytes_sent += len(data)
+        self.stats.frames_sent = self._enc.frames_sent
+
+    def _heartbeat_due(self, now: float) -> bytes:
+        if now >= self._next_heartbeat:
+            self._next_heartbeat = now + self.cfg.heartbeat_period_s
+            return self._pk_heartbeat(*self._hb_fields)
+        return b""
+
+    def _read(self, timeout: float) -> list[mv.Frame]:
+        """Frames that arrive within ``timeout`` (wall); raises when the companion has hung up."""
+        ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
+        if not ready:
+            return []
+        try:
+            data = self._sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return []
+        except OSError as exc:
+            raise CompanionLost(f"companion link broken ({exc})") from None
+        if not data:
+            raise CompanionLost("companion closed the link")
+        return self._parser.feed(data)
+
+    def _take_commands(self, frames: list[mv.Frame], t_usec: int) -> tuple | None:
+        """Latest actuator command for sample ``t_usec`` among ``frames`` (others are counted and dropped)."""
+        got = None
+        decode = mv.FrameParser.decode
+        for fr in frames:
+            if fr.name == "HIL_ACTUATOR_CONTROLS":
+                m = decode(fr)
+                st = self.stats
+                st.commands += 1
+                if m["time_usec"] > t_usec:
+                    st.future_commands += 1
+                    continue
+                if not self.cfg.realtime and m["time_usec"] < t_usec:
+                    st.stale_commands += 1
+                    continue
+                if not self.cfg.realtime and not (m["flags"] & self._lockstep_flag):
+                    st.not_lockstep_commands += 1
+                got = (m["controls"][:4], bool(m["mode"] & self._armed_flag))
+            elif fr.name == "HEARTBEAT":
+                self.stats.companion_heartbeats += 1
+        return got
+
+    # --- the run -------------------------------------------------------------------------------------------
+    def run(self) -> int:
+        """Accept the companion and fly every layout; returns the process exit code."""
+        if self._sim is None:
+            self.open()
+        self._build_packers()
+        try:
+            self._accept()
+        except CompanionLost as exc:
+            self.error = str(exc)
+            log.error("%s", exc)
+            return EXIT_NO_COMPANION
+        self._next_heartbeat = 0.0
+        self._last_rx = time.monotonic()  # realtime mode: last command's arrival
+        t0 = time.perf_counter()
+        code = EXIT_OK
+        try:
+            self._fly_layouts()
+            self._send(self._pk_event(time_usec_of_step(self.stats.steps, self.world.physics_hz), 0.0, 0,
+                                      self._ev["run_end"], 0, 0))
+        except CompanionLost as exc:
+            self.error = f"{exc} (at sim step {self.stats.steps})"
+            log.error("companion lost: %s", self.error)
+            code = EXIT_COMPANION_LOST
+        finally:
+            self.stats.wall_s = time.perf_counter() - t0
+            self.stats.parser = self._parser.stats.as_dict()
+        if code == EXIT_OK:
+            self._linger()
+        return code
+
+    def _linger(self) -> None:
+        """Give the companion a moment to read RUN_END and hang up first."""
+        deadline = time.monotonic() + self.cfg.linger_s
+        try:
+            while time.monotonic() < deadline:
+                self._read(max(0.0, min(0.1, deadline - time.monotonic())))
+        except CompanionLost:
+            pass
+
+    def _fly_layouts(self) -> None:
+        cfg, world, sim = self.cfg, self.world, self._sim
+        for i in range(cfg.layouts):
+            seed = cfg.seed_base + i
+            centres, yaws = layout_course(world, seed)
+            rng = np.random.default_rng(seed)
+            elapsed, ep = 0.0, 0
+            while elapsed < cfg.seconds:
+                sim.reset(rng, courses=(centres[None], yaws[None]))
+                res = self._fly_episode(rng, seed, i, ep)
+                self.episodes.append(res)
+                self.layout_of_episode.append(i)
+                log.info("layout %d (seed %d) episode %d: %d gates, %s, %.2f s", i, seed, ep, res.gates_passed,
+                         "success" if res.success else res.crash_cause, res.duration_s)
+                elapsed += res.duration_s
+                ep += 1
+
+    def _fly_episode(self, rng: np.random.Generator, seed: int, layout: int, episode: int) -> EpisodeResult:
+        cfg, world, sim, st = self.cfg, self.world, self._sim, self.stats
+        af = world.airframe
+        hz, substeps = world.physics_hz, world.substeps
+        dt = world.physics_dt_s
+        t_usec = time_usec_of_step(st.steps, hz)
+        pending = self._pk_episode(t_usec, seed, layout, episode, hz, world.ctrl_hz, world.course.n_gates,
+                                   int(cfg.projectiles))
+        obs = sim.observe()[0]
+        gate_times: list[float] = []
+        avoided = 0
+        k = 0
+        u = np.zeros(4)
+        armed = False
+        have_cmd = False
+        zero_rpm = np.zeros((1, 4))
+        wall0 = time.perf_counter() - st.sim_s  # realtime pacing reference
+        while True:
+            t_usec = time_usec_of_step(st.steps, hz)
+            now = time.monotonic()
+            out = pending + self._heartbeat_due(now)
+            pending = b""
+            if k == 0:
+                st.ticks += 1
+                if self._cam is not None or self._video_wanted():
+                    self._camera_tick(t_usec)
+                priv = obs[PRIV_SLICE]
+                out += self._pk_priv(t_usec, priv.tolist(), int(sim.gate_idx[0]))
+            out += self._sample_bytes(t_usec)
+            self._send(out)
+            # Commands: lockstep waits for the answer to this sample; realtime takes what has arrived.
+            if not cfg.realtime:
+                deadline = time.monotonic() + cfg.companion_timeout_s
+                got = None
+                while got is None:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for sample {t_usec} us within "
+                                            f"{cfg.companion_timeout_s:g} s")
+                    frames = self._read(left)
+                    if frames:
+                        got = self._take_commands(frames, t_usec)
+                u_list, armed = got
+                u = np.asarray(u_list, dtype=np.float64)
+                have_cmd = True
+            else:
+                got = self._take_commands(self._read(0.0), t_usec)
+                if got is not None:
+                    u = np.asarray(got[0], dtype=np.float64)
+                    armed, have_cmd = got[1], True
+                    self._last_rx = time.monotonic()
+                elif time.monotonic() - self._last_rx > cfg.companion_timeout_s:
+                    raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for {cfg.companion_timeout_s:g} s")
+            if armed and have_cmd:
+                rpm = af.command_to_rpm(u)[None]
+            else:
+                rpm = zero_rpm
+                st.disarmed_steps += 1
+            sim.step_physics(rpm, 1)
+            st.steps += 1
+            st.sim_s += dt
+            k += 1
+            if cfg.realtime:
+                lag = wall0 + st.sim_s - time.perf_counter()
+                if lag > 0:
+                    time.sleep(lag)
+            if k < substeps:
+                continue
+            k = 0
+            # The action the held command implies (rotors off when disarmed map to the lowest action).
+            action = af.command_to_action(u if armed else np.zeros(4))
+            o, _, term, trunc, ev = sim.update_task(action[None], rng)
+            obs = o[0]
+            t_ev = time_usec_of_step(st.steps, hz)
+            gp = int(sim.gates_passed[0])
+            events = []
+            if ev.gate_passed[0]:
+                gate_times.append(float(sim.t_s[0]))
+                events.append((self._ev["gate_passed"], int(sim.gate_idx[0]) - 1, float(sim.t_s[0])))
+            if ev.fired[0]:
+                events.append((self._ev["projectile_fired"], 0, float(sim.fired_total[0])))
+            if ev.avoided[0]:
+                avoided += int(ev.avoided[0])
+                events.append((self._ev["projectile_avoided"], 0, float(ev.avoided[0])))
+            cause = int(ev.crash_cause[0])
+            if cause:
+                events.append((self._ev["crash"], cause, float(sim.t_s[0])))
+            if term[0] or trunc[0]:
+                events.append((self._ev["episode_end"], cause, float(sim.t_s[0])))
+            pending = b"".join(self._pk_event(t_ev, v, episode, typ, det, gp) for typ, det, v in events)
+            if term[0] or trunc[0]:
+                self._send(pending)
+                return EpisodeResult(
+                    gates_passed=gp, gate_times_s=gate_times, crash_cause=CRASH_CAUSES[cause],
+                    success=bool(ev.success[0]), duration_s=float(sim.t_s[0]),
+                    projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided)
+
+    # --- camera and recording ------------------------------------------------------------------------
+    def _video_wanted(self) -> bool:
+        return self.cfg.record is not None
+
+    def _camera_tick(self, t_usec: int) -> None:
+        sim = self._sim
+        rgb = sim.render_frame().rgb
+        if self._cam is not None:
+            data = encode_frame(rgb, t_usec, self.stats.camera_frames, self.cfg.camera_jpeg_quality)
+            try:
+                self._cam.sendall(data)
+            except OSError as exc:
+                raise CompanionLost(f"camera stream blocked or closed ({exc})") from None
+            self.stats.camera_frames += 1
+        if self.cfg.record is not None:
+            self._record(rgb)
+
+    def _record(self, onboard: np.ndarray) -> None:
+        import cv2
+
+        w, h = self.cfg.record_chase_px
+        chase = self._sim.render_chase(w, h)
+        side = cv2.resize(onboard, (int(round(onboard.shape[1] * h / onboard.shape[0])), h),
+                          interpolation=cv2.INTER_NEAREST)
+        img = np.ascontiguousarray(np.concatenate([side, chase], axis=1)[:, :, ::-1])
+        if self._video is None:
+            Path(self.cfg.record).parent.mkdir(parents=True, exist_ok=True)
+            self._video = cv2.VideoWriter(self.cfg.record, cv2.VideoWriter_fourcc(*"mp4v"), self.world.ctrl_hz,
+                                          (img.shape[1], img.shape[0]))
+            if not self._video.isOpened():
+                raise OSError(f"cannot write video {self.cfg.record}")
+        self._video.write(img)
+
+    # --- results ---------------------------------------------------------------------------------------------
+    def result(self) -> dict[str, Any]:
+        """Per-episode results and link statistics (JSON-able)."""
+        st = self.stats
+        return {
+            "episodes": [{k: v for k, v in asdict(ep).items() if k not in ("path", "projectile_tracks")}
+                         | {"layout": lay, "seed": self.cfg.seed_base + lay}
+                         for ep, lay in zip(self.episodes, self.layout_of_episode)],
+            "layouts": self.cfg.layouts, "seconds_per_layout": self.cfg.seconds, "seed_base": self.cfg.seed_base,
+            "projectiles": self.cfg.projectiles, "n_gates": self.world.course.n_gates,
+            "error": self.error,
+            "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3)},
+        }
+
+
+def serve(world: WorldConfig, cfg: BridgeConfig, results_json: str | Path | None = None,
+          ready_file: str | Path | None = None) -> tuple[int, dict[str, Any]]:
+    """Open the bridge, announce its ports (``ready_file``), fly, write the results; returns (exit code, results)."""
+    with SitlBridge(world, cfg) as bridge:
+        if ready_file is not None:
+            tmp = Path(str(ready_file) + ".tmp")
+            tmp.write_text(json.dumps({"host": cfg.host, "port": bridge.port, "camera_port": bridge.camera_port}))
+            tmp.replace(ready_file)
+        code = bridge.run()
+        res = bridge.result()
+    if results_json is not None:
+        Path(results_json).write_text(json.dumps(res, indent=1))
+    return code, res

@@ -1,0 +1,232 @@
+"""Flying over the wire: ``skydodge fly`` and ``skydodge bench sitl`` as plain functions.
+
+:func:`fly` starts ``skydodge sitl`` and ``skydodge companion`` as two OS processes (each in its
+own session, so only this function signals them), flies the evaluator's protocol over MAVLink,
+and returns the same result dict as :func:`policies.evaluate.evaluate` plus a ``wire`` section
+(bridge and companion statistics). Both processes are shut down on every path out: normal end,
+error, timeout or Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from policies.evaluate import EvalConfig, summarize
+from simbridge.rollout import EpisodeResult
+
+log = logging.getLogger(__name__)
+
+EPISODE_FIELDS = ("gates_passed", "gate_times_s", "crash_cause", "success", "duration_s", "projectiles_fired",
+                  "projectiles_avoided")
+
+
+class SitlError(RuntimeError):
+    """A flight over the wire did not complete; the message says which side failed and why."""
+
+
+def _cli() -> list[str]:
+    return [sys.executable, "-m", "tools.cli"]
+
+
+def _tail(path: Path, n: int = 25) -> str:
+    try:
+        return "\n".join(path.read_text(errors="replace").splitlines()[-n:])
+    except OSError:
+        return ""
+
+
+def _stop(proc: subprocess.Popen | None, grace_s: float = 5.0) -> None:
+    """Terminate a child (and its session) if it still runs; kill it after ``grace_s``."""
+    if proc is None or proc.poll() is not None:
+        return
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+    except (ProcessLookupError, PermissionError):
+        proc.terminate()
+    try:
+        proc.wait(grace_s)
+    except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            proc.kill()
+        proc.wait(grace_s)
+
+
+def episodes_from_bridge(res: dict[str, Any]) -> list[EpisodeResult]:
+    return [EpisodeResult(**{k: ep[k] for k in EPISODE_FIELDS}) for ep in res["episodes"]]
+
+
+def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
+    """The evaluator's result dict (:func:`policies.evaluate.evaluate`) from the bridge's episodes."""
+    eps = episodes_from_bridge(res)
+    n_gates = res["n_gates"]
+    per_layout = []
+    for i in range(res["layouts"]):
+        sel = [e for e, raw in zip(eps, res["episodes"]) if raw["layout"] == i]
+        if sel:
+            row = summarize(sel, n_gates)
+            row["seed"] = res["seed_base"] + i
+            per_layout.append(row)
+    out = summarize(eps, n_gates)
+    out.update({"layouts": res["layouts"], "seconds_per_layout": res["seconds_per_layout"],
+                "seed_base": res["seed_base"], "projectiles": res["projectiles"], "per_layout": per_layout})
+    return out
+
+
+def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None = None, zoo: str | Path | None = None,
+        config_path: str | None = None, overrides: tuple[str, ...] = (), camera: bool = False,
+        record: str | None = None, signing_key: str | None = None, port: int = 0, tlog: str | None = None,
+        companion_timeout_s: float = 5.0, timeout_s: float | None = None, workdir: str | Path | None = None,
+        verbose: int = 0, companion_overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
+
+    Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError`
+    when either side fails (with both processes' log tails).
+    """
+    cfg = cfg or EvalConfig()
+    tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if workdir is None else None
+    wd = Path(tmp.name if tmp is not None else workdir)
+    wd.mkdir(parents=True, exist_ok=True)
+    ready, results, stats = wd / "ready.json", wd / "bridge.json", wd / "companion.json"
+    for p in (ready, results, stats):
+        p.unlink(missing_ok=True)
+    key_args: list[str] = []
+    if signing_key:
+        from skywire.mavlink import parse_signing_key
+
+        key_file = wd / "signing.key"
+        key_file.write_text(parse_signing_key(signing_key).hex())
+        key_file.chmod(0o600)
+        key_args = ["--signing-key", str(key_file)]
+    vflags = ["-" + "v" * verbose] if verbose else []
+    sitl_cmd = _cli() + vflags + [
+        "sitl", "--port", str(port), "--camera-port", "0", "--layouts", str(cfg.layouts),
+        "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
+        "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(results),
+        "--ready-file", str(ready), "--companion-timeout", str(companion_timeout_s),
+        "--camera" if camera else "--no-camera"] + key_args
+    if record:
+        sitl_cmd += ["--record", str(record)]
+    if config_path:
+        sitl_cmd += ["--config", str(config_path)]
+    for o in overrides:
+        sitl_cmd += ["--set", o]
+    if timeout_s is None:
+        timeout_s = 120.0 + 2.0 * cfg.layouts * cfg.seconds * (4.0 if camera or record else 1.0)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    sitl_log, comp_log = wd / "sitl.log", wd / "companion.log"
+    sitl = comp = None
+    t0 = time.monotonic()
+    try:
+        with open(sitl_log, "wb") as so:
+            sitl = subprocess.Popen(sitl_cmd, stdout=so, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    env=env, start_new_session=True)
+        while not ready.is_file():
+            if sitl.poll() is not None:
+                raise SitlError(f"sitl exited ({sitl.returncode}) before listening:\n{_tail(sitl_log)}")
+            if time.monotonic() - t0 > 120:
+                raise SitlError(f"sitl did not start listening within 120 s:\n{_tail(sitl_log)}")
+            time.sleep(0.05)
+        info = json.loads(ready.read_text())
+        comp_cmd = _cli() + vflags + [
+            "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
+            "--runtime", runtime, "--stats-json", str(stats)] + key_args
+        if zoo:
+            comp_cmd += ["--zoo", str(zoo)]
+        if camera:
+            comp_cmd += ["--camera", f"sim:tcp:{info['host']}:{info['camera_port']}"]
+        if tlog:
+            comp_cmd += ["--tlog", str(tlog)]
+        for o in companion_overrides:
+            comp_cmd += ["--set", o]
+        with open(comp_log, "wb") as co:
+            comp = subprocess.Popen(comp_cmd, stdout=co, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                    env=env, start_new_session=True)
+        try:
+            sitl.wait(max(1.0, timeout_s - (time.monotonic() - t0)))
+        except subprocess.TimeoutExpired:
+            raise SitlError(f"flight did not finish within {timeout_s:.0f} s\n--- sitl:\n{_tail(sitl_log)}\n"
+                            f"--- companion:\n{_tail(comp_log)}") from None
+        try:
+            comp.wait(10.0)
+        except subprocess.TimeoutExpired:
+            log.warning("companion still running 10 s after the bridge ended; stopping it")
+        bridge_res = json.loads(results.read_text()) if results.is_file() else None
+        comp_stats = json.loads(stats.read_text()) if stats.is_file() else None
+        if sitl.returncode != 0 or bridge_res is None or bridge_res.get("error"):
+            why = bridge_res.get("error") if bridge_res else "no results"
+            raise SitlError(f"sitl failed (exit {sitl.returncode}): {why}; companion exit {comp.poll()}"
+                            f"\n--- sitl:\n{_tail(sitl_log)}\n--- companion:\n{_tail(comp_log)}")
+    finally:
+        _stop(comp)
+        _stop(sitl)
+        if tmp is not None:
+            tmp.cleanup()
+    out = metrics_from_bridge(bridge_res)
+    out["policy"], out["runtime"] = policy, runtime
+    out["wire"] = {"bridge": bridge_res["stats"], "companion": comp_stats, "companion_exit": comp.returncode,
+                   "wall_s": round(time.monotonic() - t0, 2)}
+    return out
+
+
+def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:
+    """A zoo with teacher.onnx and teacher.pt: the given/shipped one, else a randomly initialised teacher."""
+    from companion.runtime import default_zoo
+
+    z = Path(zoo) if zoo else default_zoo()
+    if (z / "teacher.onnx").is_file() and (z / "teacher.pt").is_file():
+        return z, "shipped" if zoo is None else str(z)
+    import torch
+
+    from policies.export import export_policy
+    from policies.networks import TeacherPolicy
+
+    torch.manual_seed(0)
+    out = workdir / "zoo"
+    out.mkdir(parents=True, exist_ok=True)
+    torch.save({"kind": "teacher", "state_dict": TeacherPolicy().state_dict(), "world": {}, "train_config": {},
+                "meta": {"note": "random init for benchmarking"}}, out / "teacher.pt")
+    export_policy("teacher", out, out)
+    return out, "random-init (no trained teacher found)"
+
+
+def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str, Any]:
+    """Lockstep throughput with and without the camera, companion tick latency and memory per runtime."""
+    with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
+        z, weights = _bench_zoo(zoo, Path(tmp))
+        cfg = EvalConfig(layouts=1, seconds=seconds, seed_base=0, projectiles=True)
+        runs = {
+            "onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "onnx"),
+            "onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "onnx_camera"),
+            "torch": fly("teacher", "torch", cfg, zoo=z, workdir=Path(tmp) / "torch"),
+        }
+
+    def comp(name: str) -> dict[str, Any]:
+        return runs[name]["wire"]["companion"] or {}
+
+    def rf(name: str) -> float:
+        return runs[name]["wire"]["bridge"]["realtime_factor"]
+
+    return {
+        "realtime_factor": rf("onnx"),
+        "realtime_factor_camera": rf("onnx_camera"),
+        "realtime_factor_torch": rf("torch"),
+        "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in ("torch", "onnx")},
+        "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
+        "sim_seconds": seconds,
+        "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},
+        "episodes": {name: runs[name]["episodes"] for name in runs},
+        "camera": {"frames": comp("onnx_camera").get("camera_frames"), "px": "160x120 RGB8"},
+        "weights": weights,
+        "cpu_count": os.cpu_count(),
+    }
