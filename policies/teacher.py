@@ -151,21 +151,20 @@ class CurriculumLogger(BaseCallback):
             self._bar.n = min(done_steps, self.total)
             self._bar.refresh()
         eps, self._episodes = self._episodes, []
-        if not eps:
-            return
-        row: dict[str, float] = {
-            "phase": self.phase, "timesteps": done_steps, "wall_s": round(time.time() - self.t_start, 1),
-            "episodes": len(eps),
-            "ep_return": float(np.mean([e["episode"]["r"] for e in eps])),
-            "ep_len": float(np.mean([e["episode"]["l"] for e in eps])),
-            "gates": float(np.mean([e["gates_passed"] for e in eps])),
-            "success": float(np.mean([e["success"] for e in eps])),
-        }
-        causes = [e["crash_cause"] for e in eps]
-        for c in CRASH_CAUSES[1:]:
-            row[f"crash_{c}"] = causes.count(c) / len(eps)
-        for t in TERM_NAMES:
-            row[f"term_{t}"] = float(np.mean([e["episode_terms"].get(t, 0.0) for e in eps]))
+        row: dict[str, float] = {"phase": self.phase, "timesteps": done_steps,
+                                 "wall_s": round(time.time() - self.t_start, 1), "episodes": len(eps)}
+        if eps:  # rollouts in which no episode ended leave the statistics blank
+            row.update({
+                "ep_return": float(np.mean([e["episode"]["r"] for e in eps])),
+                "ep_len": float(np.mean([e["episode"]["l"] for e in eps])),
+                "gates": float(np.mean([e["gates_passed"] for e in eps])),
+                "success": float(np.mean([e["success"] for e in eps])),
+            })
+            causes = [e["crash_cause"] for e in eps]
+            for c in CRASH_CAUSES[1:]:
+                row[f"crash_{c}"] = causes.count(c) / len(eps)
+            for t in TERM_NAMES:
+                row[f"term_{t}"] = float(np.mean([e["episode_terms"].get(t, 0.0) for e in eps]))
         self.rows.append(row)
         path = self.out_dir / "log.csv"
         new = not path.exists()
@@ -174,7 +173,7 @@ class CurriculumLogger(BaseCallback):
             if new:
                 w.writeheader()
             w.writerow({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()})
-        if self._bar is not None:
+        if self._bar is not None and eps:
             self._bar.set_postfix(ret=f"{row['ep_return']:.1f}", gates=f"{row['gates']:.2f}",
                                   succ=f"{row['success']:.2f}")
         if done_steps - self._last_ckpt >= self.checkpoint_every:
@@ -253,7 +252,7 @@ def train_teacher(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] =
         cb = CurriculumLogger(phase, out, budget, cfg.checkpoint_every, progress, t0)
         model.learn(budget, callback=cb, reset_num_timesteps=True, progress_bar=False)
         model.save(out / f"phase{phase}.zip")
-        last = cb.rows[-5:]
+        last = [r for r in cb.rows if r["episodes"]][-5:]
         summary["phases"][phase] = {
             "steps": budget, "wall_s": round(time.time() - t_phase, 1),
             "final_ep_return": float(np.mean([r["ep_return"] for r in last])) if last else None,
@@ -285,7 +284,7 @@ def plot_curves(log_csv: str | Path, out_png: str | Path) -> Path | None:
     phases = sorted({int(r["phase"]) for r in rows})
     fig, axes = plt.subplots(2, len(phases), figsize=(5 * len(phases), 6), squeeze=False)
     for j, ph in enumerate(phases):
-        rs = [r for r in rows if int(r["phase"]) == ph]
+        rs = [r for r in rows if int(r["phase"]) == ph and r["ep_return"] != ""]
         x = np.array([float(r["timesteps"]) for r in rs]) / 1e6
         ax = axes[0, j]
         ax.plot(x, [float(r["ep_return"]) for r in rs], label="episode return")
@@ -302,7 +301,8 @@ def plot_curves(log_csv: str | Path, out_png: str | Path) -> Path | None:
                 ax.plot(x, vals, label=t)
         ax.set_xlabel("env steps (M)")
         ax.set_ylabel("per-episode sum")
-        ax.legend(fontsize=7)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out_png, dpi=100)
