@@ -68,6 +68,8 @@ class Companion:
         self.events: Counter[str] = Counter()
         self.commands_sent = 0
         self.last_sample: Sample | None = None
+        self._last_answer = b""
+        self.repeated_samples = 0
         self.exit_reason = ""
 
     # --- lifecycle ------------------------------------------------------------------------------------------
@@ -108,11 +110,15 @@ class Companion:
         """Decode one message and return the frames to send in answer (b"" for most)."""
         r = self.decoder.on_message(m)
         if isinstance(r, Sample):
+            if self.last_sample is not None and r.time_usec == self.last_sample.time_usec and self._last_answer:
+                self.repeated_samples += 1  # the bridge resent it: answer again, do not tick twice
+                return self._last_answer
             self.samples += 1
             self.last_sample = r
             if r.tick:
                 self._tick(r)
-            return self._actuator(r.time_usec)
+            self._last_answer = self._actuator(r.time_usec)
+            return self._last_answer
         if isinstance(r, Episode):
             self.episodes += 1
             if self.policy is not None:
@@ -232,10 +238,12 @@ class Companion:
         link = self.link
         return {
             "policy": self.cfg.policy, "runtime": self.cfg.runtime, "exit_reason": self.exit_reason,
-            "samples": self.samples, "ticks": self.ticks, "episodes": self.episodes, "commands": self.commands_sent,
+            "samples": self.samples, "repeated_samples": self.repeated_samples, "ticks": self.ticks,
+            "episodes": self.episodes, "commands": self.commands_sent,
             "events": dict(self.events), "tick_ms": self.timer.summary_ms(),
             "failsafe": {"entries": self.failsafe.entries, "by_reason": self.failsafe.by_reason},
-            "bad_data": link.bad_data if link else 0, "messages_in": link.messages_in if link else 0,
+            "bad_data": link.bad_data if link else 0, "framing": link.framing_stats() if link else {},
+            "messages_in": link.messages_in if link else 0,
             "signing": link.signing_stats() if link else {},
             "camera_frames": getattr(self.camera, "frames", 0),
             "messages_by_type": dict(self.decoder.counts),

@@ -2,11 +2,14 @@
 
 :class:`Link` opens ``mavutil.mavlink_connection`` on the skydodge dialect (MAVLink 2) for any
 pymavlink connection string: ``tcp:HOST:PORT`` (the SITL bridge), ``udpin:0.0.0.0:14540``,
-``/dev/ttyACM0`` (serial, ``baud`` option), or a recorded ``.tlog`` file. Incoming bytes go
-through pymavlink's own parser (robust parsing: garbage is skipped and counted as BAD_DATA);
-on stream sockets the link reads whatever has arrived in one ``recv`` instead of pymavlink's
-byte-count-sized reads. With a signing key, pymavlink verifies every incoming frame and rejects
-unsigned or badly signed ones (counted); outgoing frames are signed by :class:`skywire.mavlink.Encoder`.
+``/dev/ttyACM0`` (serial, ``baud`` option), or a recorded ``.tlog`` file (read by mavutil's log
+reader). On live links the link reads whatever has arrived in one ``recv``; frames are found by
+:class:`skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or a bad CRC
+(pymavlink's robust parser drops a whole claimed frame length at a time and, on a stream that
+repeats, can stay out of step for good), and each checked frame is decoded by pymavlink's own
+``MAVLink.decode`` into the usual message object. With a signing key pymavlink verifies every
+incoming frame there and rejects unsigned or badly signed ones (counted); outgoing frames are
+signed by :class:`skywire.mavlink.Encoder`.
 
 The ``.tlog`` is pymavlink's format (what MAVProxy writes and ``mavlogdump.py`` reads): each
 message as an 8-byte big-endian UNIX time in µs followed by the raw frame, both directions.
@@ -45,8 +48,10 @@ class Link:
         self.baud = baud
         self.conn: Any = None
         self.encoder = mv.Encoder(system_id, component_id, signing_key)
-        self.bad_data = 0
+        self.bad_data = 0  # frames dropped: bad CRC, unknown id, rejected by pymavlink (signature)
+        self.rejected = 0
         self.messages_in = 0
+        self._framer = mv.FrameParser()  # framing only; pymavlink checks signatures in decode()
         self._tlog = None
         self._sock: socket.socket | None = None
         self.is_log = device.lower().endswith((".tlog", ".mavlink", ".log")) and not device.startswith(
@@ -134,37 +139,45 @@ class Link:
             if not data:
                 raise LinkClosed(f"{self.device} closed the link")
             return self._parse(data)
-        # Datagram and serial links: pymavlink's own reads.
+        # Datagram and serial links: the transport's own reads (mavudp remembers the peer to answer).
         fd = getattr(self.conn, "fd", None)
         if fd is not None:
             ready, _, _ = select.select([fd], [], [], timeout)
             if not ready:
                 return []
-        out = []
-        while True:
-            m = self.conn.recv_msg()
-            if m is None:
-                break
-            if self._accept(m):
-                out.append(m)
-        return out
+        elif timeout > 0:
+            time.sleep(min(timeout, 0.001))
+        return self._parse(self.conn.recv(4096) or b"")
 
     def _parse(self, data: bytes) -> list[Any]:
-        # parse_buffer returns every complete frame; only a partial one stays buffered. mavutil's
-        # post_message bookkeeping (per-sysid tables) is skipped on this hot path.
-        msgs = self.conn.mav.parse_buffer(data) or []
-        return [m for m in msgs if self._accept(m)]
+        st = self._framer.stats
+        before = st.dropped()
+        out = []
+        for fr in self._framer.feed(data):
+            try:
+                m = self.conn.mav.decode(bytearray(fr.raw))
+            except Exception as exc:  # noqa: BLE001 - pymavlink raises MAVError (e.g. a bad signature)
+                self.rejected += 1
+                self._note_drop(f"rejected {fr.name}: {exc}")
+                continue
+            self.messages_in += 1
+            if self._tlog is not None:
+                self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + fr.raw)
+            out.append(m)
+        if st.dropped() > before:
+            self._note_drop(f"{st.dropped() - before} bad frame(s), {st.garbage_bytes} garbage bytes so far")
+        self.bad_data = st.dropped() + self.rejected
+        return out
 
-    def _accept(self, m: Any) -> bool:
-        if m.get_type() == "BAD_DATA":
-            self.bad_data += 1
-            if self.bad_data <= 5 or self.bad_data % 1000 == 0:
-                log.warning("link: dropped bad data (%d so far): %s", self.bad_data, getattr(m, "reason", ""))
-            return False
-        self.messages_in += 1
-        if self._tlog is not None:
-            self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(m.get_msgbuf()))
-        return True
+    def _note_drop(self, what: str) -> None:
+        self._drops = getattr(self, "_drops", 0) + 1
+        if self._drops <= 5 or self._drops % 1000 == 0:
+            log.warning("link: dropped data (%d times so far): %s", self._drops, what)
+
+    def framing_stats(self) -> dict[str, int]:
+        st = self._framer.stats
+        return {"garbage_bytes": st.garbage_bytes, "crc_errors": st.crc_errors, "unknown_ids": st.unknown_ids,
+                "rejected": self.rejected}
 
     def _next_log_message(self) -> Any | None:
         while True:

@@ -29,7 +29,9 @@ PX4 quad-X order (0 front-right CCW, 1 rear-left CCW, 2 front-left CW, 3 rear-ri
 Timing. Sample ``i`` of the run has ``time_usec = round(i · 1e6 / physics_hz)``; a receiver
 recovers ``i`` as ``round(time_usec · physics_hz / 1e6)`` and the sample is a control tick when
 ``i`` is a multiple of ``physics_hz / ctrl_hz`` (episodes always start on one). In lockstep the
-physics steps only when the actuator message for the latest sample has arrived; ``realtime`` paces
+physics steps only when the actuator message for the latest sample has arrived (a sample left
+unanswered for ``resend_after_s`` is sent again, in case a corrupted frame cost the companion
+it; the companion answers a repeated sample without running its policy again); ``realtime`` paces
 to the wall clock and holds the latest command instead. Either way a companion that stays silent
 for ``companion_timeout_s`` (or closes the link) is reported: the run stops with an error.
 
@@ -87,6 +89,7 @@ class BridgeConfig(BaseModel):
     realtime: bool = Field(False, description="pace to the wall clock instead of lockstep")
     connect_timeout_s: float = Field(60.0, gt=0.0, description="wait this long for the companion to connect")
     companion_timeout_s: float = Field(2.0, gt=0.0, description="companion silence (wall time) that ends the run")
+    resend_after_s: float = Field(0.25, gt=0.0, description="lockstep: resend an unanswered sample after this long")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     linger_s: float = Field(2.0, ge=0.0, description="after the run, wait this long for the companion to hang up")
     layouts: int = Field(1, ge=1, le=10_000)
@@ -117,6 +120,7 @@ class BridgeStats:
     bytes_sent: int = 0
     commands: int = 0
     stale_commands: int = 0
+    resent_samples: int = 0
     future_commands: int = 0
     not_lockstep_commands: int = 0
     disarmed_steps: int = 0
@@ -447,24 +451,31 @@ class SitlBridge:
             now = time.monotonic()
             out = pending + self._heartbeat_due(now)
             pending = b""
+            sample = b""
             if k == 0:
                 st.ticks += 1
                 if self._cam is not None or self._video_wanted():
                     self._camera_tick(t_usec)
                 priv = obs[PRIV_SLICE]
-                out += self._pk_priv(t_usec, priv.tolist(), int(sim.gate_idx[0]))
-            out += self._sample_bytes(t_usec)
-            self._send(out)
+                sample = self._pk_priv(t_usec, priv.tolist(), int(sim.gate_idx[0]))
+            sample += self._sample_bytes(t_usec)
+            self._send(out + sample)
             # Commands: lockstep waits for the answer to this sample; realtime takes what has arrived.
             if not cfg.realtime:
                 deadline = time.monotonic() + cfg.companion_timeout_s
+                resend = time.monotonic() + cfg.resend_after_s
                 got = None
                 while got is None:
-                    left = deadline - time.monotonic()
+                    now = time.monotonic()
+                    left = deadline - now
                     if left <= 0:
                         raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for sample {t_usec} us within "
                                             f"{cfg.companion_timeout_s:g} s")
-                    frames = self._read(left)
+                    if now >= resend:  # a corrupted frame on the way may have cost the companion this sample
+                        resend = now + cfg.resend_after_s
+                        st.resent_samples += 1
+                        self._send(sample)
+                    frames = self._read(min(left, resend - now))
                     if frames:
                         got = self._take_commands(frames, t_usec)
                 u_list, armed = got

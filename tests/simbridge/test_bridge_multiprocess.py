@@ -1,0 +1,272 @@
+"""The bridge and the companion as two OS processes over TCP: flights, garbage, lost companions, signing."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import TEST_SIGNING_KEY
+
+pytestmark = pytest.mark.multiprocess
+
+CLI = [sys.executable, "-m", "tools.cli"]
+
+
+def start_sitl(tmp: Path, *args: str) -> tuple[subprocess.Popen, dict]:
+    ready = tmp / "ready.json"
+    ready.unlink(missing_ok=True)
+    proc = subprocess.Popen(CLI + ["sitl", "--port", "0", "--camera-port", "0", "--ready-file", str(ready),
+                                   "--results-json", str(tmp / "bridge.json"), *args],
+                            stdout=open(tmp / "sitl.log", "wb"), stderr=subprocess.STDOUT, start_new_session=True)
+    t0 = time.monotonic()
+    while not ready.is_file():
+        assert proc.poll() is None, (tmp / "sitl.log").read_text()
+        assert time.monotonic() - t0 < 60
+        time.sleep(0.05)
+    return proc, json.loads(ready.read_text())
+
+
+def start_companion(tmp: Path, port: int, zoo: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen(CLI + ["companion", "--connect", f"tcp:127.0.0.1:{port}", "--zoo", str(zoo),
+                                   "--stats-json", str(tmp / "companion.json"), *args],
+                            stdout=open(tmp / "companion.log", "wb"), stderr=subprocess.STDOUT,
+                            start_new_session=True)
+
+
+def stop(*procs):
+    for p in procs:
+        if p is not None and p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait(5)
+
+
+def test_fly_over_tcp_matches_in_process_eval(teacher_zoo):
+    from companion.runtime import make_policy
+    from policies.evaluate import EvalConfig, evaluate
+    from simbridge.config import WorldConfig
+    from tools.sitl import fly
+
+    cfg = EvalConfig(layouts=2, seconds=2.0, seed_base=3)
+    wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo)
+    local = evaluate(make_policy("teacher", "onnx", teacher_zoo), WorldConfig(), cfg)
+    for k in ("episodes", "gates_passed_mean", "crash_causes", "projectiles_encountered_mean"):
+        assert wire[k] == local[k], k
+    assert [r["seed"] for r in wire["per_layout"]] == [3, 4]
+    br, comp = wire["wire"]["bridge"], wire["wire"]["companion"]
+    assert br["steps"] == comp["samples"] and br["ticks"] == comp["ticks"] > 0
+    assert br["stale_commands"] == br["parser"]["garbage_bytes"] == 0
+    assert comp["failsafe"]["entries"] == 0 and comp["exit_reason"] == "run end"
+    assert comp["events"]["episode_end"] == wire["episodes"]
+
+
+class GarbageProxy(threading.Thread):
+    """TCP proxy that injects garbage bytes into both directions every few chunks."""
+
+    GARBAGE = b"\x00\x13garbage\xfd\x05\x00\x00zz\xfe\x01junk"
+
+    def __init__(self, target_port: int, every: int = 40) -> None:
+        super().__init__(daemon=True)
+        self.srv = socket.create_server(("127.0.0.1", 0))
+        self.port = self.srv.getsockname()[1]
+        self.target_port = target_port
+        self.every = every
+        self.injected = 0
+
+    def run(self) -> None:
+        client, _ = self.srv.accept()
+        upstream = socket.create_connection(("127.0.0.1", self.target_port))
+        for s in (client, upstream):
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        threading.Thread(target=self.pump, args=(upstream, client), daemon=True).start()
+        self.pump(client, upstream)
+
+    def pump(self, src: socket.socket, dst: socket.socket) -> None:
+        n = 0
+        try:
+            while data := src.recv(65536):
+                n += 1
+                if n % self.every == 0:
+                    dst.sendall(self.GARBAGE)
+                    self.injected += 1
+                dst.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (src, dst):
+                try:
+                    s.shutdown(socket.SHUT_RDWR)
+                except OSError:
+                    pass
+
+
+def test_garbage_is_skipped_and_counted_and_the_flight_goes_on(tmp_path, teacher_zoo):
+    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "2", "--companion-timeout", "5")
+    proxy = GarbageProxy(info["port"])
+    proxy.start()
+    comp = start_companion(tmp_path, proxy.port, teacher_zoo)
+    try:
+        assert sitl.wait(60) == 0, (tmp_path / "sitl.log").read_text()
+        comp.wait(20)
+    finally:
+        stop(sitl, comp)
+    assert proxy.injected > 2
+    res = json.loads((tmp_path / "bridge.json").read_text())
+    stats = json.loads((tmp_path / "companion.json").read_text())
+    assert res["error"] is None and sum(e["duration_s"] for e in res["episodes"]) >= 2.0
+    p = res["stats"]["parser"]
+    assert p["garbage_bytes"] + p["crc_errors"] + p["unknown_ids"] > 0  # bridge side: our parser
+    assert stats["framing"]["garbage_bytes"] > 0  # companion side: framing, then pymavlink decode
+    assert stats["exit_reason"] == "run end"
+
+
+@pytest.mark.parametrize("how", ["kill", "stop"])
+def test_a_lost_companion_is_reported_within_the_timeout(tmp_path, teacher_zoo, how):
+    timeout = 1.0
+    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "600", "--companion-timeout", str(timeout))
+    comp = start_companion(tmp_path, info["port"], teacher_zoo, "--tlog", str(tmp_path / "c.tlog"))
+    try:
+        t0 = time.monotonic()
+        while not (tmp_path / "c.tlog").is_file() or (tmp_path / "c.tlog").stat().st_size < 20_000:
+            assert time.monotonic() - t0 < 30 and comp.poll() is None, (tmp_path / "companion.log").read_text()
+            time.sleep(0.05)
+        os.killpg(comp.pid, signal.SIGKILL if how == "kill" else signal.SIGSTOP)
+        t_lost = time.monotonic()
+        code = sitl.wait(timeout + 10)
+        elapsed = time.monotonic() - t_lost
+    finally:
+        if comp.poll() is None:
+            os.killpg(comp.pid, signal.SIGCONT)
+        stop(sitl, comp)
+    assert code == 3
+    assert elapsed < timeout + 1.5
+    res = json.loads((tmp_path / "bridge.json").read_text())
+    if how == "kill":  # the kernel closes its socket: EOF or reset, reported at once
+        assert "closed the link" in res["error"] or "link broken" in res["error"]
+    else:  # alive but silent: the timeout
+        assert "no HIL_ACTUATOR_CONTROLS" in res["error"]
+
+
+def test_disarmed_commands_keep_the_rotors_off(tmp_path):
+    """A companion that answers every sample disarmed (at full command): the drone falls, IMU reads ~0."""
+    from simbridge.bridge import BridgeConfig, SitlBridge
+    from simbridge.config import WorldConfig
+    from skywire import mavlink as mv
+
+    cfg = BridgeConfig(port=0, layouts=1, seconds=0.1, projectiles=False, companion_timeout_s=5.0, linger_s=0.2)
+    bridge = SitlBridge(WorldConfig(start_pos_noise_m=0.0, start_att_noise_deg=0.0, start_vel_noise_m_s=0.0), cfg)
+    bridge.open()
+    runner = threading.Thread(target=lambda: setattr(bridge, "code", bridge.run()), daemon=True)
+    runner.start()
+    conn = mv.mavlink_connection(f"tcp:127.0.0.1:{bridge.port}", source_system=1, source_component=191)
+    enc = mv.Encoder(1, 191)
+    act = enc.packer("HIL_ACTUATOR_CONTROLS")
+    acc_z, alts = [], []
+    try:
+        while runner.is_alive():
+            m = conn.recv_match(blocking=True, timeout=0.5)
+            if m is None:
+                continue
+            if m.get_type() == "HIL_SENSOR":
+                acc_z.append(m.zacc)
+                alts.append(m.pressure_alt)
+                conn.write(act(m.time_usec, [1.0] * 4, 0, 1))  # mode 0: disarmed
+    finally:
+        runner.join(10)
+        conn.close()
+        res = bridge.result()
+        bridge.close()
+    st = res["stats"]
+    assert bridge.code == 0
+    assert st["disarmed_steps"] == st["steps"] > 50
+    (ep,) = res["episodes"]
+    assert ep["crash_cause"] == "ground"
+    assert alts[0] - alts[-1] > 0.8  # fell about a metre
+    # Free fall: the accelerometer reads ~0 but for the linear drag, drag/m * v (up to ~1 m/s^2 here).
+    drag_per_kg = WorldConfig().airframe.drag_kg_s / WorldConfig().airframe.mass_kg
+    v_down = 9.81 * np.arange(len(acc_z)) / 240.0
+    np.testing.assert_allclose(acc_z[2:-3], -drag_per_kg * v_down[1:-4], rtol=0.1, atol=0.02)
+
+
+def test_signed_link(tmp_path, teacher_zoo):
+    from policies.evaluate import EvalConfig
+    from tools.sitl import fly
+
+    res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=1.0), zoo=teacher_zoo, signing_key=TEST_SIGNING_KEY)
+    br, comp = res["wire"]["bridge"], res["wire"]["companion"]
+    assert br["parser"]["frames"] > 0 and br["parser"]["unsigned_rejected"] == 0
+    assert comp["signing"]["good"] > 0 and comp["signing"]["rejected"] == 0
+
+
+@pytest.mark.parametrize("side", ["bridge", "companion"])
+def test_signing_rejects_unsigned_peers(tmp_path, teacher_zoo, side):
+    key = ["--signing-key", TEST_SIGNING_KEY]
+    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "5", "--companion-timeout", "1",
+                            *(key if side == "bridge" else []))
+    comp = start_companion(tmp_path, info["port"], teacher_zoo, *(key if side == "companion" else []),
+                           "--set", "link_timeout_s=2")
+    try:
+        code = sitl.wait(30)
+        comp.wait(30)
+    finally:
+        stop(sitl, comp)
+    assert code == 3
+    res = json.loads((tmp_path / "bridge.json").read_text())
+    if side == "bridge":
+        assert res["stats"]["parser"]["unsigned_rejected"] > 0 and res["stats"]["commands"] == 0
+    else:
+        stats = json.loads((tmp_path / "companion.json").read_text())
+        assert stats["signing"]["unsigned_rejected"] > 0 and stats["samples"] == 0
+
+
+def test_camera_stream_and_recording(tmp_path, teacher_zoo):
+    import cv2
+
+    from policies.evaluate import EvalConfig
+    from tools.sitl import fly
+
+    video = tmp_path / "out.mp4"
+    res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=0.5), zoo=teacher_zoo, camera=True, record=str(video))
+    br, comp = res["wire"]["bridge"], res["wire"]["companion"]
+    assert br["camera_frames"] == br["ticks"] == comp["camera_frames"] > 0
+    cap = cv2.VideoCapture(str(video))
+    ok, img = cap.read()
+    assert ok and img.shape[0] == 240 and img.shape[1] == 160 * 2 + 320
+
+
+def test_tlog_replays_through_the_same_decode_path(tmp_path, teacher_zoo):
+    from companion.app import replay
+    from companion.config import CompanionConfig
+    from companion.runtime import make_policy
+    from policies.evaluate import EvalConfig
+    from tools.sitl import fly
+
+    tlog = tmp_path / "run.tlog"
+    res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=1.0), zoo=teacher_zoo, tlog=str(tlog))
+    comp = res["wire"]["companion"]
+    rep = replay(tlog, CompanionConfig(), make_policy("teacher", "onnx", teacher_zoo))
+    assert rep["ticks"] == comp["ticks"] and rep["samples"] == comp["samples"]
+    assert rep["compared_commands"] == comp["samples"] and rep["max_abs_command_diff"] == 0.0
+    plain = replay(tlog)
+    assert plain["ticks"] == comp["ticks"] and plain["episodes"] == comp["episodes"]
+    # pymavlink's own tools read the log (standard messages with its default dialect).
+    out = subprocess.run([sys.executable, "-m", "pymavlink.tools.mavlogdump", "--types", "HIL_SENSOR", str(tlog)],
+                         capture_output=True, text=True, env=dict(os.environ, MAVLINK20="1"), timeout=60)
+    assert out.returncode == 0 and out.stdout.count("HIL_SENSOR") == comp["samples"]
+
+
+def test_onnx_companion_imports_no_torch_or_simbridge(teacher_zoo):
+    code = ("import sys; from companion.app import Companion; from companion.config import CompanionConfig; "
+            "from companion.runtime import make_policy; import numpy as np; "
+            f"p = make_policy('teacher', 'onnx', __import__('pathlib').Path({str(teacher_zoo)!r})); "
+            "p.act(np.zeros(13, np.float32), np.zeros(20, np.float32), None); Companion(CompanionConfig(), policy=p); "
+            "bad = [m for m in ('torch', 'simbridge', 'pybullet', 'policies') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
