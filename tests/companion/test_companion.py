@@ -1,0 +1,171 @@
+"""The companion loop without a bridge: ticks, zero-order hold, privileged gating, failsafes, timeouts."""
+
+import numpy as np
+import pytest
+
+from companion.app import EXIT_LINK_LOST, Companion
+from companion.config import CompanionConfig
+from companion.failsafe import Failsafe
+from companion.link import LinkClosed
+from skywire import mavlink as mv
+from skywire.config import ConfigError, build_config
+
+
+class FakePolicy:
+    def __init__(self, privileged=True, needs_camera=False, action=(0.5, -0.5, 0.0, 1.0)):
+        self.privileged, self.needs_camera = privileged, needs_camera
+        self.action = np.asarray(action)
+        self.calls, self.resets = [], 0
+
+    def reset(self):
+        self.resets += 1
+
+    def act(self, state, privileged, frame):
+        self.calls.append((state.copy(), None if privileged is None else privileged.copy(), frame))
+        return self.action
+
+
+def _msgs(step, tick=True, state=True, priv=True, episode=False):
+    """pymavlink messages the bridge would send for physics step ``step``."""
+    d = mv.dialect()
+    enc = mv.Encoder(1, 1)
+    t = (step * 1_000_000 + 120) // 240
+    data = b""
+    if episode:
+        data += enc.packer("SKYDODGE_EPISODE")(t, 7, 0, 0, 240, 24, 5, 1)
+    if priv and tick:
+        data += enc.packer("SKYDODGE_PRIVILEGED")(t, [0.1] * 20, 0)
+    if state:
+        data += enc.packer("HIL_STATE_QUATERNION")(t, [1, 0, 0, 0], 0, 0, 0, 0, 0, 1000, 100, -200, 0, 0, 0, 0, 0, 0)
+    data += enc.packer("HIL_SENSOR")(t, 0, 0, -9.81, 0.1, 0.2, 0.3, 0.2, 0, 0.4, 1000, 0, 10, 15, 0x1BFF, 0)
+    return d.MAVLink(None, 9, 9).parse_buffer(data)
+
+
+def _answers(comp, msgs):
+    out = b"".join(comp.handle(m) for m in msgs)
+    return [mv.FrameParser.decode(f) for f in mv.FrameParser().feed(out)]
+
+
+def test_ticks_hold_and_state_decoding():
+    pol = FakePolicy()
+    comp = Companion(CompanionConfig(), policy=pol)
+    (a0,) = _answers(comp, _msgs(0, episode=True))
+    assert pol.resets == 1 and len(pol.calls) == 1
+    state, priv, _ = pol.calls[0]
+    # v: NED (1.0, -2.0, 0) m/s -> ENU (-2.0, 1.0, 0); gyro FRD (0.1, 0.2, 0.3) -> FLU (0.1, -0.2, -0.3).
+    np.testing.assert_allclose(state[:6], [-2.0, 1.0, 0.0, 0.1, -0.2, -0.3], atol=1e-6)
+    # Attitude NED<-FRD identity = nose north: ENU yaw +90 deg.
+    np.testing.assert_allclose(state[6:9], [0.0, 0.0, np.pi / 2], atol=1e-6)
+    np.testing.assert_allclose(state[9:13], 0.0)
+    np.testing.assert_allclose(priv, 0.1, atol=1e-7)
+    h = CompanionConfig().hover_command
+    np.testing.assert_allclose(a0["controls"][:4], h + pol.action * (1 - h), atol=1e-6)
+    assert a0["mode"] & mv.enum_value("MAV_MODE_FLAG_SAFETY_ARMED") and a0["flags"] == 1
+    for step in range(1, 10):  # zero-order hold between ticks, one answer per sample
+        (a,) = _answers(comp, _msgs(step, tick=False))
+        assert a["controls"] == a0["controls"] and a["time_usec"] == (step * 1_000_000 + 120) // 240
+    assert len(pol.calls) == 1
+    _answers(comp, _msgs(10))
+    assert len(pol.calls) == 2
+    np.testing.assert_allclose(pol.calls[1][0][9:13], pol.action, atol=1e-6)  # previous action in the state
+
+
+def test_privileged_vector_only_for_privileged_runtimes():
+    pol = FakePolicy(privileged=False)
+    comp = Companion(CompanionConfig(), policy=pol)
+    _answers(comp, _msgs(0, episode=True))
+    assert pol.calls[0][1] is None
+
+
+@pytest.mark.parametrize("what", ["state", "priv"])
+def test_missing_inputs_trigger_the_failsafe(what):
+    pol = FakePolicy()
+    comp = Companion(CompanionConfig(failsafe="cut"), policy=pol)
+    (a,) = _answers(comp, _msgs(0, episode=True, state=what != "state", priv=what != "priv"))
+    assert pol.calls == [] and comp.failsafe.active
+    assert a["controls"][:4] == [0.0] * 4 and not a["mode"] & mv.enum_value("MAV_MODE_FLAG_SAFETY_ARMED")
+    # Inputs back at the next tick: the failsafe clears.
+    _answers(comp, _msgs(10))
+    assert not comp.failsafe.active and len(pol.calls) == 1
+
+
+def test_vision_policy_without_camera_is_refused():
+    comp = Companion(CompanionConfig(), policy=FakePolicy(needs_camera=True))
+    with pytest.raises(ValueError, match="camera"):
+        comp.open()
+
+
+def test_hover_failsafe_command():
+    u, armed = Failsafe("hover", 2 / 3).command()
+    assert armed and u == (2 / 3,) * 4
+    with pytest.raises(ValueError):
+        Failsafe("land", 0.5)
+
+
+def test_bad_policy_output_is_not_flown():
+    comp = Companion(CompanionConfig(), policy=FakePolicy(action=(np.nan, 0, 0, 0)))
+    (a,) = _answers(comp, _msgs(0, episode=True))
+    assert comp.failsafe.active and a["controls"][:4] == [0.0] * 4
+
+
+class SilentLink:
+    """A link on which nothing arrives after ``n`` samples."""
+
+    def __init__(self, msgs):
+        self.queue = list(msgs)
+        self.sent = []
+        self.bad_data = self.messages_in = 0
+
+    def recv(self, timeout):
+        if self.queue:
+            return [self.queue.pop(0)]
+        import time
+
+        time.sleep(timeout)
+        return []
+
+    def send(self, data):
+        self.sent.append(data)
+
+    def signing_stats(self):
+        return {}
+
+    def framing_stats(self):
+        return {}
+
+    def close(self):
+        pass
+
+
+def test_imu_silence_commands_the_safe_action_then_gives_up():
+    cfg = CompanionConfig(imu_timeout_s=0.05, link_timeout_s=0.3, failsafe="cut", failsafe_period_s=0.01)
+    link = SilentLink(_msgs(0, episode=True))
+    comp = Companion(cfg, policy=FakePolicy(), link=link)
+    assert comp.run() == EXIT_LINK_LOST
+    assert comp.failsafe.by_reason.get("no IMU") == 1
+    frames = [f for data in link.sent for f in mv.FrameParser().feed(data) if f.name == "HIL_ACTUATOR_CONTROLS"]
+    decoded = [mv.FrameParser.decode(f) for f in frames]
+    assert decoded[0]["mode"] & mv.enum_value("MAV_MODE_FLAG_SAFETY_ARMED")  # flying before the silence
+    assert len(decoded) > 5 and all(d["controls"][:4] == [0.0] * 4 for d in decoded[1:])
+    assert "link lost" in comp.exit_reason
+
+
+def test_link_closed_after_run_end_is_a_clean_exit():
+    class Closing(SilentLink):
+        def recv(self, timeout):
+            if self.queue:
+                return [self.queue.pop(0)]
+            raise LinkClosed("peer hung up")
+
+    d = mv.dialect()
+    end = d.MAVLink(None, 9, 9).parse_buffer(mv.Encoder(1, 1).packer("SKYDODGE_EVENT")(0, 0, 0, 6, 0, 0))
+    comp = Companion(CompanionConfig(exit_on_run_end=False), policy=FakePolicy(), link=Closing(end))
+    assert comp.run() == 0 and comp.run_ended
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ConfigError, match="ctrl_hz"):
+        build_config(CompanionConfig, {"ctrl_hz": 7})
+    with pytest.raises(ConfigError, match="failsafe"):
+        build_config(CompanionConfig, {"failsafe": "land"})
+    assert CompanionConfig().connect.startswith("tcp:127.0.0.1:")

@@ -1,0 +1,77 @@
+"""ONNX export: fixed names, pinned opset, checker, torch vs onnxruntime parity, cards, Transformers."""
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from torch import nn
+
+from policies.export import ExportError, export_model, export_module
+from policies.networks import EMBED_DIM, STATE_DIM, TransformerEncoder
+from skywire.models import IO_NAMES, ONNX_OPSET
+
+
+def test_teacher_export_card_and_parity(teacher_zoo, tmp_path):
+    card = export_model("teacher", teacher_zoo / "teacher.pt", tmp_path)
+    model = onnx.load(str(tmp_path / "teacher.onnx"))
+    onnx.checker.check_model(model, full_check=True)
+    assert {o.domain or "ai.onnx": o.version for o in model.opset_import}["ai.onnx"] == ONNX_OPSET
+    sess = ort.InferenceSession(str(tmp_path / "teacher.onnx"), providers=["CPUExecutionProvider"])
+    assert tuple(i.name for i in sess.get_inputs()) == IO_NAMES["teacher"][0]
+    assert tuple(o.name for o in sess.get_outputs()) == IO_NAMES["teacher"][1]
+    assert all(i.shape[0] == "batch" for i in sess.get_inputs())
+    action, z = sess.run(None, {"state": np.zeros((5, 13), np.float32), "privileged": np.zeros((5, 20), np.float32)})
+    assert action.shape == (5, 4) and z.shape == (5, 8)
+    assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
+    on_disk = json.loads((tmp_path / "teacher.card.json").read_text())
+    assert on_disk["opset"] == ONNX_OPSET and "not in the graph" in on_disk["clipping"]
+    assert on_disk["source"]["file"] == "teacher.pt"
+    assert "max abs diff" in (tmp_path / "teacher.card.md").read_text()
+
+
+class _Student(nn.Module):
+    """A Transformer student shaped like the paper's: history -> encoder -> mean pool -> action."""
+
+    def __init__(self, encoder: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.head = nn.Linear(128, 4)
+
+    def forward(self, history: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encoder(history).mean(dim=1))
+
+
+class _TorchEncoder(nn.Module):
+    """nn.TransformerEncoder: has a fused fast path in eval mode, which export must not meet."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.embed = nn.Linear(STATE_DIM + EMBED_DIM, 128)
+        layer = nn.TransformerEncoderLayer(128, 4, 256, dropout=0.0, batch_first=True, norm_first=True)
+        self.enc = nn.TransformerEncoder(layer, 2, enable_nested_tensor=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.enc(self.embed(x))
+
+
+@pytest.mark.parametrize("encoder", ["ours", "torch"])
+def test_transformer_student_exports_with_parity(tmp_path, encoder):
+    torch.manual_seed(0)
+    enc = TransformerEncoder(STATE_DIM + EMBED_DIM, 12) if encoder == "ours" else _TorchEncoder()
+    card = export_module(_Student(enc), "student-transformer", tmp_path, {"history": (12, STATE_DIM + EMBED_DIM)},
+                         parity_batch=32)
+    assert card["parity"]["max_abs_diff"] <= 1e-5
+    assert card["inputs"][0]["name"] == "history" and card["outputs"][0]["shape"] == ["batch", 4]
+
+
+def test_parity_failure_is_an_error(teacher_zoo, tmp_path):
+    with pytest.raises(ExportError, match="max abs diff"):
+        export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
+
+
+def test_unknown_names_are_rejected(tmp_path):
+    with pytest.raises(ValueError):
+        export_module(nn.Linear(2, 2), "nope", tmp_path, {"x": (2,)})

@@ -1,0 +1,91 @@
+"""Smoke tests (tiny budgets) of the SITL entry points: sitl, companion, fly, replay, export, bench sitl."""
+
+import json
+import socket
+
+import pytest
+from click.testing import CliRunner
+
+from tools.cli import main
+
+pytestmark = pytest.mark.multiprocess
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_help_lists_the_sitl_commands():
+    res = CliRunner().invoke(main, ["--help"])
+    for cmd in ("sitl", "companion", "fly", "replay", "export"):
+        assert cmd in res.output
+    assert "sitl" in CliRunner().invoke(main, ["bench", "--help"]).output
+
+
+def test_sitl_without_a_companion_times_out_cleanly(tmp_path):
+    res = CliRunner().invoke(main, ["sitl", "--seed", "3", "--port", "0", "--connect-timeout", "0.3", "--json"])
+    assert res.exit_code == 4
+    data = json.loads(res.output)
+    assert "no companion" in data["error"] and data["episodes"] == []
+
+
+def test_sitl_rejects_a_busy_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen(1)
+        res = CliRunner().invoke(main, ["sitl", "--port", str(s.getsockname()[1]), "--connect-timeout", "0.1"])
+    assert res.exit_code == 2 and "--port 0" in res.output
+
+
+def test_companion_without_a_bridge_fails_cleanly(teacher_zoo):
+    res = CliRunner().invoke(main, ["companion", "--connect", f"tcp:127.0.0.1:{_free_port()}", "--zoo",
+                                    str(teacher_zoo), "--set", "connect_timeout_s=0.2", "--json"])
+    assert res.exit_code == 4
+    assert "setup failed" in json.loads(res.output.strip().splitlines()[-1])["exit_reason"]
+
+
+def test_companion_rejects_bad_config():
+    res = CliRunner().invoke(main, ["companion", "--set", "ctrl_hz=7"])
+    assert res.exit_code == 2 and "ctrl_hz" in res.output
+
+
+def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
+    tlog = tmp_path / "run.tlog"
+    res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.5",
+                                    "--seed-base", "4", "--no-projectiles", "--tlog", str(tlog), "--json"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    for key in ("gates_passed_mean", "time_to_gate_mean_s", "projectiles_encountered_mean", "per_layout", "wire"):
+        assert key in data
+    assert data["projectiles"] is False and data["per_layout"][0]["seed"] == 4
+    res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2"])
+    assert res.exit_code == 0 and "gates passed" in res.output and "over MAVLink" in res.output
+    res = CliRunner().invoke(main, ["replay", str(tlog), "--policy", "teacher", "--zoo", str(teacher_zoo), "--json"])
+    assert res.exit_code == 0, res.output
+    rep = json.loads(res.output)
+    assert rep["ticks"] > 0 and rep["max_abs_command_diff"] == 0.0
+    res = CliRunner().invoke(main, ["replay", str(tlog)])
+    assert res.exit_code == 0 and "ticks" in res.output
+
+
+def test_export_command(tmp_path, teacher_zoo):
+    res = CliRunner().invoke(main, ["export", "--policy", "teacher", "--zoo", str(teacher_zoo), "--out",
+                                    str(tmp_path), "--json"])
+    assert res.exit_code == 0, res.output
+    cards = json.loads(res.output)
+    assert set(cards) == {"teacher", "teacher-head"}
+    assert (tmp_path / "teacher.onnx").is_file() and (tmp_path / "teacher-head.card.md").is_file()
+    res = CliRunner().invoke(main, ["export", "--zoo", str(tmp_path / "empty"), "--out", str(tmp_path / "x")])
+    assert res.exit_code != 0 and "not found" in res.output
+
+
+def test_bench_sitl_json(teacher_zoo):
+    res = CliRunner().invoke(main, ["bench", "sitl", "--seconds", "0.5", "--zoo", str(teacher_zoo), "--json"])
+    assert res.exit_code == 0, res.output
+    data = json.loads(res.output)
+    assert data["realtime_factor"] > 0 and data["realtime_factor_camera"] > 0
+    for rt in ("torch", "onnx"):
+        assert data["tick_ms"][rt]["p50"] > 0 and data["tick_ms"][rt]["p99"] >= data["tick_ms"][rt]["p50"]
+        assert data["companion_rss_mb"][rt] > 0
