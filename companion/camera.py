@@ -19,6 +19,7 @@ import logging
 import select
 import socket
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -48,6 +49,7 @@ class SimStreamCamera:
         self.sock: socket.socket | None = None
         self.reader: FrameReader | None = None
         self.latest: CameraFrame | None = None
+        self.recent: deque[CameraFrame] = deque(maxlen=8)
         self.frames = 0
 
     def open(self) -> SimStreamCamera:
@@ -69,22 +71,24 @@ class SimStreamCamera:
         """Take in whatever frames have arrived (keeps the sender's socket drained)."""
         for hdr, rgb in self.reader.poll():
             self.latest = CameraFrame(rgb, hdr.time_usec, hdr.frame_id)
+            self.recent.append(self.latest)
             self.frames += 1
 
     def frame_for(self, time_usec: int, timeout_s: float, max_age_usec: int) -> CameraFrame | None:
-        """The frame of sample ``time_usec``: wait up to ``timeout_s`` for it, else the newest one no
-        older than ``max_age_usec``, else None."""
+        """The frame of sample ``time_usec``: wait up to ``timeout_s`` for it, else the newest one not
+        after it and no older than ``max_age_usec``, else None."""
         deadline = time.monotonic() + timeout_s
         while True:
             self.poll()
             if self.latest is not None and self.latest.time_usec >= time_usec:
-                return self.latest if self.latest.time_usec == time_usec else None
+                break
             left = deadline - time.monotonic()
             if left <= 0:
                 break
             select.select([self.sock], [], [], left)
-        if self.latest is not None and 0 <= time_usec - self.latest.time_usec <= max_age_usec:
-            return self.latest
+        for f in reversed(self.recent):
+            if f.time_usec <= time_usec:
+                return f if time_usec - f.time_usec <= max_age_usec else None
         return None
 
     def close(self) -> None:

@@ -62,6 +62,19 @@ def _stop(proc: subprocess.Popen | None, grace_s: float = 5.0) -> None:
         proc.wait(grace_s)
 
 
+def _raise_on_sigterm():  # noqa: ANN202 - the previous handler
+    """Turn SIGTERM into KeyboardInterrupt while flying, so the children are stopped on the way out."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        return None
+
+    def handler(signum, frame):  # noqa: ANN001, ARG001
+        raise KeyboardInterrupt("SIGTERM")
+
+    return signal.signal(signal.SIGTERM, handler)
+
+
 def episodes_from_bridge(res: dict[str, Any]) -> list[EpisodeResult]:
     return [EpisodeResult(**{k: ep[k] for k in EPISODE_FIELDS}) for ep in res["episodes"]]
 
@@ -127,6 +140,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     sitl_log, comp_log = wd / "sitl.log", wd / "companion.log"
     sitl = comp = None
     t0 = time.monotonic()
+    old_term = _raise_on_sigterm()
     try:
         with open(sitl_log, "wb") as so:
             sitl = subprocess.Popen(sitl_cmd, stdout=so, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
@@ -170,6 +184,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     finally:
         _stop(comp)
         _stop(sitl)
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
         if tmp is not None:
             tmp.cleanup()
     out = metrics_from_bridge(bridge_res)

@@ -169,3 +169,65 @@ def test_config_validation_names_the_field():
     with pytest.raises(ConfigError, match="failsafe"):
         build_config(CompanionConfig, {"failsafe": "land"})
     assert CompanionConfig().connect.startswith("tcp:127.0.0.1:")
+
+
+class NoFrames:
+    frames = 0
+
+    def frame_for(self, time_usec, timeout_s, max_age_usec):
+        return None
+
+    def poll(self):
+        pass
+
+    def close(self):
+        pass
+
+
+def test_vision_tick_without_a_frame_is_a_failsafe():
+    pol = FakePolicy(privileged=False, needs_camera=True)
+    comp = Companion(CompanionConfig(camera="sim:tcp:127.0.0.1:1", failsafe="hover"), policy=pol)
+    comp.camera = NoFrames()
+    (a,) = _answers(comp, _msgs(0, episode=True))
+    assert pol.calls == [] and comp.failsafe.by_reason == {"no camera frame": 1}
+    h = CompanionConfig().hover_command
+    np.testing.assert_allclose(a["controls"][:4], [h] * 4, atol=1e-6)  # hover failsafe, armed
+    assert a["mode"] & mv.enum_value("MAV_MODE_FLAG_SAFETY_ARMED")
+
+
+def test_opencv_file_source_and_sim_stream_frames(tmp_path):
+    import socket
+
+    import cv2
+
+    from companion.camera import open_camera
+    from skywire.camera_stream import FrameHeader, encode_frame
+
+    path = tmp_path / "v.avi"
+    vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
+    for i in range(3):
+        vw.write(np.full((24, 32, 3), 40 * i, np.uint8))
+    vw.release()
+    cam = open_camera(str(path))
+    f = cam.frame_for(1000, 0.1, 0)
+    assert f.rgb.shape == (24, 32, 3) and f.time_usec == 1000
+    cam.close()
+    # The sim stream: header round trip and a frame served over loopback.
+    rgb = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    data = encode_frame(rgb, 41667, 5)
+    hdr, hlen = FrameHeader.unpack(data)
+    assert (hdr.time_usec, hdr.frame_id, hdr.width, hdr.height, hdr.encoding, hlen) == (41667, 5, 160, 120, 0, 32)
+    srv = socket.create_server(("127.0.0.1", 0))
+    cam = open_camera(f"sim:tcp:127.0.0.1:{srv.getsockname()[1]}")
+    conn, _ = srv.accept()
+    smooth = np.stack(np.meshgrid(np.arange(160), np.arange(120)) + [np.full((120, 160), 99)], -1).astype(np.uint8)
+    conn.sendall(data + encode_frame(smooth, 83333, 6, jpeg_quality=90))
+    f = cam.frame_for(41667, 1.0, 0)
+    assert f is not None and f.frame_id == 5 and np.array_equal(f.rgb, rgb)
+    f = cam.frame_for(83333, 1.0, 0)
+    assert f.frame_id == 6 and np.abs(f.rgb.astype(int) - smooth).mean() < 3  # JPEG: lossy
+    assert cam.frame_for(125000, 0.05, 100_000) is f  # none newer: the newest within max age
+    assert cam.frame_for(300000, 0.05, 100_000) is None  # too old
+    cam.close()
+    conn.close()
+    srv.close()

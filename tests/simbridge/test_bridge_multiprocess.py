@@ -270,3 +270,16 @@ def test_onnx_companion_imports_no_torch_or_simbridge(teacher_zoo):
             "bad = [m for m in ('torch', 'simbridge', 'pybullet', 'policies') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+def test_realtime_mode_paces_to_the_wall_clock(tmp_path, teacher_zoo):
+    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "1", "--realtime")
+    comp = start_companion(tmp_path, info["port"], teacher_zoo, "--set", "lockstep=false")
+    try:
+        assert sitl.wait(30) == 0, (tmp_path / "sitl.log").read_text()
+        comp.wait(10)
+    finally:
+        stop(sitl, comp)
+    st = json.loads((tmp_path / "bridge.json").read_text())["stats"]
+    assert 0.7 < st["realtime_factor"] <= 1.05
+    assert st["commands"] > 0.8 * st["steps"] and st["not_lockstep_commands"] == 0

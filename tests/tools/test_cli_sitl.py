@@ -89,3 +89,45 @@ def test_bench_sitl_json(teacher_zoo):
     for rt in ("torch", "onnx"):
         assert data["tick_ms"][rt]["p50"] > 0 and data["tick_ms"][rt]["p99"] >= data["tick_ms"][rt]["p50"]
         assert data["companion_rss_mb"][rt] > 0
+
+
+def _children(pid):
+    """Pids of processes whose parent is ``pid`` (Linux /proc)."""
+    from pathlib import Path
+
+    out = []
+    for p in Path("/proc").iterdir():
+        if p.name.isdigit():
+            try:
+                if int((p / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(p.name))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_fly_leaves_no_orphans_when_interrupted(teacher_zoo, sig):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    fly = subprocess.Popen([sys.executable, "-m", "tools.cli", "fly", "--zoo", str(teacher_zoo), "--layouts", "1",
+                            "--seconds", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.monotonic()
+        while len(kids := _children(fly.pid)) < 2:  # sitl and companion both started
+            assert fly.poll() is None and time.monotonic() - t0 < 30
+            time.sleep(0.1)
+        time.sleep(0.5)
+        fly.send_signal(getattr(signal, sig))
+        fly.wait(20)
+    finally:
+        if fly.poll() is None:
+            fly.kill()
+    time.sleep(0.2)
+    alive = [k for k in kids if os.path.exists(f"/proc/{k}") and
+             open(f"/proc/{k}/stat").read().rsplit(")", 1)[1].split()[0] != "Z"]
+    assert alive == []
