@@ -220,7 +220,7 @@ def test_opencv_file_source_and_sim_stream_frames(tmp_path):
     srv = socket.create_server(("127.0.0.1", 0))
     cam = open_camera(f"sim:tcp:127.0.0.1:{srv.getsockname()[1]}")
     conn, _ = srv.accept()
-    smooth = np.stack(np.meshgrid(np.arange(160), np.arange(120)) + [np.full((120, 160), 99)], -1).astype(np.uint8)
+    smooth = np.stack([*np.meshgrid(np.arange(160), np.arange(120)), np.full((120, 160), 99)], -1).astype(np.uint8)
     conn.sendall(data + encode_frame(smooth, 83333, 6, jpeg_quality=90))
     f = cam.frame_for(41667, 1.0, 0)
     assert f is not None and f.frame_id == 5 and np.array_equal(f.rgb, rgb)
