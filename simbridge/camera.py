@@ -16,8 +16,10 @@ from simbridge.config import CameraConfig, CourseConfig
 from simbridge.course import frame_edge_points
 from skywire.frames import quat_to_matrix
 
-# Object classes labelled in camera frames (the detector's classes).
-CLASS_NAMES = ("gate_current", "gate_next", "projectile")
+# Object classes labelled in camera frames (the detector's classes). Gates beyond the next one are
+# labelled too ("gate_other"): they look like the others, and leaving them unlabelled would teach a
+# detector to miss small gates.
+CLASS_NAMES = ("gate_current", "gate_next", "projectile", "gate_other")
 
 
 @lru_cache(maxsize=8)

@@ -197,13 +197,12 @@ class PyBulletWorld(GateDodgeSim):
         boxes, classes = [], []
         gi = int(self.gate_idx[0])
         if self.phase > 1:
-            for offset, cls in ((0, 0), (1, 1)):
-                g = gi + offset
-                if g < w.course.n_gates:
-                    b = gate_box(self.gate_centres[0, g], float(self.gate_yaws[0, g]), eye, r_wc, w.camera, w.course)
-                    if b is not None:
-                        boxes.append(b)
-                        classes.append(cls)
+            for g in range(gi, w.course.n_gates):
+                cls = CLASS_NAMES.index({gi: "gate_current", gi + 1: "gate_next"}.get(g, "gate_other"))
+                b = gate_box(self.gate_centres[0, g], float(self.gate_yaws[0, g]), eye, r_wc, w.camera, w.course)
+                if b is not None:
+                    boxes.append(b)
+                    classes.append(cls)
         for p, on in zip(self.projectile_positions()[0], self.proj.active[0]):
             if on:
                 b = sphere_box(p, w.projectiles.radius_m, eye, r_wc, w.camera)
