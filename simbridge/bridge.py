@@ -116,6 +116,7 @@ class BridgeStats:
     ticks: int = 0
     sim_s: float = 0.0
     wall_s: float = 0.0
+    wait_s: float = 0.0  # lockstep: wall time spent waiting for the companion's answers
     frames_sent: int = 0
     bytes_sent: int = 0
     commands: int = 0
@@ -442,9 +443,11 @@ class SitlBridge:
         avoided = 0
         k = 0
         u = np.zeros(4)
+        u_list: list[float] | None = None
         armed = False
         have_cmd = False
         zero_rpm = np.zeros((1, 4))
+        rpm = zero_rpm
         wall0 = time.perf_counter() - st.sim_s  # realtime pacing reference
         while True:
             t_usec = time_usec_of_step(st.steps, hz)
@@ -462,6 +465,7 @@ class SitlBridge:
             self._send(out + sample)
             # Commands: lockstep waits for the answer to this sample; realtime takes what has arrived.
             if not cfg.realtime:
+                w0 = time.perf_counter()
                 deadline = time.monotonic() + cfg.companion_timeout_s
                 resend = time.monotonic() + cfg.resend_after_s
                 got = None
@@ -478,20 +482,23 @@ class SitlBridge:
                     frames = self._read(min(left, resend - now))
                     if frames:
                         got = self._take_commands(frames, t_usec)
-                u_list, armed = got
-                u = np.asarray(u_list, dtype=np.float64)
+                st.wait_s += time.perf_counter() - w0
+                if got[0] != u_list or armed != got[1]:  # held commands repeat: convert only on change
+                    u_list, armed = got
+                    u = np.asarray(u_list, dtype=np.float64)
+                    rpm = af.command_to_rpm(u)[None] if armed else zero_rpm
                 have_cmd = True
             else:
                 got = self._take_commands(self._read(0.0), t_usec)
                 if got is not None:
-                    u = np.asarray(got[0], dtype=np.float64)
-                    armed, have_cmd = got[1], True
+                    u_list, armed = got
+                    u = np.asarray(u_list, dtype=np.float64)
+                    rpm = af.command_to_rpm(u)[None] if armed else zero_rpm
+                    have_cmd = True
                     self._last_rx = time.monotonic()
                 elif time.monotonic() - self._last_rx > cfg.companion_timeout_s:
                     raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for {cfg.companion_timeout_s:g} s")
-            if armed and have_cmd:
-                rpm = af.command_to_rpm(u)[None]
-            else:
+            if not (armed and have_cmd):
                 rpm = zero_rpm
                 st.disarmed_steps += 1
             sim.step_physics(rpm, 1)

@@ -61,6 +61,8 @@ SIGNING_EPOCH_UNIX_S = 1420070400  # 2015-01-01 00:00:00 UTC
 SIGNING_REPLAY_WINDOW = 6_000_000  # one minute in 10 µs units
 
 _lock = threading.Lock()
+_CRC = struct.Struct("<H")
+_CRC_EXTRA_BYTES = [bytes([i]) for i in range(256)]
 
 try:  # pymavlink uses fastcrc too when it is installed
     from fastcrc import crc16 as _fastcrc16
@@ -223,6 +225,10 @@ class MessageSpec:
     def max_payload_len(self) -> int:
         return self.packer.size
 
+    @property
+    def crc_extra_byte(self) -> bytes:
+        return _CRC_EXTRA_BYTES[self.crc_extra]
+
 
 @cache
 def _specs() -> tuple[dict[str, MessageSpec], dict[int, MessageSpec]]:
@@ -287,15 +293,13 @@ class Encoder:
         self._header = struct.Struct("<BBBBBBBHB")
 
     def _frame(self, sp: MessageSpec, payload: bytes) -> bytes:
-        plen = len(payload)
-        while plen > 1 and payload[plen - 1] == 0:  # MAVLink 2 trailing-zero truncation
-            plen -= 1
+        payload = payload.rstrip(b"\x00") or payload[:1]  # MAVLink 2 trailing-zero truncation (>= 1 byte)
         signed = self.signing_key is not None
-        head = self._header.pack(MARKER_V2, plen, IFLAG_SIGNED if signed else 0, 0, self.seq, self.system_id,
-                                 self.component_id, sp.msgid & 0xFFFF, sp.msgid >> 16)
-        body = head[1:] + payload[:plen]
-        crc = crc_x25(bytes([sp.crc_extra]), crc_x25(body))
-        frame = head[:1] + body + struct.pack("<H", crc)
+        head = self._header.pack(MARKER_V2, len(payload), IFLAG_SIGNED if signed else 0, 0, self.seq,
+                                 self.system_id, self.component_id, sp.msgid & 0xFFFF, sp.msgid >> 16)
+        body = head[1:] + payload
+        crc = crc_x25(body + sp.crc_extra_byte)
+        frame = head[:1] + body + _CRC.pack(crc)
         self.seq = (self.seq + 1) & 0xFF
         self.frames_sent += 1
         if signed:
@@ -310,7 +314,10 @@ class Encoder:
         arrays = sp.wire_is_array
         pack = sp.packer.pack
         frame = self._frame
-        if not any(arrays):
+        if order == list(range(len(order))) and not any(arrays):
+            def pack_fields(*values: Any) -> bytes:
+                return frame(sp, pack(*values))
+        elif not any(arrays):
             def pack_fields(*values: Any) -> bytes:
                 return frame(sp, pack(*[values[i] for i in order]))
         else:
@@ -429,7 +436,7 @@ class FrameParser:
                 continue
             end = i + HEADER_LEN + plen
             crc = buf[end] | (buf[end + 1] << 8)
-            if crc_x25(bytes([sp.crc_extra]), crc_x25(bytes(buf[i + 1:end]))) != crc:
+            if crc_x25(bytes(buf[i + 1:end]) + sp.crc_extra_byte) != crc:
                 st.crc_errors += 1
                 i += 1
                 continue
