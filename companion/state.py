@@ -12,12 +12,12 @@ part        SITL (this bridge)                          a real deployment
 velocity    HIL_STATE_QUATERNION vx/vy/vz (ground       the flight controller's EKF: LOCAL_POSITION_NED
             truth, NED, **integer cm/s**: quantised     (float m/s) or ODOMETRY; used here too when a
             to 1 cm/s)                                  link sends them instead
-rate        HIL_SENSOR gyro (FRD rad/s)                 HIGHRES_IMU / SCALED_IMU, or ATTITUDE rates
+rate        HIL_SENSOR gyro (FRD rad/s)                 HIGHRES_IMU gyro (FRD rad/s; also accepted)
 attitude    HIL_STATE_QUATERNION quaternion (NED<-FRD)  ATTITUDE_QUATERNION from the EKF
 previous    what the companion itself last sent         the same
 ==========  ==========================================  ==============================================
 
-HIL_SENSOR closes a sample (the bridge sends it last); the sample is a control tick when its
+HIL_SENSOR (or HIGHRES_IMU) closes a sample (the bridge sends it last); the sample is a control tick when its
 physics-step index, ``round(time_usec · physics_hz / 1e6)`` counted from the episode's first
 sample, is a multiple of ``physics_hz / ctrl_hz``. SKYDODGE_* messages are SITL-only ground truth.
 """
@@ -92,7 +92,7 @@ class StateDecoder:
         SKYDODGE_EPISODE, else None."""
         t = m.get_type()
         self.counts[t] = self.counts.get(t, 0) + 1
-        if t == "HIL_SENSOR":
+        if t == "HIL_SENSOR" or t == "HIGHRES_IMU":  # SITL / a flight controller's IMU (both FRD, SI)
             step = self.step_of(m.time_usec)
             s = Sample(m.time_usec, step, (step - self._start_step) % self.substeps == 0,
                        (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))

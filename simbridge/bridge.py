@@ -124,6 +124,7 @@ class BridgeStats:
     resent_samples: int = 0
     future_commands: int = 0
     not_lockstep_commands: int = 0
+    bad_commands: int = 0  # non-finite rotor commands (flown as rotors off)
     disarmed_steps: int = 0
     companion_heartbeats: int = 0
     camera_frames: int = 0
@@ -368,7 +369,14 @@ class SitlBridge:
                     continue
                 if not self.cfg.realtime and not (m["flags"] & self._lockstep_flag):
                     st.not_lockstep_commands += 1
-                got = (m["controls"][:4], bool(m["mode"] & self._armed_flag))
+                u = m["controls"][:4]
+                if not all(math.isfinite(x) for x in u):  # never feed NaN/inf to the physics: rotors off
+                    st.bad_commands += 1
+                    if st.bad_commands <= 5:
+                        log.warning("non-finite rotor commands %s for sample %d: rotors off", u, m["time_usec"])
+                    got = ([0.0] * 4, False)
+                    continue
+                got = (u, bool(m["mode"] & self._armed_flag))
             elif fr.name == "HEARTBEAT":
                 self.stats.companion_heartbeats += 1
         return got

@@ -231,3 +231,21 @@ def test_opencv_file_source_and_sim_stream_frames(tmp_path):
     cam.close()
     conn.close()
     srv.close()
+
+
+def test_flight_controller_messages_decode_like_sitl():
+    """A real FC's EKF/IMU messages (ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU) give the same state."""
+    from companion.state import StateDecoder
+
+    d = mv.dialect()
+    enc = mv.Encoder(1, 1)
+    t_ms = 1000
+    data = (enc.packer("ATTITUDE_QUATERNION")(t_ms, 1, 0, 0, 0, 0, 0, 0, [0, 0, 0, 0])
+            + enc.packer("LOCAL_POSITION_NED")(t_ms, 0, 0, 0, 1.0, -2.0, 0.0)
+            + enc.packer("HIGHRES_IMU")(t_ms * 1000, 0, 0, -9.81, 0.1, 0.2, 0.3, 0.2, 0, 0.4, 1000, 0, 10, 15,
+                                        0x1FFF, 0))
+    dec = StateDecoder()
+    sample = [r for m in d.MAVLink(None, 9, 9).parse_buffer(data) if (r := dec.on_message(m)) is not None][-1]
+    state, why = dec.state(sample, np.zeros(4), 50_000)
+    assert why == "" and sample.tick
+    np.testing.assert_allclose(state[:9], [-2.0, 1.0, 0.0, 0.1, -0.2, -0.3, 0.0, 0.0, np.pi / 2], atol=1e-6)

@@ -218,3 +218,15 @@ def test_state_bounds_mirror_the_simulator():
     from simbridge.sim import OBS_HIGH, STATE_DIM
 
     np.testing.assert_array_equal(STATE_HIGH, OBS_HIGH[:STATE_DIM])
+
+
+def test_non_finite_commands_are_flown_as_rotors_off():
+    b = br.SitlBridge(WorldConfig(), br.BridgeConfig())
+    b._enc = mv.Encoder(1, 1)
+    b._build_packers()
+    p = mv.FrameParser()
+    enc = mv.Encoder(1, 191).packer("HIL_ACTUATOR_CONTROLS")
+    got = b._take_commands(p.feed(enc(100, [float("nan"), 0.5, 0.5, 0.5], 128, 1)), 100)
+    assert got == ([0.0] * 4, False) and b.stats.bad_commands == 1
+    got = b._take_commands(p.feed(enc(200, [0.5, 0.5, 0.5, 0.5], 128, 1) + enc(150, [1.0] * 4, 128, 1)), 200)
+    assert got == ([0.5] * 4, True) and b.stats.stale_commands == 1
