@@ -106,7 +106,13 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError`
     when either side fails (with both processes' log tails).
     """
+    from simbridge.config import WorldConfig
+    from skywire.config import load_config
+
     cfg = cfg or EvalConfig()
+    world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
+    # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
+    companion_overrides = (f"thrust_to_weight={world.airframe.thrust_to_weight}",) + tuple(companion_overrides)
     tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if workdir is None else None
     wd = Path(tmp.name if tmp is not None else workdir)
     wd.mkdir(parents=True, exist_ok=True)

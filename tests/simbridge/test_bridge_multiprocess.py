@@ -67,6 +67,23 @@ def test_fly_over_tcp_matches_in_process_eval(teacher_zoo):
     assert comp["events"]["episode_end"] == wire["episodes"]
 
 
+def test_other_rates_and_airframe_travel_to_the_companion(teacher_zoo):
+    """ctrl_hz reaches the companion in SKYDODGE_EPISODE, thrust-to-weight through fly(): still the same episodes."""
+    from companion.runtime import make_policy
+    from policies.evaluate import EvalConfig, evaluate
+    from simbridge.config import WorldConfig
+    from skywire.config import load_config
+    from tools.sitl import fly
+
+    overrides = ("ctrl_hz=48", "airframe.thrust_to_weight=2.5")
+    cfg = EvalConfig(layouts=1, seconds=1.5, seed_base=1)
+    wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo, overrides=overrides)
+    local = evaluate(make_policy("teacher", "onnx", teacher_zoo), load_config(WorldConfig, None, overrides), cfg)
+    for k in ("episodes", "gates_passed_mean", "crash_causes", "projectiles_encountered_mean"):
+        assert wire[k] == local[k], k
+    assert wire["wire"]["bridge"]["ticks"] * 5 == wire["wire"]["bridge"]["steps"]
+
+
 class GarbageProxy(threading.Thread):
     """TCP proxy that injects garbage bytes into both directions every few chunks."""
 
