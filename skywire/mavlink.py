@@ -142,7 +142,13 @@ def dialect() -> ModuleType:
             return sys.modules[name]
         py = cache_dir() / dialect_hash() / f"{DIALECT}.py"
         if not py.is_file():
-            _generate(py)
+            try:
+                _generate(py)
+            except OSError as exc:  # a read-only home: generate into the temp folder instead
+                py = Path(tempfile.gettempdir()) / f"skydodge-mavlink-{os.getuid()}" / dialect_hash() / py.name
+                log.warning("cannot write the dialect cache (%s); using %s", exc, py.parent)
+                if not py.is_file():
+                    _generate(py)
         spec = importlib.util.spec_from_file_location(name, py)
         assert spec is not None and spec.loader is not None
         mod = importlib.util.module_from_spec(spec)
