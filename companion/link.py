@@ -3,13 +3,14 @@
 :class:`Link` opens ``mavutil.mavlink_connection`` on the skydodge dialect (MAVLink 2) for any
 pymavlink connection string: ``tcp:HOST:PORT`` (the SITL bridge), ``udpin:0.0.0.0:14540``,
 ``/dev/ttyACM0`` (serial, ``baud`` option), or a recorded ``.tlog`` file (read by mavutil's log
-reader). On live links the link reads whatever has arrived in one ``recv``; frames are found by
-:class:`skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or a bad CRC
-(pymavlink's robust parser drops a whole claimed frame length at a time and, on a stream that
-repeats, can stay out of step for good), and each checked frame is decoded by pymavlink's own
-``MAVLink.decode`` into the usual message object. With a signing key pymavlink verifies every
-incoming frame there and rejects unsigned or badly signed ones (counted); outgoing frames are
-signed by :class:`skywire.mavlink.Encoder`.
+reader). On live links the link reads whatever has arrived in one ``recv``; frames are found and
+checked by :class:`skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or
+a bad CRC (pymavlink's robust parser drops a whole claimed frame length at a time and, on a stream
+that repeats, can stay out of step for good) and, with a signing key, rejects unsigned, badly
+signed and replayed frames (counted). The 240 Hz messages (HIL_SENSOR, HIL_STATE_QUATERNION) are
+decoded by the same parser into light objects with pymavlink's field names and ``get_type()``
+(the tests check both decoders agree); every other message goes through pymavlink's own
+``MAVLink.decode``. Outgoing frames are packed (and signed) by :class:`skywire.mavlink.Encoder`.
 
 The ``.tlog`` is pymavlink's format (what MAVProxy writes and ``mavlogdump.py`` reads): each
 message as an 8-byte big-endian UNIX time in µs followed by the raw frame, both directions.
@@ -51,7 +52,7 @@ class Link:
         self.bad_data = 0  # frames dropped: bad CRC, unknown id, rejected by pymavlink (signature)
         self.rejected = 0
         self.messages_in = 0
-        self._framer = mv.FrameParser()  # framing only; pymavlink checks signatures in decode()
+        self._framer = mv.FrameParser(signing_key)
         self._tlog = None
         self._sock: socket.socket | None = None
         self.is_log = device.lower().endswith((".tlog", ".mavlink", ".log")) and not device.startswith(
@@ -66,10 +67,6 @@ class Link:
         else:
             self.conn = self._connect_live()
         self.conn.mav.robust_parsing = True
-        if self.signing_key is not None and not self.is_log:
-            # Reject everything unsigned; pymavlink counts good/bad signatures and rejects.
-            self.conn.setup_signing(self.signing_key, sign_outgoing=False,
-                                    allow_unsigned_callback=lambda mav, msgid: False)
         port = getattr(self.conn, "port", None)
         if isinstance(port, socket.socket) and port.type == socket.SOCK_STREAM:
             self._sock = port
@@ -155,7 +152,7 @@ class Link:
         out = []
         for fr in self._framer.feed(data):
             try:
-                m = self.conn.mav.decode(bytearray(fr.raw))
+                m = FastMessage(fr) if fr.name in FAST_TYPES else self.conn.mav.decode(bytearray(fr.raw))
             except Exception as exc:  # noqa: BLE001 - pymavlink raises MAVError (e.g. a bad signature)
                 self.rejected += 1
                 self._note_drop(f"rejected {fr.name}: {exc}")
@@ -213,8 +210,31 @@ class Link:
                 i += n
 
     def signing_stats(self) -> dict[str, int]:
-        s = self.conn.mav.signing if self.conn is not None else None
-        if s is None or s.secret_key is None:
+        if self.signing_key is None:
             return {}
-        return {"good": s.goodsig_count, "bad_signature": s.badsig_count,
-                "rejected": s.reject_count, "unsigned_rejected": s.reject_count - s.badsig_count}
+        st = self._framer.stats
+        return {"good": st.frames, "bad_signature": st.bad_signatures, "unsigned_rejected": st.unsigned_rejected,
+                "replayed": st.replayed, "rejected": st.bad_signatures + st.unsigned_rejected + st.replayed}
+
+
+FAST_TYPES = frozenset({"HIL_SENSOR", "HIL_STATE_QUATERNION", "HIGHRES_IMU"})
+
+
+class FastMessage:
+    """A checked frame decoded by :class:`skywire.mavlink.FrameParser`, with pymavlink's field names."""
+
+    def __init__(self, frame: mv.Frame) -> None:
+        self.__dict__.update(mv.FrameParser.decode(frame))
+        self._frame = frame
+
+    def get_type(self) -> str:
+        return self._frame.name
+
+    def get_msgbuf(self) -> bytes:
+        return self._frame.raw
+
+    def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._frame.system_id
+
+    def get_srcComponent(self) -> int:  # noqa: N802 - pymavlink's name
+        return self._frame.component_id
