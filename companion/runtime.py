@@ -46,6 +46,8 @@ class OnnxModel:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
+        shape = self.session.get_inputs()[0].shape
+        self.history_len = shape[1] if len(shape) == 3 and isinstance(shape[1], int) else None
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         feed = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()}
@@ -68,6 +70,7 @@ class TorchModel:
         self.module = build_exportable(name, blob)
         self.module.eval()
         self.inputs, self.outputs = IO_NAMES[name]
+        self.history_len = getattr(self.module, "history", None)
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         torch = self._torch
@@ -107,11 +110,63 @@ class TeacherRuntime:
         return np.clip(out["action"][0], -1.0, 1.0)
 
 
-POLICIES = ("teacher",)
+DETECTOR_HW = (120, 160)
+FEATURE_DIM = 13 + 128
+
+
+def image_tensor(frame: Any) -> np.ndarray:
+    """Camera frame (``.rgb`` or an array, H x W x 3 uint8) -> (1, 3, 120, 160) float32 in [0, 1]."""
+    rgb = np.asarray(getattr(frame, "rgb", frame))
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected an H x W x 3 RGB frame, got shape {rgb.shape}")
+    if rgb.shape[:2] != DETECTOR_HW:
+        import cv2
+
+        rgb = cv2.resize(rgb, (DETECTOR_HW[1], DETECTOR_HW[0]), interpolation=cv2.INTER_AREA)
+    return (rgb.transpose(2, 0, 1)[None].astype(np.float32)) * (1.0 / 255.0)
+
+
+class VisionRuntime:
+    """Camera + IMU only: detector embedding -> k-step history -> student (action) or DDMP (z -> head)."""
+
+    privileged = False
+    needs_camera = True
+
+    def __init__(self, kind: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> None:
+        if kind not in ("student-tcn", "student-transformer", "ddmp"):
+            raise ValueError(f"unknown vision policy {kind!r}")
+        self.kind = kind
+        self.detector = load_model("detector", runtime, zoo, threads)
+        self.model = load_model("ddm" if kind == "ddmp" else kind, runtime, zoo, threads)
+        self.head = load_model("teacher-head", runtime, zoo, threads) if kind == "ddmp" else None
+        from skywire.history import HistoryBuffer
+
+        self.history = HistoryBuffer(self.model.history_len or 12, FEATURE_DIM)
+
+    def reset(self) -> None:
+        self.history.reset()
+
+    def embed(self, frame: Any) -> np.ndarray:
+        return self.detector(image=image_tensor(frame))["embedding"][0]
+
+    def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: Any | None) -> np.ndarray:
+        if frame is None:
+            raise ValueError(f"{self.kind} needs a camera frame every tick")
+        feats = np.concatenate([np.asarray(state, np.float32), self.embed(frame)])
+        hist = self.history.push(feats)[None]
+        if self.head is None:
+            return np.clip(self.model(history=hist)["action"][0], -1.0, 1.0)
+        z = self.model(history=hist)["z"]
+        return np.clip(self.head(state=np.asarray(state, np.float32)[None], z=z)["action"][0], -1.0, 1.0)
+
+
+POLICIES = ("teacher", "student-tcn", "student-transformer", "ddmp")
 
 
 def make_policy(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1):  # noqa: ANN201
     """A runtime for a shipped policy by name."""
     if name == "teacher":
         return TeacherRuntime(runtime, zoo, threads)
+    if name in POLICIES:
+        return VisionRuntime(name, runtime, zoo, threads)
     raise ValueError(f"unknown policy {name!r}; choose from {POLICIES}")

@@ -196,6 +196,9 @@ def input_shapes_for(name: str, blob: Mapping[str, Any]) -> dict[str, tuple[int,
     meta_shapes = (blob.get("meta") or {}).get("input_shapes") if isinstance(blob.get("meta"), dict) else None
     if meta_shapes:
         return {k: tuple(int(x) for x in v) for k, v in meta_shapes.items()}
+    model = blob.get("model")
+    if isinstance(model, dict) and "history" in model:  # students / DDM: their own history length
+        return {"history": (int(model["history"]), STATE_DIM + int(model.get("embed_dim", EMBED_DIM)))}
     if name not in INPUT_SHAPES:
         raise ValueError(f"no input shapes known for {name!r}; add it to policies.export.INPUT_SHAPES")
     return dict(INPUT_SHAPES[name])
@@ -219,5 +222,7 @@ SOURCES: dict[str, str] = {"teacher": "teacher", "teacher-head": "teacher"}
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
     """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards."""
-    artifacts = {"teacher": ["teacher", "teacher-head"]}.get(policy, [policy])
+    artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "teacher-head"],
+                 "student-tcn": ["detector", "student-tcn"],
+                 "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
     return [export_model(a, Path(zoo) / f"{SOURCES.get(a, a)}.pt", out_dir, tol) for a in artifacts]

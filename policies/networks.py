@@ -158,6 +158,27 @@ class _Block(nn.Module):
         return x + self.ff(self.n2(x))
 
 
+class HistoryModel(nn.Module):
+    """Student or DDM: history (B, k, 13 + 128) of [s_t ⊕ embedding] -> (B, out_dim).
+
+    The state part is scaled like the teacher's input; the encoder (TCN or Transformer) output is
+    mean-pooled over time and mapped by an MLP head (128 → 64 → out, GELU).
+    """
+
+    def __init__(self, arch: str, out_dim: int, history: int = 12, embed_dim: int = EMBED_DIM) -> None:
+        super().__init__()
+        if arch not in ("tcn", "transformer"):
+            raise ValueError(f"arch must be 'tcn' or 'transformer', got {arch!r}")
+        self.arch, self.history, self.out_dim = arch, history, out_dim
+        in_dim = STATE_DIM + embed_dim
+        self.scale = Scale(STATE_SCALE + [1.0] * embed_dim)
+        self.encoder = TCNEncoder(in_dim) if arch == "tcn" else TransformerEncoder(in_dim, history)
+        self.head = mlp([128, 64, out_dim])
+
+    def forward(self, history: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encoder(self.scale(history)).mean(dim=1))
+
+
 # --- exportable wrappers: forward(*inputs) -> outputs, in skywire.models.IO_NAMES order --------------
 
 class TeacherExport(nn.Module):
@@ -178,4 +199,15 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         teacher = TeacherPolicy()
         teacher.load_state_dict(blob["state_dict"])
         return TeacherExport(teacher) if name == "teacher" else teacher.head
+    if name in ("student-tcn", "student-transformer", "ddm"):
+        cfg = blob["model"]
+        net = HistoryModel(cfg["arch"], cfg["out_dim"], cfg["history"], cfg.get("embed_dim", EMBED_DIM))
+        net.load_state_dict(blob["state_dict"])
+        return net
+    if name == "detector":
+        from policies.detector import Detector
+
+        det = Detector()
+        det.load_state_dict(blob["state_dict"])
+        return det
     raise ValueError(f"no exportable network named {name!r}")

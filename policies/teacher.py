@@ -20,6 +20,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
@@ -67,6 +68,15 @@ class TeacherActorCriticPolicy(ActorCriticPolicy):
         # Share the action layer, so the teacher module is the complete actor.
         self.mlp_extractor.teacher.head.out = self.action_net
 
+    def _get_action_dist_from_latent(self, latent_pi: torch.Tensor):  # noqa: ANN202 - SB3 signature
+        if isinstance(self.action_dist, StateDependentNoiseDistribution):
+            # gSDE's noise is linear in the features it is given; the raw latent can grow without
+            # bound during training (seen: norms of 70, i.e. rotor noise of std 8 and a collapsed
+            # hover), so the noise sees tanh of the latent and stays bounded. The mean is unchanged.
+            mean_actions = self.action_net(latent_pi)
+            return self.action_dist.proba_distribution(mean_actions, self.log_std, torch.tanh(latent_pi))
+        return super()._get_action_dist_from_latent(latent_pi)
+
     @property
     def teacher(self) -> TeacherPolicy:
         return self.mlp_extractor.teacher
@@ -79,7 +89,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    phase_steps: tuple[int, int, int] = Field((3_000_000, 30_000_000, 30_000_000),
+    phase_steps: tuple[int, int, int] = Field((4_000_000, 12_000_000, 12_000_000),
                                               description="environment steps per curriculum phase")
     n_envs: int = Field(1024, ge=1, le=65536)
     n_steps: int = Field(32, ge=2, description="rollout length per env per update")
@@ -248,6 +258,8 @@ def train_teacher(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] =
             model = make_ppo(cfg, venv)
         else:
             model.set_env(venv)
+        # Seed each phase, so `--phase N` from the previous phase's checkpoint equals a full run.
+        model.set_random_seed(cfg.seed + phase)
         t_phase = time.time()
         cb = CurriculumLogger(phase, out, budget, cfg.checkpoint_every, progress, t0)
         model.learn(budget, callback=cb, reset_num_timesteps=True, progress_bar=False)

@@ -45,7 +45,7 @@ class ProjectileConfig(_Frozen):
     enabled: bool = True
     fire_prob_per_step: float = Field(0.02, ge=0.0, le=1.0, description="per control step")
     max_airborne: int = Field(2, ge=1, le=2, description="the privileged vector has two slots")
-    radius_m: float = Field(0.05, gt=0.0, le=1.0)
+    radius_m: float = Field(0.1, gt=0.0, le=1.0, description="a 20 cm ball: 4 px across at 4 m on the default camera")
     launch_distance_min_m: float = Field(3.0, gt=0.0)
     launch_distance_max_m: float = Field(5.0, gt=0.0)
     intercept_time_min_s: float = Field(0.8, gt=0.0)

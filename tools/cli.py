@@ -54,7 +54,7 @@ def sim(seed: int, gui: bool, projectiles: bool, out: str, config_path: str | No
     click.echo(f"plot written to {path}")
 
 
-POLICY_CHOICES = ["teacher", "scripted"]
+POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scripted"]
 
 
 def _world_options(f):  # noqa: ANN001, ANN201 - click decorator
@@ -100,7 +100,7 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
 
 @main.group()
 def train() -> None:
-    """Training: the teacher's PPO curriculum (and, later, the vision models)."""
+    """Training: the teacher's PPO curriculum, the detector, students, the DDM, the vision pipeline."""
 
 
 @train.command("teacher")
@@ -124,6 +124,143 @@ def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: 
     phases = (phase,) if phase else (1, 2, 3)
     summary = train_teacher(cfg, out_dir, phases=phases, steps=steps, progress=progress)
     click.echo(json.dumps(summary, indent=2))
+
+
+def _zoo_file(name: str) -> str:
+    from companion.runtime import default_zoo
+
+    return str(default_zoo() / name)
+
+
+@main.group()
+def dataset() -> None:
+    """Datasets rendered in the PyBullet world (detector frames, policy unrolls)."""
+
+
+@dataset.command("detector")
+@click.option("--frames", type=click.IntRange(min=1), default=20_000, show_default=True)
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Teacher checkpoint flown while recording [default: shipped zoo].")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--progress/--no-progress", default=True, show_default=True)
+@_world_options
+def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, seed: int, progress: bool,
+                         config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """Auto-labelled camera frames (boxes from sim ground truth) while flying the teacher and scripted."""
+    from policies.datasets import collect_detector_frames
+    from policies.teacher import load_teacher
+    from simbridge.config import WorldConfig
+    from skywire.config import load_config
+
+    teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+    world = load_config(WorldConfig, config_path, overrides)
+    _echo_json(collect_detector_frames(world, teacher, frames, out_dir, seed=seed, progress=progress))
+
+
+@dataset.command("policy")
+@click.option("--steps", type=click.IntRange(min=1), default=100_000, show_default=True)
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .npz.")
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None)
+@click.option("--detector", "detector_path", type=click.Path(exists=True, dir_okay=False), default=None)
+@click.option("--seed", default=0, show_default=True)
+@click.option("--progress/--no-progress", default=True, show_default=True)
+@_world_options
+def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, detector_path: str | None, seed: int,
+                       progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action."""
+    import torch
+
+    from policies.datasets import collect_policy_data
+    from policies.networks import build_exportable
+    from policies.teacher import load_teacher
+    from simbridge.config import WorldConfig
+    from skywire.config import load_config
+
+    teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+    blob = torch.load(detector_path or _zoo_file("detector.pt"), map_location="cpu", weights_only=True)
+    detector = build_exportable("detector", blob).eval()
+    world = load_config(WorldConfig, config_path, overrides)
+    _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress))
+
+
+@train.command("detector")
+@click.option("--data", "data_dir", type=click.Path(exists=True, file_okay=False), required=True)
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt.")
+@click.option("--epochs", type=click.IntRange(min=1), default=None)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a DetectorTrainConfig field.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrides: tuple[str, ...],
+                       progress: bool) -> None:
+    """Train the one-stage detector from scratch; reports mAP@0.5 per class on a held-out split."""
+    from policies.detector_train import DetectorTrainConfig, train_detector
+    from skywire.config import load_config
+
+    cfg = load_config(DetectorTrainConfig, None, overrides + ((f"epochs={epochs}",) if epochs else ()))
+    res = train_detector(data_dir, out_path, cfg, progress=progress)
+    _echo_json({k: v for k, v in res.items() if k != "history"})
+
+
+def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
+                   overrides: tuple[str, ...], progress: bool, arch: str | None = None) -> None:
+    from policies.students import StudentTrainConfig, train_history_model
+    from skywire.config import load_config
+
+    extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
+    cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
+    res = train_history_model(list(data), out_path, cfg, init=init, progress=progress)
+    _echo_json({k: v for k, v in res.items() if k != "history"})
+
+
+_history_options = [
+    click.option("--data", multiple=True, required=True, type=click.Path(exists=True, dir_okay=False),
+                 help="Policy dataset(s) (.npz from `skydodge dataset policy`); repeat to combine."),
+    click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt."),
+    click.option("--epochs", type=click.IntRange(min=1), default=None),
+    click.option("--init", type=click.Path(exists=True, dir_okay=False), default=None, help="Fine-tune from here."),
+    click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a StudentTrainConfig field."),
+    click.option("--progress/--no-progress", default=True, show_default=True),
+]
+
+
+def _apply(options, f):  # noqa: ANN001, ANN202
+    for opt in reversed(options):
+        f = opt(f)
+    return f
+
+
+@train.command("student")
+@click.option("--arch", type=click.Choice(["tcn", "transformer"]), required=True)
+@lambda f: _apply(_history_options, f)
+def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
+                      overrides: tuple[str, ...], progress: bool) -> None:
+    """Vision student: k-step history of [state ⊕ embedding] -> action, MSE to the teacher."""
+    _train_history(f"student-{arch}", data, out_path, epochs, init, overrides, progress, arch=arch)
+
+
+@train.command("ddm")
+@lambda f: _apply(_history_options, f)
+def train_ddm_cmd(data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
+                  overrides: tuple[str, ...], progress: bool) -> None:
+    """Drone Dynamics Module: history -> the teacher's extrinsics z (DDMP = teacher head on it)."""
+    _train_history("ddm", data, out_path, epochs, init, overrides, progress)
+
+
+@train.command("vision")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None)
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="VisionConfig YAML/JSON file.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a VisionConfig field.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | None, overrides: tuple[str, ...],
+                     progress: bool) -> None:
+    """The whole vision pipeline: frames -> detector -> teacher data -> DDM/students -> DAgger (resumable)."""
+    from policies.vision import VisionConfig, train_vision
+    from skywire.config import load_config
+
+    cfg = load_config(VisionConfig, config_path, overrides)
+    _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress))
 
 
 @main.group()

@@ -1,0 +1,178 @@
+"""Datasets rendered in the PyBullet world: detector frames (auto-labelled) and policy unrolls.
+
+Detector frames: RGB camera frames with ground-truth boxes from the sim's geometry, recorded while
+flying the teacher and the scripted controller with per-episode action noise and random start
+gates, so the views match what a policy will see (approach, passage, turns, near-crashes).
+
+Policy data: per control step of an unroll, the drone state s_t (13), the frozen detector's
+embedding of the camera frame (128), and the teacher's labels: z_t (8) and action (4). Raw images
+are not stored. The flyer may be the teacher (round 0) or a vision policy (DAgger rounds, the
+teacher still labels every step); with ``beta`` the teacher's action is executed instead with that
+probability per step.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.detector import Detector
+from policies.networks import TeacherPolicy
+from simbridge.camera import CLASS_NAMES
+from simbridge.config import WorldConfig
+from simbridge.rewards import RewardConfig
+from simbridge.scripted import ScriptedController
+from simbridge.sim import PRIV_SLICE, STATE_SLICE
+
+log = logging.getLogger(__name__)
+MAX_OBJECTS = 8
+
+
+def _bar(total: int, desc: str, progress: bool):  # noqa: ANN202
+    if not progress:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="frame", dynamic_ncols=True, unit_scale=True)
+
+
+def teacher_act(teacher: TeacherPolicy, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Teacher action (clipped) and z for one observation (33,)."""
+    with torch.inference_mode():
+        s = torch.as_tensor(obs[None, STATE_SLICE])
+        z = teacher.mu(torch.as_tensor(obs[None, PRIV_SLICE]))
+        a = teacher.head(s, z)
+    return np.clip(a.numpy()[0], -1.0, 1.0), z.numpy()[0]
+
+
+def collect_detector_frames(world: WorldConfig, teacher: TeacherPolicy, n_frames: int, out_dir: str | Path,
+                            seed: int = 0, every: int = 2, shard_size: int = 2000, fire_prob: float = 0.08,
+                            progress: bool = True) -> dict:
+    """Render ``n_frames`` labelled frames into ``out_dir/frames_XXXX.npz`` shards."""
+    from simbridge.world import PyBulletWorld
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    w = world.model_copy(update={"projectiles": world.projectiles.model_copy(
+        update={"enabled": True, "fire_prob_per_step": fire_prob})})
+    sim = PyBulletWorld(w, RewardConfig.for_phase(3))
+    scripted = ScriptedController(w.airframe)
+    rng = np.random.default_rng(seed)
+    images, boxes, classes = [], [], []
+    shard, count, counts = 0, 0, np.zeros(len(CLASS_NAMES), np.int64)
+    bar = _bar(n_frames, "frames", progress)
+
+    def flush() -> None:
+        nonlocal shard, images, boxes, classes
+        if images:
+            np.savez_compressed(out / f"frames_{shard:04d}.npz", images=np.stack(images), boxes=np.stack(boxes),
+                                classes=np.stack(classes))
+            shard += 1
+            images, boxes, classes = [], [], []
+
+    try:
+        while count < n_frames:
+            start = int(rng.integers(0, w.course.n_gates)) if rng.random() < 0.4 else 0
+            sim.reset(rng, start_gate=np.array([start]))
+            use_teacher = rng.random() < 0.6
+            noise = rng.uniform(0.0, 0.15)
+            obs = sim.observe()[0]
+            k = 0
+            while count < n_frames:
+                if k % every == 0:
+                    f = sim.render_frame()
+                    m = min(len(f.classes), MAX_OBJECTS)
+                    bx = np.zeros((MAX_OBJECTS, 4), np.float32)
+                    cl = np.full(MAX_OBJECTS, -1, np.int8)
+                    bx[:m], cl[:m] = f.boxes[:m], f.classes[:m]
+                    images.append(f.rgb)
+                    boxes.append(bx)
+                    classes.append(cl)
+                    counts += np.bincount(f.classes[:m], minlength=len(CLASS_NAMES))
+                    count += 1
+                    if bar is not None:
+                        bar.update(1)
+                    if len(images) >= shard_size:
+                        flush()
+                a = teacher_act(teacher, obs)[0] if use_teacher else scripted(obs[None])[0]
+                a = np.clip(a + rng.normal(0.0, noise, 4), -1.0, 1.0)
+                o, _, term, trunc, _ = sim.step(a[None], rng)
+                obs = o[0]
+                k += 1
+                if term[0] or trunc[0]:
+                    break
+        flush()
+    finally:
+        sim.close()
+        if bar is not None:
+            bar.close()
+    return {"frames": count, "shards": shard, "objects": dict(zip(CLASS_NAMES, counts.tolist()))}
+
+
+def embed_frame(detector: Detector, rgb: np.ndarray) -> np.ndarray:
+    with torch.inference_mode():
+        img = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().div_(255.0)
+        return detector(img)[1].numpy()[0]
+
+
+def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: Detector, n_steps: int,
+                        out_path: str | Path, seed: int = 0, projectiles_prob: float = 0.5,
+                        flyer: Callable[[np.ndarray, np.ndarray, bool], np.ndarray] | None = None,
+                        beta: float = 0.0, progress: bool = True) -> dict:
+    """Unroll in the PyBullet world with the camera; write one ``.npz`` with per-step records.
+
+    ``flyer(state, embedding, episode_start) -> action`` flies instead of the teacher when given
+    (DAgger); every step is still labelled with the teacher's z and action.
+    """
+    from simbridge.world import PyBulletWorld
+
+    sims = {p: PyBulletWorld(world.with_projectiles(p), RewardConfig.for_phase(3 if p else 2)) for p in (False, True)}
+    rng = np.random.default_rng(seed)
+    rec: dict[str, list] = {k: [] for k in ("state", "embedding", "z", "action", "episode", "step", "privileged")}
+    ep, count = 0, 0
+    stats = {"episodes": 0, "gates": [], "projectiles": 0}
+    bar = _bar(n_steps, "steps", progress)
+    try:
+        while count < n_steps:
+            sim = sims[bool(rng.random() < projectiles_prob)]
+            sim.reset(rng)
+            obs = sim.observe()[0]
+            k = 0
+            while count < n_steps:
+                emb = embed_frame(detector, sim.render_frame().rgb)
+                a_t, z_t = teacher_act(teacher, obs)
+                rec["state"].append(obs[STATE_SLICE])
+                rec["privileged"].append(obs[PRIV_SLICE])
+                rec["embedding"].append(emb)
+                rec["z"].append(z_t)
+                rec["action"].append(a_t)
+                rec["episode"].append(ep)
+                rec["step"].append(k)
+                a = a_t
+                if flyer is not None and rng.random() >= beta:
+                    a = np.clip(flyer(obs[STATE_SLICE], emb, k == 0), -1.0, 1.0)
+                o, _, term, trunc, _ = sim.step(a[None], rng)
+                obs = o[0]
+                k += 1
+                count += 1
+                if bar is not None:
+                    bar.update(1)
+                if term[0] or trunc[0]:
+                    break
+            stats["episodes"] += 1
+            stats["gates"].append(int(sim.gates_passed[0]))
+            stats["projectiles"] += int(sim.fired_total[0])
+            ep += 1
+    finally:
+        for s in sims.values():
+            s.close()
+        if bar is not None:
+            bar.close()
+    arrays = {k: np.asarray(v, dtype=np.int32 if k in ("episode", "step") else np.float32) for k, v in rec.items()}
+    np.savez_compressed(out_path, **arrays)
+    return {"steps": count, "episodes": stats["episodes"], "gates_mean": float(np.mean(stats["gates"])),
+            "projectiles": stats["projectiles"]}

@@ -1,0 +1,259 @@
+"""Detector training from auto-labelled frames, and mAP@0.5 per class on a held-out split.
+
+Data: shards written by :func:`policies.datasets.collect_detector_frames` (``images`` (N, H, W, 3)
+uint8, ``boxes`` (N, M, 4) pixel boxes, ``classes`` (N, M) with -1 padding).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from policies.detector import N_CLASSES, STRIDES, Detector, decode
+from simbridge.camera import CLASS_NAMES
+
+log = logging.getLogger(__name__)
+SIZE_SPLIT_PX = 24.0  # boxes up to this size (max side) go to the stride-8 head, larger to stride 16
+
+
+class DetectorTrainConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    epochs: int = Field(30, ge=1)
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(2e-3, gt=0.0)
+    weight_decay: float = Field(1e-4, ge=0.0)
+    val_fraction: float = Field(0.1, gt=0.0, lt=1.0)
+    seed: int = 0
+    torch_threads: int = Field(2, ge=1)
+    augment: bool = True
+
+
+def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
+    shards = sorted(Path(data_dir).glob("frames_*.npz"))
+    if not shards:
+        raise FileNotFoundError(f"no frames_*.npz shards in {data_dir} (run `skydodge dataset detector`)")
+    parts = [np.load(s) for s in shards]
+    return {k: np.concatenate([p[k] for p in parts]) for k in ("images", "boxes", "classes")}
+
+
+def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int]) -> list[np.ndarray]:
+    """Per scale (N, C, 5, h, w) targets: [objectness, tx, ty, log w, log h] (tx/ty in sigmoid space)."""
+    n = boxes.shape[0]
+    out = []
+    for stride in STRIDES:
+        gh, gw = -(-hw[0] // stride), -(-hw[1] // stride)
+        out.append(np.zeros((n, N_CLASSES, 5, gh, gw), np.float32))
+    for i in range(n):
+        for b, c in zip(boxes[i], classes[i]):
+            if c < 0:
+                continue
+            x0, y0, x1, y1 = b
+            w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
+            cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
+            s = 0 if max(w, h) <= SIZE_SPLIT_PX else 1
+            stride, t = STRIDES[s], out[s]
+            gh, gw = t.shape[3], t.shape[4]
+            gx, gy = cx / stride, cy / stride
+            j, k = min(int(gx), gw - 1), min(int(gy), gh - 1)
+            cells = [(j, k)]
+            cells.append((j - 1 if gx - j < 0.5 else j + 1, k))
+            cells.append((j, k - 1 if gy - k < 0.5 else k + 1))
+            for cj, ck in cells:
+                if 0 <= cj < gw and 0 <= ck < gh:
+                    tx, ty = gx - cj, gy - ck  # in [-0.5, 1.5]
+                    t[i, c, :, ck, cj] = [1.0, (tx + 0.5) / 2, (ty + 0.5) / 2, np.log(w / stride), np.log(h / stride)]
+    return out
+
+
+def _giou(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Generalised IoU of matching (k, 4) boxes given as (cx, cy, w, h)."""
+    a0, a1 = a[:, :2] - a[:, 2:] / 2, a[:, :2] + a[:, 2:] / 2
+    b0, b1 = b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2
+    inter = (torch.minimum(a1, b1) - torch.maximum(a0, b0)).clamp(min=0).prod(dim=1)
+    union = a[:, 2:].prod(dim=1) + b[:, 2:].prod(dim=1) - inter
+    hull = (torch.maximum(a1, b1) - torch.minimum(a0, b0)).prod(dim=1)
+    iou = inter / union.clamp(min=1e-9)
+    return iou - (hull - union) / hull.clamp(min=1e-9)
+
+
+def _cells_to_boxes(p: torch.Tensor) -> torch.Tensor:
+    """(k, 5) raw or target [_, tx, ty, log w, log h] -> (k, 4) (cx, cy, w, h) in cell units."""
+    return torch.stack([p[:, 1] * 2 - 0.5, p[:, 2] * 2 - 0.5, torch.exp(p[:, 3].clamp(-6, 4)),
+                        torch.exp(p[:, 4].clamp(-6, 4))], dim=1)
+
+
+OBJ_WEIGHT = 0.02  # objectness BCE is summed over every cell and class; boxes are averaged over positives
+
+
+def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    """Objectness BCE (all cells) + (1 - GIoU) of decoded boxes at positive cells."""
+    obj_loss = torch.zeros(())
+    box_terms = []
+    for p, t in zip(outs, targets):
+        pos = t[:, :, 0] > 0.5
+        obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
+            p[:, :, 0], t[:, :, 0], pos_weight=torch.tensor(5.0), reduction="sum")
+        if pos.any():
+            pp, tt = p.permute(0, 1, 3, 4, 2)[pos], t.permute(0, 1, 3, 4, 2)[pos]
+            pred = torch.cat([pp[:, :1], torch.sigmoid(pp[:, 1:3]), pp[:, 3:5]], dim=1)
+            box_terms.append(1.0 - _giou(_cells_to_boxes(pred), _cells_to_boxes(tt)))
+    b = outs[0].shape[0]
+    box_loss = torch.cat(box_terms).mean() if box_terms else torch.zeros(())
+    total = OBJ_WEIGHT * obj_loss / b + box_loss
+    return total, {"obj": float(obj_loss.detach()) / b, "box": float(box_loss.detach())}
+
+
+def _augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Photometric jitter only (geometry must stay: boxes encode where things are)."""
+    b = img.shape[0]
+    gain = 1.0 + 0.25 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
+    bias = 0.1 * (torch.rand(b, 3, 1, 1, generator=gen) - 0.5)
+    noise = 0.02 * torch.randn(img.shape, generator=gen)
+    return (img * gain + bias + noise).clamp(0.0, 1.0)
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrainConfig,
+                   progress: bool = True) -> dict[str, Any]:
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    data = load_frames(data_dir)
+    n = len(data["images"])
+    rng = np.random.default_rng(cfg.seed)
+    perm = rng.permutation(n)
+    n_val = max(1, int(n * cfg.val_fraction))
+    val, tr = perm[:n_val], perm[n_val:]
+    hw = data["images"].shape[1:3]
+    targets = build_targets(data["boxes"], data["classes"], hw)
+    model = Detector()
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = -(-len(tr) // cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="detector", unit="batch", dynamic_ncols=True)
+    t0 = time.time()
+    history = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = rng.permutation(tr)
+        losses = []
+        for s in range(steps_per_epoch):
+            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            img = to_tensor(data["images"][idx])
+            if cfg.augment:
+                img = _augment(img, gen)
+            outs, _ = model.heads(img)
+            loss, parts = detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(losses[-20:]):.3f}")
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses))})
+    if bar is not None:
+        bar.close()
+    model.eval()
+    metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
+    result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
+              "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
+    torch.save({"kind": "detector", "state_dict": model.state_dict(), "train_config": cfg.model_dump(mode="json"),
+                "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
+    Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+# --- evaluation -----------------------------------------------------------------------------------------
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of one box (4,) with many (k, 4)."""
+    x0, y0 = np.maximum(a[0], b[:, 0]), np.maximum(a[1], b[:, 1])
+    x1, y1 = np.minimum(a[2], b[:, 2]), np.minimum(a[3], b[:, 3])
+    inter = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    area = (a[2] - a[0]) * (a[3] - a[1]) + (b[:, 2] - b[:, 0]) * (b[:, 3] - b[:, 1]) - inter
+    return inter / np.maximum(area, 1e-9)
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.5) -> np.ndarray:
+    order = np.argsort(-scores)
+    keep = []
+    while order.size:
+        i = order[0]
+        keep.append(i)
+        if order.size == 1:
+            break
+        order = order[1:][_iou(boxes[i], boxes[order[1:]]) < iou]
+    return np.array(keep, dtype=np.int64)
+
+
+def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128) -> list[list[tuple]]:
+    """Per image, a list of (class, score, box_px) after per-class NMS."""
+    h, w = images.shape[1:3]
+    out: list[list[tuple]] = []
+    with torch.inference_mode():
+        for s in range(0, len(images), batch):
+            outs, _ = model.heads(to_tensor(images[s:s + batch]))
+            cells = decode(outs, (h, w)).numpy()  # (B, cells, C, 5)
+            for per in cells:
+                dets = []
+                for c in range(N_CLASSES):
+                    sc = per[:, c, 0]
+                    m = sc > conf
+                    if not m.any():
+                        continue
+                    cx, cy, bw, bh = per[m, c, 1] * w, per[m, c, 2] * h, per[m, c, 3] * w, per[m, c, 4] * h
+                    bx = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
+                    for k in nms(bx, sc[m]):
+                        dets.append((c, float(sc[m][k]), bx[k]))
+                out.append(dets)
+    return out
+
+
+def average_precision(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarray, cls: int,
+                      iou_thr: float = 0.5) -> float | None:
+    scored = [(s, i, b) for i, d in enumerate(dets) for c, s, b in d if c == cls]
+    n_gt = int((classes == cls).sum())
+    if n_gt == 0:
+        return None
+    scored.sort(key=lambda x: -x[0])
+    used = {i: np.zeros((classes[i] == cls).sum(), bool) for i in range(len(dets))}
+    tp = np.zeros(len(scored))
+    for k, (_, i, b) in enumerate(scored):
+        gts = boxes[i][classes[i] == cls]
+        if len(gts):
+            ious = _iou(b, gts)
+            j = int(np.argmax(ious))
+            if ious[j] >= iou_thr and not used[i][j]:
+                used[i][j] = True
+                tp[k] = 1
+    ctp = np.cumsum(tp)
+    recall = ctp / n_gt
+    precision = ctp / np.arange(1, len(scored) + 1)
+    # All-point interpolation (VOC 2010+).
+    mrec = np.concatenate([[0.0], recall, [1.0]])
+    mpre = np.concatenate([[0.0], precision, [0.0]])
+    mpre = np.maximum.accumulate(mpre[::-1])[::-1]
+    idx = np.flatnonzero(mrec[1:] != mrec[:-1])
+    return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
+
+
+def evaluate_map(model: Detector, images: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> dict[str, Any]:
+    dets = detections(model, images)
+    return {name: average_precision(dets, boxes, classes, c) for c, name in enumerate(CLASS_NAMES)}

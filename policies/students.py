@@ -1,0 +1,172 @@
+"""Vision policies by imitation: students (history -> action) and the DDM (history -> teacher's z).
+
+Both are :class:`~policies.networks.HistoryModel` on k steps of ``[s_t ⊕ embedding]``, trained by
+MSE on datasets from :mod:`policies.datasets` (precomputed detector embeddings, teacher labels),
+with AdamW and a step learning-rate schedule (the paper's recipe: lr 1e-4, ×0.5 every third of
+the epochs). DAgger rounds let the vision policy fly and the teacher label what it visits.
+DDMP = the DDM's ẑ fed to the teacher's frozen head: ``a = head(s_t, DDM(history))``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+
+from policies.networks import HistoryModel, TeacherPolicy
+from skywire.history import HistoryBuffer, history_indices
+
+log = logging.getLogger(__name__)
+
+KINDS = ("student-tcn", "student-transformer", "ddm")
+
+
+class StudentTrainConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kind: str = Field("ddm", pattern="^(student-tcn|student-transformer|ddm)$")
+    arch: str | None = Field(None, pattern="^(tcn|transformer)$", description="default: from kind (ddm: transformer)")
+    history: int = Field(12, ge=1, le=256)
+    epochs: int = Field(12, ge=1)
+    batch_size: int = Field(512, ge=1)
+    lr: float = Field(1e-4, gt=0.0)
+    weight_decay: float = Field(1e-2, ge=0.0)
+    lr_step_fraction: float = Field(1 / 3, gt=0.0, le=1.0, description="lr halves every this part of the epochs")
+    val_fraction: float = Field(0.05, ge=0.0, lt=1.0)
+    seed: int = 0
+    torch_threads: int = Field(2, ge=1)
+
+    @property
+    def model_arch(self) -> str:
+        return self.arch or ("tcn" if self.kind == "student-tcn" else "transformer")
+
+    @property
+    def target(self) -> str:
+        return "z" if self.kind == "ddm" else "action"
+
+    @property
+    def out_dim(self) -> int:
+        return 8 if self.kind == "ddm" else 4
+
+
+def load_policy_data(paths: list[str | Path]) -> dict[str, np.ndarray]:
+    """Concatenate policy datasets, renumbering episodes so they stay distinct."""
+    parts, offset = [], 0
+    for p in paths:
+        d = dict(np.load(p))
+        d["episode"] = d["episode"] + offset
+        offset = int(d["episode"].max()) + 1
+        parts.append(d)
+    if not parts:
+        raise FileNotFoundError("no policy datasets given")
+    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+
+
+def features(data: dict[str, np.ndarray]) -> np.ndarray:
+    return np.concatenate([data["state"], data["embedding"]], axis=1).astype(np.float32)
+
+
+def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg: StudentTrainConfig,
+                        init: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
+    """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report."""
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    data = load_policy_data(data_paths)
+    feats = torch.from_numpy(features(data))
+    target = torch.from_numpy(data[cfg.target].astype(np.float32))
+    hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
+    rng = np.random.default_rng(cfg.seed)
+    episodes = np.unique(data["episode"])
+    val_eps = rng.choice(episodes, int(len(episodes) * cfg.val_fraction), replace=False) if cfg.val_fraction else []
+    is_val = np.isin(data["episode"], val_eps)
+    tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13)
+    if init is not None:
+        model.load_state_dict(torch.load(init, map_location="cpu", weights_only=True)["state_dict"])
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = max(1, round(cfg.epochs * cfg.lr_step_fraction))
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.5)
+    n_batches = -(-len(tr) // cfg.batch_size)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * n_batches, desc=cfg.kind, unit="batch", dynamic_ncols=True)
+    t0, history = time.time(), []
+
+    def mse(rows: np.ndarray) -> float:
+        model.eval()
+        out = []
+        with torch.inference_mode():
+            for s in range(0, len(rows), 4096):
+                r = torch.from_numpy(rows[s:s + 4096])
+                out.append(((model(feats[hist_idx[r]]) - target[r]) ** 2).mean(dim=1))
+        return float(torch.cat(out).mean()) if out else float("nan")
+
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = torch.from_numpy(rng.permutation(tr))
+        losses = []
+        for b in range(n_batches):
+            rows = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
+            loss = ((model(feats[hist_idx[rows]]) - target[rows]) ** 2).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss.detach()))
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, mse=f"{np.mean(losses[-50:]):.4f}")
+        sched.step()
+        history.append({"epoch": epoch + 1, "train_mse": float(np.mean(losses)),
+                        "val_mse": mse(va) if len(va) else None, "lr": opt.param_groups[0]["lr"]})
+        log.info("%s epoch %d: %s", cfg.kind, epoch + 1, history[-1])
+    if bar is not None:
+        bar.close()
+    result = {"kind": cfg.kind, "samples": len(tr), "val_samples": len(va), "epochs": cfg.epochs,
+              "wall_s": round(time.time() - t0, 1), "final": history[-1], "history": history,
+              "data": [str(p) for p in data_paths]}
+    meta = {k: v for k, v in result.items() if k != "history"}
+    torch.save({"kind": cfg.kind, "state_dict": model.state_dict(),
+                "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
+                          "embed_dim": feats.shape[1] - 13},
+                "train_config": cfg.model_dump(mode="json"), "meta": meta}, out_path)
+    Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if blob.get("kind") not in KINDS:
+        raise ValueError(f"{path} is not a student/DDM checkpoint (kind={blob.get('kind')!r})")
+    m = blob["model"]
+    net = HistoryModel(m["arch"], m["out_dim"], m["history"], m.get("embed_dim", 128))
+    net.load_state_dict(blob["state_dict"])
+    net.eval()
+    return net, blob
+
+
+class TorchVisionFlyer:
+    """A student or DDMP as a DAgger flyer: (state, embedding, episode_start) -> action, in torch."""
+
+    def __init__(self, model: HistoryModel, kind: str, teacher: TeacherPolicy | None = None) -> None:
+        if kind == "ddm" and teacher is None:
+            raise ValueError("a DDMP flyer needs the teacher's head")
+        self.model, self.kind, self.teacher = model, kind, teacher
+        self.buf = HistoryBuffer(model.history, 13 + 128)
+
+    def __call__(self, state: np.ndarray, embedding: np.ndarray, episode_start: bool) -> np.ndarray:
+        if episode_start:
+            self.buf.reset()
+        h = torch.from_numpy(self.buf.push(np.concatenate([state, embedding]))[None])
+        with torch.inference_mode():
+            out = self.model(h)
+            if self.kind == "ddm":
+                out = self.teacher.head(torch.from_numpy(state[None].astype(np.float32)), out)
+        return out.numpy()[0]

@@ -1,0 +1,117 @@
+"""The whole vision pipeline in one reproducible function (``skydodge train vision``).
+
+1. Detector frames rendered while flying the teacher and the scripted controller (auto-labelled).
+2. Detector trained from scratch; mAP@0.5 per class on a held-out split.
+3. Policy data round 0: the teacher flies, every step stores [s_t, embedding, z_t, a_t].
+4. DDM and both students trained by MSE on all data so far.
+5. DAgger rounds: the DDMP (or a student) flies, the teacher labels what it visits; retrain.
+
+Every step writes into ``out_dir`` and is skipped when its output already exists, so an
+interrupted run resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from policies.datasets import collect_detector_frames, collect_policy_data
+from policies.detector_train import DetectorTrainConfig, train_detector
+from policies.students import StudentTrainConfig, TorchVisionFlyer, load_history_model, train_history_model
+from policies.teacher import load_teacher
+from simbridge.config import WorldConfig
+
+log = logging.getLogger(__name__)
+
+
+class VisionConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    detector_frames: int = Field(20_000, ge=10)
+    detector: DetectorTrainConfig = DetectorTrainConfig()
+    round0_steps: int = Field(100_000, ge=10)
+    dagger_rounds: int = Field(3, ge=0)
+    dagger_steps: int = Field(40_000, ge=10)
+    dagger_beta: tuple[float, ...] = Field((0.5, 0.25, 0.0), description="teacher-action probability per round")
+    history: int = Field(12, ge=1)
+    ddm_epochs: int = Field(12, ge=1)
+    ddm_finetune_epochs: int = Field(4, ge=1)
+    student_epochs: int = Field(12, ge=1)
+    students: tuple[str, ...] = ("student-tcn", "student-transformer")
+    seed: int = 0
+    world: WorldConfig = WorldConfig()
+
+
+def _step(path: Path, what: str) -> bool:
+    if path.exists():
+        log.info("%s: %s exists, skipping", what, path)
+        return False
+    log.info("%s -> %s", what, path)
+    return True
+
+
+def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Path,
+                 progress: bool = True) -> dict[str, Any]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "vision_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    teacher, _ = load_teacher(teacher_path)
+    report: dict[str, Any] = {"teacher": str(teacher_path), "wall_s": {}}
+    t0 = time.time()
+
+    frames_dir = out / "detector_frames"
+    if _step(frames_dir / "done.json", "detector frames"):
+        t = time.time()
+        info = collect_detector_frames(cfg.world, teacher, cfg.detector_frames, frames_dir, seed=cfg.seed,
+                                       progress=progress)
+        info["wall_s"] = round(time.time() - t, 1)
+        (frames_dir / "done.json").write_text(json.dumps(info, indent=2))
+    det_path = out / "detector.pt"
+    if _step(det_path, "detector"):
+        train_detector(frames_dir, det_path, cfg.detector, progress=progress)
+    import torch
+
+    from policies.networks import build_exportable
+
+    detector = build_exportable("detector", torch.load(det_path, map_location="cpu", weights_only=True)).eval()
+
+    data = [out / "policy_round0.npz"]
+    if _step(data[0], "policy data round 0 (teacher flies)"):
+        collect_policy_data(cfg.world, teacher, detector, cfg.round0_steps, data[0], seed=cfg.seed + 100,
+                            progress=progress)
+
+    def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
+        arch = "tcn" if kind == "student-tcn" else "transformer"
+        sc = StudentTrainConfig(kind=kind, arch=arch, history=cfg.history, epochs=epochs, seed=cfg.seed)
+        train_history_model(data, path, sc, init=init, progress=progress)
+
+    ddm_path = out / "ddm_round0.pt"
+    if _step(ddm_path, "DDM round 0"):
+        fit("ddm", cfg.ddm_epochs, None, ddm_path)
+    for r in range(1, cfg.dagger_rounds + 1):
+        d = out / f"policy_round{r}.npz"
+        if _step(d, f"DAgger round {r} data (DDMP flies)"):
+            ddm, _ = load_history_model(ddm_path)
+            flyer = TorchVisionFlyer(ddm, "ddm", teacher)
+            beta = cfg.dagger_beta[min(r - 1, len(cfg.dagger_beta) - 1)]
+            collect_policy_data(cfg.world, teacher, detector, cfg.dagger_steps, d, seed=cfg.seed + 100 + r,
+                                flyer=flyer, beta=beta, progress=progress)
+        data.append(d)
+        nxt = out / f"ddm_round{r}.pt"
+        if _step(nxt, f"DDM round {r}"):
+            fit("ddm", cfg.ddm_finetune_epochs, ddm_path, nxt)
+        ddm_path = nxt
+    report["ddm"] = str(ddm_path)
+    for kind in cfg.students:
+        p = out / f"{kind}.pt"
+        if _step(p, kind):
+            fit(kind, cfg.student_epochs, None, p)
+        report[kind] = str(p)
+    report["wall_s"]["total"] = round(time.time() - t0, 1)
+    (out / "vision_report.json").write_text(json.dumps(report, indent=2))
+    return report

@@ -1,0 +1,64 @@
+"""Smoke tests with tiny budgets for the vision entry points (dataset, detector, students, DDM, pipeline)."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from tools.cli import main
+
+TINY_VISION = ["--set", "detector_frames=24", "--set", "detector.epochs=1", "--set", "detector.batch_size=8",
+               "--set", "round0_steps=60", "--set", "dagger_rounds=1", "--set", "dagger_steps=30",
+               "--set", "ddm_epochs=1", "--set", "ddm_finetune_epochs=1", "--set", "student_epochs=1",
+               "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def vision_run(tmp_path_factory, teacher_zoo):
+    out = tmp_path_factory.mktemp("vision")
+    res = CliRunner().invoke(main, ["train", "vision", "--out", str(out), "--teacher", str(teacher_zoo / "teacher.pt"),
+                                    *TINY_VISION])
+    assert res.exit_code == 0, res.output
+    return out, json.loads(res.output)
+
+
+def test_pipeline_writes_every_stage(vision_run):
+    out, report = vision_run
+    for name in ("detector.pt", "detector.json", "policy_round0.npz", "policy_round1.npz", "ddm_round1.pt",
+                 "student-tcn.pt", "student-transformer.pt", "vision_report.json"):
+        assert (out / name).is_file(), name
+    assert report["ddm"].endswith("ddm_round1.pt")
+    data = np.load(out / "policy_round0.npz")
+    assert data["state"].shape == (60, 13) and data["embedding"].shape == (60, 128) and data["z"].shape == (60, 8)
+
+
+def test_pipeline_resumes_without_redoing(vision_run, teacher_zoo):
+    out, _ = vision_run
+    before = (out / "detector.pt").stat().st_mtime_ns
+    res = CliRunner().invoke(main, ["train", "vision", "--out", str(out), "--teacher", str(teacher_zoo / "teacher.pt"),
+                                    *TINY_VISION])
+    assert res.exit_code == 0, res.output
+    assert (out / "detector.pt").stat().st_mtime_ns == before
+
+
+def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
+    out, _ = vision_run
+    r = CliRunner().invoke(main, ["dataset", "detector", "--frames", "6", "--out", str(tmp_path / "f"),
+                                  "--teacher", str(teacher_zoo / "teacher.pt"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["frames"] == 6
+    r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out", str(tmp_path / "d.pt"),
+                                  "--epochs", "1", "--set", "batch_size=4", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert "map50" in json.loads(r.output)
+    r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
+                                  "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
+                                  "--no-progress"])
+    assert r.exit_code == 0, r.output
+    for cmd in (["student", "--arch", "tcn"], ["ddm"]):
+        r = CliRunner().invoke(main, ["train", *cmd, "--data", str(tmp_path / "p.npz"), "--data",
+                                      str(out / "policy_round0.npz"), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
+                                      "--no-progress"])
+        assert r.exit_code == 0, r.output
+        assert json.loads(r.output)["samples"] > 0
