@@ -89,14 +89,15 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    phase_steps: tuple[int, int, int] = Field((4_000_000, 12_000_000, 12_000_000),
+    phase_steps: tuple[int, int, int] = Field((4_000_000, 12_000_000, 24_000_000),
                                               description="environment steps per curriculum phase")
     n_envs: int = Field(1024, ge=1, le=65536)
     n_steps: int = Field(32, ge=2, description="rollout length per env per update")
     batch_size: int = Field(8192, ge=32)
     n_epochs: int = Field(5, ge=1)
     learning_rate: float = Field(3e-4, gt=0.0)
-    gamma: float = Field(0.99, gt=0.0, le=1.0)
+    gamma: tuple[float, float, float] = Field((0.99, 0.99, 0.98), description="discount per phase; phase 3's "
+                                              "shorter horizon trades a little caution for speed between gates")
     gae_lambda: float = Field(0.95, gt=0.0, le=1.0)
     clip_range: float = Field(0.2, gt=0.0)
     ent_coef: float = Field(0.0, ge=0.0)
@@ -142,6 +143,19 @@ class CurriculumLogger(BaseCallback):
 
     def _on_training_start(self) -> None:
         self._start_steps = self.model.num_timesteps
+        self._drop_rows_from_phase(self.phase)
+
+    def _drop_rows_from_phase(self, phase: int) -> None:
+        """A rerun of a phase replaces its rows (and later phases') in ``log.csv``."""
+        path = self.out_dir / "log.csv"
+        if not path.exists():
+            return
+        with path.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["phase"]) < phase]
+        with path.open("w", newline="") as f:
+            w = csv.DictWriter(f, LOG_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
         if self.progress:
             from tqdm import tqdm
 
@@ -198,10 +212,18 @@ class CurriculumLogger(BaseCallback):
 
 # --- training -----------------------------------------------------------------------------------------
 
-def make_ppo(cfg: TrainConfig, venv: GateDodgeVecEnv) -> PPO:
+def ppo_hyperparameters(cfg: TrainConfig, phase: int) -> dict[str, Any]:
+    return {"learning_rate": cfg.learning_rate, "n_steps": cfg.n_steps, "batch_size": cfg.batch_size,
+            "n_epochs": cfg.n_epochs, "gamma": cfg.gamma[phase - 1], "gae_lambda": cfg.gae_lambda,
+            "clip_range": cfg.clip_range,
+            "ent_coef": cfg.ent_coef, "vf_coef": cfg.vf_coef, "max_grad_norm": cfg.max_grad_norm,
+            "target_kl": cfg.target_kl, "sde_sample_freq": cfg.sde_sample_freq}
+
+
+def make_ppo(cfg: TrainConfig, venv: GateDodgeVecEnv, phase: int = 1) -> PPO:
     return PPO(
         TeacherActorCriticPolicy, venv, learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
-        batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+        batch_size=cfg.batch_size, n_epochs=cfg.n_epochs, gamma=cfg.gamma[phase - 1], gae_lambda=cfg.gae_lambda,
         clip_range=cfg.clip_range, ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm,
         target_kl=cfg.target_kl, policy_kwargs={"log_std_init": cfg.log_std_init}, use_sde=cfg.use_sde,
         sde_sample_freq=cfg.sde_sample_freq, seed=cfg.seed, device="cpu",
@@ -253,11 +275,13 @@ def train_teacher(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] =
         venv = phase_env(cfg, phase, seed=cfg.seed + 1000 * phase)
         if model is None and init is not None:
             log.info("phase %d starts from %s", phase, init)
-            model = PPO.load(init, env=venv, device="cpu")
+            # The config's hyperparameters win over the ones stored in the checkpoint.
+            model = PPO.load(init, env=venv, device="cpu", custom_objects=ppo_hyperparameters(cfg, phase))
         elif model is None:
-            model = make_ppo(cfg, venv)
+            model = make_ppo(cfg, venv, phase)
         else:
             model.set_env(venv)
+            model.gamma = model.rollout_buffer.gamma = cfg.gamma[phase - 1]
         # Seed each phase, so `--phase N` from the previous phase's checkpoint equals a full run.
         model.set_random_seed(cfg.seed + phase)
         t_phase = time.time()

@@ -75,3 +75,27 @@ def test_parity_failure_is_an_error(teacher_zoo, tmp_path):
 def test_unknown_names_are_rejected(tmp_path):
     with pytest.raises(ValueError):
         export_module(nn.Linear(2, 2), "nope", tmp_path, {"x": (2,)})
+
+
+SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transformer", "ddm"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_path):
+    from companion.runtime import default_zoo
+    from policies.export import SOURCES, input_shapes_for, random_inputs
+
+    zoo = default_zoo()
+    pt = zoo / f"{SOURCES.get(name, name)}.pt"
+    if not pt.exists():
+        pytest.fail(f"shipped checkpoint missing: {pt}")
+    card = export_model(name, pt, tmp_path)
+    assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
+    # The shipped .onnx is the export of the shipped .pt (not a stale file).
+    shipped = ort.InferenceSession(str(zoo / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+    fresh = ort.InferenceSession(str(tmp_path / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+    blob = torch.load(pt, map_location="cpu", weights_only=True)
+    feed = random_inputs(input_shapes_for(name, blob), 4, np.random.default_rng(0))
+    for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
+        np.testing.assert_allclose(a, b, atol=1e-6)

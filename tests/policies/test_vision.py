@@ -1,0 +1,79 @@
+"""Shipped vision models: the detector finds gates where ground truth says they are; score floors."""
+
+import numpy as np
+import pytest
+
+from companion.runtime import default_zoo, image_tensor, load_model
+from policies.detector_train import _iou
+from policies.evaluate import EvalConfig, evaluate, layout_course
+from simbridge.config import WorldConfig
+from simbridge.rewards import RewardConfig
+from simbridge.rollout import ObsPolicy
+from simbridge.scripted import ScriptedController
+
+pytestmark = pytest.mark.slow
+
+
+def _require(name: str):
+    path = default_zoo() / name
+    if not path.exists():
+        pytest.fail(f"shipped model missing: {path}")
+    return path
+
+
+def test_detector_finds_the_current_gate_where_ground_truth_says():
+    from simbridge.world import PyBulletWorld
+
+    _require("detector.onnx")
+    det = load_model("detector", "onnx")
+    world = WorldConfig().with_projectiles(False)
+    sim = PyBulletWorld(world, RewardConfig.for_phase(2))
+    ctl = ScriptedController(world.airframe)
+    rng = np.random.default_rng(7)
+    hits, seen = 0, 0
+    try:
+        for seed in (1000, 1001):
+            c, y = layout_course(world, seed)
+            sim.reset(rng, courses=(c[None], y[None]))
+            obs = sim.observe()
+            for k in range(120):
+                if k % 6 == 0:
+                    f = sim.render_frame()
+                    gt = f.boxes[f.classes == 0]
+                    if len(gt) and (gt[0, 2] - gt[0, 0]) >= 8:
+                        cells = det(image=image_tensor(f.rgb))["detections"][0]  # (cells, classes, 5)
+                        conf, cx, cy, w, h = cells[np.argmax(cells[:, 0, 0]), 0]
+                        W, H = world.camera.width_px, world.camera.height_px
+                        box = np.array([(cx - w / 2) * W, (cy - h / 2) * H, (cx + w / 2) * W, (cy + h / 2) * H])
+                        seen += 1
+                        hits += conf > 0.3 and _iou(box, gt[:1])[0] >= 0.5
+                obs, _, term, trunc, _ = sim.step(ctl(obs), rng)
+                if term[0] or trunc[0]:
+                    break
+    finally:
+        sim.close()
+    assert seen >= 10
+    assert hits / seen >= 0.8, f"{hits}/{seen} frames with the current gate found (IoU >= 0.5)"
+
+
+FLOORS = {"ddmp": 3.0, "student-transformer": 2.5, "student-tcn": 1.5}
+
+
+@pytest.mark.parametrize("name", list(FLOORS))
+def test_shipped_vision_policy_clears_floor(name):
+    from companion.runtime import make_policy
+
+    _require("detector.onnx")
+    policy = make_policy(name, "onnx")
+    res = evaluate(policy, WorldConfig(), EvalConfig(layouts=3, seconds=30.0, projectiles=False, seed_base=100))
+    assert res["gates_passed_mean"] >= FLOORS[name], res
+
+
+def test_scripted_policy_is_privileged_and_vision_policies_are_not():
+    from companion.runtime import make_policy
+
+    _require("detector.onnx")
+    assert ObsPolicy(ScriptedController()).privileged
+    for name in FLOORS:
+        p = make_policy(name, "onnx")
+        assert not p.privileged and p.needs_camera
