@@ -78,8 +78,9 @@ def collect_detector_frames(world: WorldConfig, teacher: TeacherPolicy, n_frames
         while count < n_frames:
             start = int(rng.integers(0, w.course.n_gates)) if rng.random() < 0.4 else 0
             sim.reset(rng, start_gate=np.array([start]))
-            use_teacher = rng.random() < 0.6
-            noise = rng.uniform(0.0, 0.15)
+            use_teacher = rng.random() < 0.8
+            # Small rotor noise varies the views; much more tumbles the drone into sky-only frames.
+            noise = rng.uniform(0.0, 0.05)
             obs = sim.observe()[0]
             k = 0
             while count < n_frames:

@@ -4,17 +4,25 @@ Torch only (no simbridge import): the companion's torch runtime builds it from i
 
 Network: 4 stride-2 conv blocks (16, 32, 48, 64 channels) take a 120×160 RGB frame to feature maps
 at strides 8 (15×20) and 16 (8×10). Each scale has a head: 1×1 conv to ``HIDDEN`` channels, ReLU,
-1×1 conv to 3 classes × (objectness, cx, cy, log w, log h). Targets: each ground-truth box is
+1×1 conv to 2 classes × (objectness, cx, cy, log w, log h). Targets: each ground-truth box is
 assigned to the scale that fits its size and to the cell holding its centre (and the neighbouring
 cells its centre is near), YOLOv5-style.
 
+Classes. The network sees two visual classes, *gate* and *projectile*. Which gate is the current
+one and which the next is not a property of a patch of pixels (a receptive field of ~30 px cannot
+see that a small gate sits inside a bigger one), so it is assigned after detection: gates are
+square and upright, their box height shrinks with distance, so the tallest detected gate is the
+current one and the second tallest the next (the others are "other"). That gives the detector's
+output classes gate_current, gate_next, projectile, gate_other (:data:`simbridge.camera.CLASS_NAMES`).
+
 Embedding (128 values, what a student or the DDM sees instead of the privileged vector):
 
-- 108 = the stride-16 head's hidden feature maps average-pooled to a 2×3 grid, L2-normalised
+- 108 = the stride-16 head's hidden feature maps (27 channels) average-pooled to a 2×2 grid, L2-normalised
   (the paper's "pooled detection-head feature maps, L2-normalised");
-- 20 = decoded geometry, our addition: for the current gate, the next gate, and the two most
-  confident projectiles, ``(confidence, cx, cy, w, h)`` of the best cell, in image fractions.
-  Pooled features alone blur *where* the gate is, which is what the policy needs most.
+- 20 = decoded geometry, our addition: ``(confidence, cx, cy, w, h)`` in image fractions of the
+  current gate, the next gate and the two most confident projectiles (distinct detections by IoU
+  suppression; zeros when absent). Pooled features alone blur *where* the gate is, which is what
+  the policy needs most.
 """
 
 from __future__ import annotations
@@ -22,12 +30,16 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-N_CLASSES = 4  # gate_current, gate_next, projectile, gate_other (simbridge.camera.CLASS_NAMES)
-HIDDEN = 18
+N_CLASSES = 2  # network classes: gate, projectile
+GATE, PROJECTILE = 0, 1
+HIDDEN = 27
 STRIDES = (8, 16)
 IMAGE_HW = (120, 160)
-EMBED_POOL = (2, 3)
+EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
 GEOMETRY_DIM = 20
+GATE_CANDIDATES = 3  # distinct gate detections considered for current / next
+MIN_CONF = 0.25  # below this a geometry slot reads as absent (zeros)
+SUPPRESS_IOU = 0.4
 
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -35,7 +47,7 @@ def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
 
 
 class Detector(nn.Module):
-    """image (B, 3, 120, 160) in [0, 1] -> (predictions per scale, embedding (B, 128))."""
+    """image (B, 3, 120, 160) in [0, 1] -> (per-cell boxes (B, cells, 2, 5), embedding (B, 128))."""
 
     def __init__(self) -> None:
         super().__init__()
@@ -48,7 +60,7 @@ class Detector(nn.Module):
         self.pool = nn.AdaptiveAvgPool2d(EMBED_POOL)
 
     def heads(self, image: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Raw predictions per scale (B, 3, 5, h, w) and the stride-16 hidden maps."""
+        """Raw predictions per scale (B, 2, 5, h, w) and the stride-16 hidden maps."""
         f8 = self.c3(self.c2(self.c1(image)))
         f16 = self.c4(f8)
         outs, hid16 = [], None
@@ -61,7 +73,7 @@ class Detector(nn.Module):
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         outs, hid16 = self.heads(image)
-        boxes = decode(outs, image.shape[-2:])  # (B, cells, 3, 5): conf, cx, cy, w, h in image fractions
+        boxes = decode(outs, image.shape[-2:])
         pooled = torch.flatten(self.pool(hid16), 1)
         pooled = pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6)
         return boxes, torch.cat([pooled, geometry(boxes)], dim=1)
@@ -90,25 +102,40 @@ def decode(outs: list[torch.Tensor], image_hw) -> torch.Tensor:  # noqa: ANN001 
     return torch.cat(per_scale, dim=1)
 
 
-def geometry(boxes: torch.Tensor) -> torch.Tensor:
-    """(B, 20): best cell of each gate class and the two best projectile detections, (conf, cx, cy, w, h).
+def _iou_cxcywh(sel: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
+    """IoU of a selected box (B, 1, 5) with candidates (B, N, 5), boxes as (conf, cx, cy, w, h)."""
+    x0 = torch.maximum(sel[..., 1] - sel[..., 3] / 2, cand[..., 1] - cand[..., 3] / 2)
+    x1 = torch.minimum(sel[..., 1] + sel[..., 3] / 2, cand[..., 1] + cand[..., 3] / 2)
+    y0 = torch.maximum(sel[..., 2] - sel[..., 4] / 2, cand[..., 2] - cand[..., 4] / 2)
+    y1 = torch.minimum(sel[..., 2] + sel[..., 4] / 2, cand[..., 2] + cand[..., 4] / 2)
+    inter = (x1 - x0).clamp(min=0) * (y1 - y0).clamp(min=0)
+    union = sel[..., 3] * sel[..., 4] + cand[..., 3] * cand[..., 4] - inter
+    return inter / union.clamp(min=1e-9)
 
-    The second projectile is the best cell whose centre lies outside the first one's box, so one
-    projectile seen by neighbouring cells is not reported twice.
-    """
+
+def distinct(cells: torch.Tensor, k: int) -> torch.Tensor:
+    """The ``k`` most confident distinct boxes (greedy IoU suppression), (B, k, 5); absent ones zeroed."""
+    conf = cells[..., 0]
+    found = []
+    for _ in range(k):
+        idx = torch.argmax(conf, dim=1, keepdim=True)  # (B, 1)
+        sel = torch.gather(cells, 1, idx.unsqueeze(-1).expand(-1, -1, 5))  # (B, 1, 5)
+        sel_conf = torch.gather(conf, 1, idx)  # (B, 1): zero once suppressed
+        found.append(sel * (sel_conf > MIN_CONF).float().unsqueeze(-1))
+        conf = torch.where(_iou_cxcywh(sel, cells) > SUPPRESS_IOU, torch.zeros_like(conf), conf)
+    return torch.cat(found, dim=1)
+
+
+def rank_gates(gates: torch.Tensor) -> torch.Tensor:
+    """Distinct gate boxes (B, k, 5) ordered tallest first (absent ones last)."""
+    height = torch.where(gates[..., 0] > 0, gates[..., 4], -torch.ones_like(gates[..., 4]))
+    order = torch.argsort(height, dim=1, descending=True)
+    return torch.gather(gates, 1, order.unsqueeze(-1).expand(-1, -1, 5))
+
+
+def geometry(boxes: torch.Tensor) -> torch.Tensor:
+    """(B, 20): current gate, next gate, two projectiles, each (conf, cx, cy, w, h)."""
     b = boxes.shape[0]
-    parts = []
-    for cls in (0, 1):
-        idx = torch.argmax(boxes[:, :, cls, 0], dim=1, keepdim=True)  # (B, 1)
-        parts.append(torch.gather(boxes[:, :, cls], 1, idx.unsqueeze(-1).expand(-1, -1, 5)).reshape(b, 5))
-    proj = boxes[:, :, 2]  # (B, cells, 5)
-    idx = torch.argmax(proj[:, :, 0], dim=1, keepdim=True)
-    first = torch.gather(proj, 1, idx.unsqueeze(-1).expand(-1, -1, 5))  # (B, 1, 5)
-    inside = ((proj[:, :, 1] - first[:, :, 1]).abs() < first[:, :, 3] / 2) & \
-             ((proj[:, :, 2] - first[:, :, 2]).abs() < first[:, :, 4] / 2)
-    conf2 = torch.where(inside, torch.zeros_like(proj[:, :, 0]), proj[:, :, 0])
-    idx2 = torch.argmax(conf2, dim=1, keepdim=True)
-    second = torch.gather(proj, 1, idx2.unsqueeze(-1).expand(-1, -1, 5)) * \
-        (1.0 - torch.gather(inside.float(), 1, idx2)).unsqueeze(-1)
-    parts += [first.reshape(b, 5), second.reshape(b, 5)]
-    return torch.cat(parts, dim=1)
+    gates = rank_gates(distinct(boxes[:, :, GATE], GATE_CANDIDATES))[:, :2]
+    proj = distinct(boxes[:, :, PROJECTILE], 2)
+    return torch.cat([gates.reshape(b, 10), proj.reshape(b, 10)], dim=1)

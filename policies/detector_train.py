@@ -16,8 +16,12 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.detector import N_CLASSES, STRIDES, Detector, decode
+from policies.detector import GATE, N_CLASSES, PROJECTILE, STRIDES, Detector, decode
 from simbridge.camera import CLASS_NAMES
+
+# Label classes (simbridge.camera.CLASS_NAMES) -> the network's visual classes.
+TO_NET_CLASS = {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate_next"): GATE,
+                CLASS_NAMES.index("gate_other"): GATE, CLASS_NAMES.index("projectile"): PROJECTILE}
 
 log = logging.getLogger(__name__)
 SIZE_SPLIT_PX = 24.0  # boxes up to this size (max side) go to the stride-8 head, larger to stride 16
@@ -52,9 +56,10 @@ def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int]) -
         gh, gw = -(-hw[0] // stride), -(-hw[1] // stride)
         out.append(np.zeros((n, N_CLASSES, 5, gh, gw), np.float32))
     for i in range(n):
-        for b, c in zip(boxes[i], classes[i]):
-            if c < 0:
+        for b, label in zip(boxes[i], classes[i]):
+            if label < 0:
                 continue
+            c = TO_NET_CLASS[int(label)]
             x0, y0, x1, y1 = b
             w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -204,7 +209,7 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.5) -> np.ndarray:
 
 
 def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128) -> list[list[tuple]]:
-    """Per image, a list of (class, score, box_px) after per-class NMS."""
+    """Per image, (label class, score, box_px) after NMS; gates labelled by height rank (detector.py)."""
     h, w = images.shape[1:3]
     out: list[list[tuple]] = []
     with torch.inference_mode():
@@ -213,15 +218,22 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
             cells = decode(outs, (h, w)).numpy()  # (B, cells, C, 5)
             for per in cells:
                 dets = []
-                for c in range(N_CLASSES):
+                for c in (GATE, PROJECTILE):
                     sc = per[:, c, 0]
                     m = sc > conf
                     if not m.any():
                         continue
                     cx, cy, bw, bh = per[m, c, 1] * w, per[m, c, 2] * h, per[m, c, 3] * w, per[m, c, 4] * h
                     bx = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
-                    for k in nms(bx, sc[m]):
-                        dets.append((c, float(sc[m][k]), bx[k]))
+                    keep = nms(bx, sc[m])
+                    if c == PROJECTILE:
+                        dets += [(CLASS_NAMES.index("projectile"), float(sc[m][k]), bx[k]) for k in keep]
+                        continue
+                    # Confident gates ranked by height: current, next, then the others.
+                    keep = sorted(keep, key=lambda k: -(bx[k, 3] - bx[k, 1]) if sc[m][k] > 0.25 else 0.0)
+                    for rank, k in enumerate(keep):
+                        label = ("gate_current", "gate_next")[rank] if rank < 2 else "gate_other"
+                        dets.append((CLASS_NAMES.index(label), float(sc[m][k]), bx[k]))
                 out.append(dets)
     return out
 

@@ -64,6 +64,8 @@ def summarize(episodes: list[EpisodeResult], n_gates: int) -> dict[str, Any]:
         "success_rate": float(np.mean([ep.success for ep in episodes])),
         "episodes": len(episodes),
         "crash_causes": {k: counts.get(k, 0) for k in OUTCOMES},
+        "gate_in_view_fraction": (sum(ep.gate_in_view_steps for ep in episodes) / steps
+                                  if (steps := sum(ep.steps for ep in episodes)) else None),
     }
 
 
@@ -121,6 +123,10 @@ def _plot_layout(eps: list[EpisodeResult], course, world: WorldConfig, seed: int
     plot_trace(trace, plot_dir / f"layout_{seed:04d}.png")
 
 
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.1f} %"
+
+
 def format_table(result: dict[str, Any], name: str = "") -> str:
     """A human-readable metrics table."""
     t = result.get("time_to_gate_mean_s")
@@ -133,6 +139,7 @@ def format_table(result: dict[str, Any], name: str = "") -> str:
         f"time to gate      {'n/a' if t is None else f'{t:.2f} s'}",
         f"projectiles       {result['projectiles_encountered_mean']:.2f} per episode",
         f"success rate      {100 * result['success_rate']:.1f} %",
+        f"gate in view      {_pct(result.get('gate_in_view_fraction'))} of control steps",
         "outcomes          " + ", ".join(f"{k} {v}" for k, v in result["crash_causes"].items() if v),
     ]
     return "\n".join(lines)

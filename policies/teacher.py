@@ -110,14 +110,17 @@ class TrainConfig(BaseModel):
     use_sde: bool = True
     sde_sample_freq: int = Field(4, ge=-1)
     random_start_gate: float = Field(0.5, ge=0.0, le=1.0, description="fraction of resets started mid-course")
-    perception: float = Field(0.0, ge=0.0, description="reward for keeping the gate near the optical axis")
+    # Perception-aware teacher: per step, perception · cos(angle between the optical axis and the
+    # current gate), phases 2 and 3. Without it the teacher flies with the gate out of the forward
+    # camera's view 35 % of the time (measured), which no vision student can imitate.
+    perception: float = Field(0.3, ge=0.0, description="reward for keeping the gate near the optical axis")
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     checkpoint_every: int = Field(2_000_000, ge=1, description="env steps between checkpoints")
     world: WorldConfig = WorldConfig()
 
     def reward(self, phase: int) -> RewardConfig:
-        return RewardConfig.for_phase(phase, perception=self.perception)
+        return RewardConfig.for_phase(phase, perception=self.perception if phase > 1 else 0.0)
 
 
 # --- logging ----------------------------------------------------------------------------------------

@@ -52,6 +52,8 @@ class EpisodeResult:
     projectiles_avoided: int
     path: np.ndarray | None = None  # (T, 3) when recorded
     projectile_tracks: list[np.ndarray] = field(default_factory=list)
+    steps: int = 0  # control steps flown
+    gate_in_view_steps: int = 0  # of which the current gate was inside the camera's view
 
     @property
     def gate_intervals_s(self) -> list[float]:
@@ -73,7 +75,10 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
     finished: list[np.ndarray] = []
     avoided = 0
     render = getattr(sim, "render_frame", None)
+    steps = in_view = 0
     while True:
+        steps += 1
+        in_view += int(sim.current_gate_in_view()[0])
         frame = render() if policy.needs_camera and render is not None else None
         if policy.needs_camera and render is None:
             raise ValueError("this policy needs a camera; fly it in the PyBullet world")
@@ -100,5 +105,6 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
         gates_passed=int(sim.gates_passed[0]), gate_times_s=gate_times,
         crash_cause=CRASH_CAUSES[int(ev.crash_cause[0])], success=bool(ev.success[0]),
         duration_s=float(sim.t_s[0]), projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided,
-        path=np.array(path) if record else None, projectile_tracks=finished,
+        path=np.array(path) if record else None, projectile_tracks=finished, steps=steps,
+        gate_in_view_steps=in_view,
     )

@@ -29,7 +29,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from simbridge.camera import camera_pose_world
+from simbridge.camera import camera_pose_world, gate_box
 from simbridge.config import WorldConfig
 from simbridge.course import course_bounds, crossing, frame_distance, generate_courses, to_gate_frame
 from simbridge.dynamics import NumpyPhysics, Physics
@@ -330,6 +330,20 @@ class GateDodgeSim:
                 obs[on, base + 3] = np.linalg.norm(p_b[on, k], axis=1)
                 obs[on, base + 4:base + 7] = v_b[on, k]
         return np.clip(obs, OBS_LOW, OBS_HIGH).astype(np.float32)
+
+    def current_gate_in_view(self) -> np.ndarray:
+        """(n,) whether the current gate (phase 1: never) projects into the camera image."""
+        out = np.zeros(self.n, dtype=bool)
+        if self.phase == 1:
+            return out
+        cam, g_max = self.world.camera, self.world.course.n_gates
+        eye, r_wc = camera_pose_world(self.physics.pos_m, self.physics.quat_xyzw, cam)
+        for i in range(self.n):
+            g = int(self.gate_idx[i])
+            if g < g_max:
+                out[i] = gate_box(self.gate_centres[i, g], float(self.gate_yaws[i, g]), eye[i], r_wc[i], cam,
+                                  self.world.course) is not None
+        return out
 
     def projectile_positions(self) -> np.ndarray:
         """Current positions (n, k, 3) of all slots (only ``proj.active`` ones are airborne)."""

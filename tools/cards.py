@@ -23,14 +23,18 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _pct(v: float | None) -> str:
+    return "n/a" if v is None else f"{100 * v:.0f} %"
+
+
 def eval_table(evals: dict[str, dict[str, Any]]) -> str:
-    rows = ["| setting | gates passed (of 5) | time to gate (s) | projectiles / episode | success | episodes | outcomes |",
-            "|---|---|---|---|---|---|---|"]
+    rows = ["| setting | gates passed (of 5) | time to gate (s) | projectiles / episode | success | gate in view "
+            "| episodes | outcomes |", "|---|---|---|---|---|---|---|---|"]
     for label, r in evals.items():
         outcomes = ", ".join(f"{k} {v}" for k, v in r["crash_causes"].items() if v)
         rows.append(f"| {label} | {r['gates_passed_mean']:.2f} | {_fmt(r['time_to_gate_mean_s'])} | "
-                    f"{r['projectiles_encountered_mean']:.2f} | {100 * r['success_rate']:.1f} % | {r['episodes']} | "
-                    f"{outcomes} |")
+                    f"{r['projectiles_encountered_mean']:.2f} | {100 * r['success_rate']:.1f} % | "
+                    f"{_pct(r.get('gate_in_view_fraction'))} | {r['episodes']} | {outcomes} |")
     return "\n".join(rows)
 
 

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from companion.runtime import default_zoo, image_tensor, load_model
+from policies.detector import GEOMETRY_DIM
 from policies.detector_train import _iou
 from policies.evaluate import EvalConfig, evaluate, layout_course
 from simbridge.config import WorldConfig
@@ -12,6 +13,7 @@ from simbridge.rollout import ObsPolicy
 from simbridge.scripted import ScriptedController
 
 pytestmark = pytest.mark.slow
+GEOMETRY_OFFSET = 128 - GEOMETRY_DIM
 
 
 def _require(name: str):
@@ -41,8 +43,8 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
                     f = sim.render_frame()
                     gt = f.boxes[f.classes == 0]
                     if len(gt) and (gt[0, 2] - gt[0, 0]) >= 8:
-                        cells = det(image=image_tensor(f.rgb))["detections"][0]  # (cells, classes, 5)
-                        conf, cx, cy, w, h = cells[np.argmax(cells[:, 0, 0]), 0]
+                        emb = det(image=image_tensor(f.rgb))["embedding"][0]
+                        conf, cx, cy, w, h = emb[GEOMETRY_OFFSET:GEOMETRY_OFFSET + 5]  # the current gate
                         W, H = world.camera.width_px, world.camera.height_px
                         box = np.array([(cx - w / 2) * W, (cy - h / 2) * H, (cx + w / 2) * W, (cy + h / 2) * H])
                         seen += 1

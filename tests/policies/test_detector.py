@@ -1,0 +1,81 @@
+"""Detector pieces: target assignment, geometry decoding (current/next by height), AP, export parity."""
+
+import numpy as np
+import pytest
+import torch
+
+from policies.detector import GATE, PROJECTILE, Detector, geometry
+from policies.detector_train import average_precision, build_targets, detector_loss
+from policies.export import export_module
+from simbridge.camera import CLASS_NAMES
+
+
+def _cells(entries, n_cells=10):
+    """Per-cell boxes (1, n_cells, 2, 5) from {(cell, cls): (conf, cx, cy, w, h)}."""
+    t = torch.zeros(1, n_cells, 2, 5)
+    for (cell, cls), v in entries.items():
+        t[0, cell, cls] = torch.tensor(v)
+    return t
+
+
+def test_geometry_orders_gates_by_height_and_drops_duplicates():
+    big = (0.9, 0.5, 0.5, 0.6, 0.7)
+    small_inside = (0.8, 0.52, 0.48, 0.15, 0.18)  # the next gate seen through the current one
+    dup_of_big = (0.85, 0.51, 0.5, 0.58, 0.69)
+    proj_a, proj_a_dup, proj_b = (0.7, 0.2, 0.3, 0.03, 0.04), (0.6, 0.205, 0.3, 0.03, 0.04), (0.5, 0.8, 0.2, 0.02, 0.03)
+    g = geometry(_cells({(0, GATE): small_inside, (1, GATE): dup_of_big, (2, GATE): big, (3, PROJECTILE): proj_a,
+                         (4, PROJECTILE): proj_a_dup, (5, PROJECTILE): proj_b}))[0].numpy()
+    np.testing.assert_allclose(g[0:5], big, atol=1e-6)  # current = tallest, not the most confident
+    np.testing.assert_allclose(g[5:10], small_inside, atol=1e-6)
+    np.testing.assert_allclose(g[10:15], proj_a, atol=1e-6)
+    np.testing.assert_allclose(g[15:20], proj_b, atol=1e-6)  # the duplicate of proj_a is suppressed
+
+
+def test_geometry_zeros_absent_objects():
+    g = geometry(_cells({(0, GATE): (0.9, 0.5, 0.5, 0.3, 0.3)}))[0].numpy()
+    assert g[0] == pytest.approx(0.9) and np.all(g[5:] == 0.0)
+
+
+def test_targets_mark_centre_cell_and_neighbours():
+    boxes = np.array([[[40.0, 40.0, 100.0, 100.0], [10.0, 10.0, 14.0, 14.0]]], np.float32)
+    classes = np.array([[CLASS_NAMES.index("gate_next"), CLASS_NAMES.index("projectile")]], np.int8)
+    t8, t16 = build_targets(boxes, classes, (120, 160))
+    assert t16[0, GATE, 0].sum() == 3 and t16[0, GATE, 0, 4, 4] == 1  # centre (70, 70) / 16 -> cell (4, 4)
+    assert t8[0, PROJECTILE, 0].sum() >= 2 and t8[0, PROJECTILE, 0, 1, 1] == 1  # centre (12, 12) / 8
+    assert t8[0, GATE, 0].sum() == 0 and t16[0, PROJECTILE, 0].sum() == 0
+    np.testing.assert_allclose(np.exp(t16[0, GATE, 3, 4, 4]) * 16, 60.0, rtol=1e-6)
+
+
+def test_loss_is_finite_and_decreases_on_one_batch():
+    torch.manual_seed(0)
+    det = Detector()
+    img = torch.rand(4, 3, 120, 160)
+    boxes = np.tile(np.array([[[40.0, 30.0, 100.0, 90.0]]], np.float32), (4, 1, 1))
+    classes = np.zeros((4, 1), np.int8)
+    targets = [torch.from_numpy(t) for t in build_targets(boxes, classes, (120, 160))]
+    opt = torch.optim.Adam(det.parameters(), 1e-2)
+    first = None
+    for _ in range(15):
+        loss, _ = detector_loss(det.heads(img)[0], targets)
+        first = first if first is not None else float(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert np.isfinite(float(loss)) and float(loss) < first
+
+
+def test_average_precision_perfect_and_empty():
+    gt = np.array([[[0, 0, 10, 10], [20, 20, 30, 30]]], np.float32)
+    cls = np.array([[0, 2]], np.int8)
+    perfect = [[(0, 0.9, gt[0, 0]), (2, 0.8, gt[0, 1])]]
+    assert average_precision(perfect, gt, cls, 0) == pytest.approx(1.0)
+    assert average_precision(perfect, gt, cls, 2) == pytest.approx(1.0)
+    assert average_precision([[]], gt, cls, 0) == 0.0
+    assert average_precision(perfect, gt, cls, 1) is None  # no ground truth of that class
+
+
+def test_detector_exports_with_parity(tmp_path):
+    torch.manual_seed(0)
+    card = export_module(Detector().eval(), "detector", tmp_path, {"image": (3, 120, 160)}, parity_batch=4)
+    assert card["parity"]["max_abs_diff"] <= 1e-5
+    assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
