@@ -554,7 +554,7 @@ class SitlBridge:
 
     def _camera_tick(self, t_usec: int) -> None:
         sim = self._sim
-        rgb = sim.render_frame().rgb
+        rgb = sim.bullet.render(sim.world)  # the stream needs pixels only, not labels
         if self._cam is not None:
             data = encode_frame(rgb, t_usec, self.stats.camera_frames, self.cfg.camera_jpeg_quality)
             try:

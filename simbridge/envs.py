@@ -101,7 +101,7 @@ class GateDodgeEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array":
             return None
-        return self.sim.render_frame().rgb  # type: ignore[attr-defined]
+        return self.sim.bullet.render(self.world)  # type: ignore[attr-defined]
 
     def close(self) -> None:
         if self._sim is not None and hasattr(self._sim, "close"):

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from simbridge.airframe import Airframe
-from simbridge.camera import CLASS_NAMES, camera_pose_world, gate_box, sphere_box
+from simbridge.camera import CLASS_NAMES, camera_pose_world, sphere_box
 from simbridge.config import WorldConfig
 from simbridge.rewards import RewardConfig
 from simbridge.sim import GateDodgeSim
@@ -157,8 +157,9 @@ class PyBulletPhysics:
         self.accel_m_s2[0] = (np.asarray(v) - np.asarray(v0)) / self.world.physics_dt_s
         return path
 
-    def render(self, cfg_world: WorldConfig) -> np.ndarray:
-        """RGB frame (H, W, 3) uint8 from the drone's forward camera."""
+    def render(self, cfg_world: WorldConfig, segmentation: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+        """RGB frame (H, W, 3) uint8 from the drone's forward camera; with ``segmentation``, also the
+        (H, W) body id seen at each pixel (-1: background)."""
         pb, cam = self._pb, cfg_world.camera
         eye, r_wc = camera_pose_world(self.pos_m[0], self.quat_xyzw[0], cam)
         target = eye + r_wc[:, 2]
@@ -166,9 +167,14 @@ class PyBulletPhysics:
         view = pb.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist(), physicsClientId=self.client)
         proj = pb.computeProjectionMatrixFOV(cam.vfov_deg, cam.width_px / cam.height_px, cam.near_m, cam.far_m,
                                              physicsClientId=self.client)
-        _, _, rgba, _, _ = pb.getCameraImage(cam.width_px, cam.height_px, view, proj, renderer=pb.ER_TINY_RENDERER,
-                                             flags=pb.ER_NO_SEGMENTATION_MASK, physicsClientId=self.client)
-        return np.asarray(rgba, dtype=np.uint8).reshape(cam.height_px, cam.width_px, 4)[:, :, :3]
+        flags = 0 if segmentation else pb.ER_NO_SEGMENTATION_MASK
+        _, _, rgba, _, seg = pb.getCameraImage(cam.width_px, cam.height_px, view, proj, renderer=pb.ER_TINY_RENDERER,
+                                               flags=flags, physicsClientId=self.client)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height_px, cam.width_px, 4)[:, :, :3]
+        if not segmentation:
+            return rgb
+        seg = np.asarray(seg, dtype=np.int64).reshape(cam.height_px, cam.width_px)
+        return rgb, np.where(seg >= 0, seg & ((1 << 24) - 1), -1)  # low 24 bits: body id (links above)
 
     def close(self) -> None:
         if self.client is not None and self._pb.isConnected(self.client):
@@ -189,22 +195,28 @@ class PyBulletWorld(GateDodgeSim):
         self.bullet.place_projectiles(self.projectile_positions()[0], self.proj.active[0])
 
     def render_frame(self) -> Frame:
-        """Render the camera and label it from ground truth (current gate, next gate, projectiles)."""
+        """Render the camera and label it from ground truth.
+
+        Gates (current, next, others) get the box of the pixels the renderer's segmentation gives
+        them, i.e. of what is visible: a gate cut by the image border or seen edge-on is boxed where
+        it shows. Projectiles that show at all get the box of their projected sphere (exact, even
+        when only a pixel or two is drawn).
+        """
         w = self.world
         self.bullet.place_projectiles(self.projectile_positions()[0], self.proj.active[0])
-        rgb = self.bullet.render(w)
+        rgb, seg = self.bullet.render(w, segmentation=True)
         eye, r_wc = camera_pose_world(self.physics.pos_m[0], self.physics.quat_xyzw[0], w.camera)
         boxes, classes = [], []
         gi = int(self.gate_idx[0])
+        min_px = w.camera.min_box_px
         if self.phase > 1:
             for g in range(gi, w.course.n_gates):
-                cls = CLASS_NAMES.index({gi: "gate_current", gi + 1: "gate_next"}.get(g, "gate_other"))
-                b = gate_box(self.gate_centres[0, g], float(self.gate_yaws[0, g]), eye, r_wc, w.camera, w.course)
-                if b is not None:
-                    boxes.append(b)
-                    classes.append(cls)
-        for p, on in zip(self.projectile_positions()[0], self.proj.active[0]):
-            if on:
+                ys, xs = np.nonzero(seg == self.bullet.gates[g])
+                if xs.size and xs.max() + 1 - xs.min() >= min_px and ys.max() + 1 - ys.min() >= min_px:
+                    boxes.append([xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+                    classes.append(CLASS_NAMES.index({gi: "gate_current", gi + 1: "gate_next"}.get(g, "gate_other")))
+        for body, p, on in zip(self.bullet.projectiles, self.projectile_positions()[0], self.proj.active[0]):
+            if on and (seg == body).any():
                 b = sphere_box(p, w.projectiles.radius_m, eye, r_wc, w.camera)
                 if b is not None:
                     boxes.append(b)

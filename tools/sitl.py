@@ -24,6 +24,7 @@ from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
 
 log = logging.getLogger(__name__)
+VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")
 
 EPISODE_FIELDS = ("gates_passed", "gate_times_s", "crash_cause", "success", "duration_s", "projectiles_fired",
                   "projectiles_avoided")
@@ -110,6 +111,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     from skywire.config import load_config
 
     cfg = cfg or EvalConfig()
+    camera = camera or policy in VISION_POLICIES  # a vision policy flies on the camera stream
     world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
     # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
     companion_overrides = (f"thrust_to_weight={world.airframe.thrust_to_weight}",) + tuple(companion_overrides)
@@ -223,14 +225,22 @@ def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:
 
 
 def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str, Any]:
-    """Lockstep throughput with and without the camera, companion tick latency and memory per runtime."""
+    """Lockstep throughput with and without the camera, companion tick latency and memory per runtime.
+
+    The real-time factors fly the teacher (no perception). ``tick_ms`` and ``companion_rss_mb`` are
+    measured on the DDMP when the zoo ships it (one tick = detector on the camera frame + DDM +
+    teacher head), else on the teacher; ``tick_policy`` says which.
+    """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
         cfg = EvalConfig(layouts=1, seconds=seconds, seed_base=0, projectiles=True)
+        vision = all((z / f"{n}.onnx").is_file() and (z / f"{n}.pt").is_file() for n in ("detector", "ddm"))
+        tick_policy = "ddmp" if vision else "teacher"
         runs = {
-            "onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "onnx"),
-            "onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "onnx_camera"),
-            "torch": fly("teacher", "torch", cfg, zoo=z, workdir=Path(tmp) / "torch"),
+            "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx"),
+            "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam"),
+            "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx"),
+            "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch"),
         }
 
     def comp(name: str) -> dict[str, Any]:
@@ -240,15 +250,17 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
         return runs[name]["wire"]["bridge"]["realtime_factor"]
 
     return {
-        "realtime_factor": rf("onnx"),
-        "realtime_factor_camera": rf("onnx_camera"),
-        "realtime_factor_torch": rf("torch"),
+        "realtime_factor": rf("teacher_onnx"),
+        "realtime_factor_camera": rf("teacher_onnx_camera"),
+        "realtime_factor_vision": rf("onnx") if vision else None,
         "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in ("torch", "onnx")},
+        "tick_policy": tick_policy,
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
         "sim_seconds": seconds,
         "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},
         "episodes": {name: runs[name]["episodes"] for name in runs},
-        "camera": {"frames": comp("onnx_camera").get("camera_frames"), "px": "160x120 RGB8"},
+        "gates_passed_mean": {name: runs[name]["gates_passed_mean"] for name in runs},
+        "camera": {"frames": comp("teacher_onnx_camera").get("camera_frames"), "px": "160x120 RGB8"},
         "weights": weights,
         "cpu_count": os.cpu_count(),
     }
