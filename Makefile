@@ -32,3 +32,24 @@ lint: setup
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# Retrain every shipped model from scratch (about 2.5 h on 2 CPU cores), export, score, write cards.
+.PHONY: train-teacher train-vision zoo-eval cards
+train-teacher: setup
+	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
+	cp runs/teacher/teacher.pt policies/zoo/teacher.pt
+	$(BIN)/skydodge export --policy teacher --out policies/zoo
+
+train-vision: setup
+	$(BIN)/skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt
+	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
+	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
+
+zoo-eval: setup
+	for p in teacher ddmp student-transformer student-tcn; do \
+	  $(BIN)/skydodge eval --policy $$p --projectiles --json > policies/zoo/$$p.eval.projectiles.json && \
+	  $(BIN)/skydodge eval --policy $$p --no-projectiles --json > policies/zoo/$$p.eval.no_projectiles.json; \
+	done
+
+cards: setup
+	$(BIN)/python -m tools.cards policies/zoo

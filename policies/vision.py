@@ -33,7 +33,7 @@ class VisionConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     detector_frames: int = Field(16_000, ge=10)
-    detector: DetectorTrainConfig = DetectorTrainConfig(epochs=15)
+    detector: DetectorTrainConfig = DetectorTrainConfig(epochs=12)
     round0_steps: int = Field(80_000, ge=10)
     dagger_rounds: int = Field(3, ge=0)
     dagger_steps: int = Field(40_000, ge=10)
@@ -106,7 +106,10 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         if _step(nxt, f"DDM round {r}"):
             fit("ddm", cfg.ddm_finetune_epochs, ddm_path, nxt)
         ddm_path = nxt
-    report["ddm"] = str(ddm_path)
+    import shutil
+
+    shutil.copyfile(ddm_path, out / "ddm.pt")  # the last round is the shipped DDM
+    report["ddm"] = str(out / "ddm.pt")
     for kind in cfg.students:
         p = out / f"{kind}.pt"
         if _step(p, kind):

@@ -28,7 +28,7 @@ def test_pipeline_writes_every_stage(vision_run):
     for name in ("detector.pt", "detector.json", "policy_round0.npz", "policy_round1.npz", "ddm_round1.pt",
                  "student-tcn.pt", "student-transformer.pt", "vision_report.json"):
         assert (out / name).is_file(), name
-    assert report["ddm"].endswith("ddm_round1.pt")
+    assert report["ddm"].endswith("ddm.pt") and (out / "ddm.pt").read_bytes() == (out / "ddm_round1.pt").read_bytes()
     data = np.load(out / "policy_round0.npz")
     assert data["state"].shape == (60, 13) and data["embedding"].shape == (60, 128) and data["z"].shape == (60, 8)
 
