@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 fly: setup
-	$(BIN)/skydodge sim --seed 0 --no-gui --out run.png
+	$(BIN)/skydodge fly --policy teacher --layouts 3 --seconds 30
 
 test: setup
 	$(BIN)/pytest -q

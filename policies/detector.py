@@ -2,11 +2,13 @@
 
 Torch only (no simbridge import): the companion's torch runtime builds it from its state dict.
 
-Network: 4 stride-2 conv blocks (16, 32, 48, 64 channels) take a 120×160 RGB frame to feature maps
-at strides 8 (15×20) and 16 (8×10). Each scale has a head: 1×1 conv to ``HIDDEN`` channels, ReLU,
-1×1 conv to 2 classes × (objectness, cx, cy, log w, log h). Targets: each ground-truth box is
-assigned to the scale that fits its size and to the cell holding its centre (and the neighbouring
-cells its centre is near), YOLOv5-style.
+Network: 5 stride-2 conv blocks (16, 32, 48, 64, 96 channels; the last with a second 3×3 conv)
+take a 120×160 RGB frame to feature maps at strides 8 (15×20), 16 (8×10) and 32 (4×5). Each scale
+has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to 2 classes × (objectness, cx, cy,
+log w, log h). Targets: each ground-truth box is assigned to the scale that fits its size (up to 24
+px: stride 8, up to 64 px: stride 16, larger: stride 32) and to the cell holding its centre (and the
+neighbouring cells its centre is near), YOLOv5-style. A gate is hollow: the centre of a close gate's
+box is sky or ground, so the coarsest scale needs a receptive field (~150 px) that spans the frame.
 
 Classes. The network sees two visual classes, *gate* and *projectile*. Which gate is the current
 one and which the next is not a property of a patch of pixels (a receptive field of ~30 px cannot
@@ -33,7 +35,7 @@ from torch import nn
 N_CLASSES = 2  # network classes: gate, projectile
 GATE, PROJECTILE = 0, 1
 HIDDEN = 27
-STRIDES = (8, 16)
+STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)
 EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
 GEOMETRY_DIM = 20
@@ -55,7 +57,9 @@ class Detector(nn.Module):
         self.c2 = _conv(16, 32, 2)
         self.c3 = _conv(32, 48, 2)  # stride 8
         self.c4 = _conv(48, 64, 2)  # stride 16
-        self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True)) for c in (48, 64)])
+        self.c5 = nn.Sequential(_conv(64, 96, 2), _conv(96, 96, 1))  # stride 32
+        self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
+                                     for c in (48, 64, 96)])
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, N_CLASSES * 5, 1) for _ in STRIDES])
         self.pool = nn.AdaptiveAvgPool2d(EMBED_POOL)
 
@@ -63,13 +67,14 @@ class Detector(nn.Module):
         """Raw predictions per scale (B, 2, 5, h, w) and the stride-16 hidden maps."""
         f8 = self.c3(self.c2(self.c1(image)))
         f16 = self.c4(f8)
-        outs, hid16 = [], None
-        for i, f in enumerate((f8, f16)):
+        f32 = self.c5(f16)
+        outs, hidden = [], []
+        for i, f in enumerate((f8, f16, f32)):
             h = self.hidden[i](f)
             p = self.pred[i](h)
             outs.append(p.reshape(p.shape[0], N_CLASSES, 5, p.shape[2], p.shape[3]))
-            hid16 = h
-        return outs, hid16
+            hidden.append(h)
+        return outs, hidden[1]
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         outs, hid16 = self.heads(image)

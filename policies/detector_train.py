@@ -24,7 +24,7 @@ TO_NET_CLASS = {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate
                 CLASS_NAMES.index("gate_other"): GATE, CLASS_NAMES.index("projectile"): PROJECTILE}
 
 log = logging.getLogger(__name__)
-SIZE_SPLIT_PX = 24.0  # boxes up to this size (max side) go to the stride-8 head, larger to stride 16
+SIZE_SPLITS_PX = (24.0, 64.0)  # max box side up to these goes to the stride-8 / stride-16 head, larger: 32
 
 
 class DetectorTrainConfig(BaseModel):
@@ -63,7 +63,7 @@ def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int]) -
             x0, y0, x1, y1 = b
             w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-            s = 0 if max(w, h) <= SIZE_SPLIT_PX else 1
+            s = int(np.searchsorted(SIZE_SPLITS_PX, max(w, h)))
             stride, t = STRIDES[s], out[s]
             gh, gw = t.shape[3], t.shape[4]
             gx, gy = cx / stride, cy / stride

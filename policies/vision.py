@@ -33,7 +33,7 @@ class VisionConfig(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     detector_frames: int = Field(16_000, ge=10)
-    detector: DetectorTrainConfig = DetectorTrainConfig(epochs=12)
+    detector: DetectorTrainConfig = DetectorTrainConfig(epochs=30)
     round0_steps: int = Field(80_000, ge=10)
     dagger_rounds: int = Field(3, ge=0)
     dagger_steps: int = Field(40_000, ge=10)

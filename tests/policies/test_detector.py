@@ -39,7 +39,8 @@ def test_geometry_zeros_absent_objects():
 def test_targets_mark_centre_cell_and_neighbours():
     boxes = np.array([[[40.0, 40.0, 100.0, 100.0], [10.0, 10.0, 14.0, 14.0]]], np.float32)
     classes = np.array([[CLASS_NAMES.index("gate_next"), CLASS_NAMES.index("projectile")]], np.int8)
-    t8, t16 = build_targets(boxes, classes, (120, 160))
+    t8, t16, t32 = build_targets(boxes, classes, (120, 160))
+    assert t32[0, :, 0].sum() == 0  # a 60 px box goes to the stride-16 head
     assert t16[0, GATE, 0].sum() == 3 and t16[0, GATE, 0, 4, 4] == 1  # centre (70, 70) / 16 -> cell (4, 4)
     assert t8[0, PROJECTILE, 0].sum() >= 2 and t8[0, PROJECTILE, 0, 1, 1] == 1  # centre (12, 12) / 8
     assert t8[0, GATE, 0].sum() == 0 and t16[0, PROJECTILE, 0].sum() == 0
