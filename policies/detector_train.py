@@ -173,6 +173,8 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(losses[-20:]):.3f}")
         history.append({"epoch": epoch + 1, "loss": float(np.mean(losses))})
+        log.info("detector epoch %d/%d: loss %.4f (%.0f s)", epoch + 1, cfg.epochs, history[-1]["loss"],
+                 time.time() - t0)
     if bar is not None:
         bar.close()
     model.eval()

@@ -162,21 +162,32 @@ class HistoryModel(nn.Module):
     """Student or DDM: history (B, k, 13 + 128) of [s_t ⊕ embedding] -> (B, out_dim).
 
     The state part is scaled like the teacher's input; the encoder (TCN or Transformer) output is
-    mean-pooled over time and mapped by an MLP head (128 → 64 → out, GELU).
+    mean-pooled over time (the paper's ``readout="mean"``) or, with ``readout="last+mean"``, the
+    newest step's encoding is concatenated to the mean (what matters most is now, and a mean over
+    0.5 s of a drone turning at several rad/s blurs it); then an MLP head (→ 64 → out, GELU).
     """
 
-    def __init__(self, arch: str, out_dim: int, history: int = 12, embed_dim: int = EMBED_DIM) -> None:
+    READOUTS = ("mean", "last+mean")
+
+    def __init__(self, arch: str, out_dim: int, history: int = 12, embed_dim: int = EMBED_DIM,
+                 readout: str = "mean") -> None:
         super().__init__()
         if arch not in ("tcn", "transformer"):
             raise ValueError(f"arch must be 'tcn' or 'transformer', got {arch!r}")
-        self.arch, self.history, self.out_dim = arch, history, out_dim
+        if readout not in self.READOUTS:
+            raise ValueError(f"readout must be one of {self.READOUTS}, got {readout!r}")
+        self.arch, self.history, self.out_dim, self.readout = arch, history, out_dim, readout
         in_dim = STATE_DIM + embed_dim
         self.scale = Scale(STATE_SCALE + [1.0] * embed_dim)
         self.encoder = TCNEncoder(in_dim) if arch == "tcn" else TransformerEncoder(in_dim, history)
-        self.head = mlp([128, 64, out_dim])
+        self.head = mlp([128 if readout == "mean" else 256, 64, out_dim])
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
-        return self.head(self.encoder(self.scale(history)).mean(dim=1))
+        enc = self.encoder(self.scale(history))
+        pooled = enc.mean(dim=1)
+        if self.readout == "last+mean":
+            pooled = torch.cat([enc[:, -1], pooled], dim=1)
+        return self.head(pooled)
 
 
 # --- exportable wrappers: forward(*inputs) -> outputs, in skywire.models.IO_NAMES order --------------
@@ -201,7 +212,8 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         return TeacherExport(teacher) if name == "teacher" else teacher.head
     if name in ("student-tcn", "student-transformer", "ddm"):
         cfg = blob["model"]
-        net = HistoryModel(cfg["arch"], cfg["out_dim"], cfg["history"], cfg.get("embed_dim", EMBED_DIM))
+        net = HistoryModel(cfg["arch"], cfg["out_dim"], cfg["history"], cfg.get("embed_dim", EMBED_DIM),
+                           cfg.get("readout", "mean"))
         net.load_state_dict(blob["state_dict"])
         return net
     if name == "detector":

@@ -33,12 +33,15 @@ class StudentTrainConfig(BaseModel):
     kind: str = Field("ddm", pattern="^(student-tcn|student-transformer|ddm)$")
     arch: str | None = Field(None, pattern="^(tcn|transformer)$", description="default: from kind (ddm: transformer)")
     history: int = Field(12, ge=1, le=256)
+    readout: str = Field("mean", pattern="^(mean|last\\+mean)$", description="mean (paper) or newest step ⊕ mean")
     epochs: int = Field(12, ge=1)
     batch_size: int = Field(512, ge=1)
     lr: float = Field(1e-4, gt=0.0)
     weight_decay: float = Field(1e-2, ge=0.0)
     lr_step_fraction: float = Field(1 / 3, gt=0.0, le=1.0, description="lr halves every this part of the epochs")
     val_fraction: float = Field(0.05, ge=0.0, lt=1.0)
+    action_weight: float = Field(1.0, ge=0.0, description="DDM only: weight of the action-space loss through "
+                                 "the frozen teacher head, |clip(head(s, ẑ)) - clip(head(s, z))|²")
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
 
@@ -73,8 +76,17 @@ def features(data: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg: StudentTrainConfig,
-                        init: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
-    """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report."""
+                        init: str | Path | None = None, progress: bool = True,
+                        teacher: TeacherPolicy | None = None) -> dict[str, Any]:
+    """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report.
+
+    A DDM's loss is the paper's MSE to z plus, with ``cfg.action_weight`` > 0, the same error seen
+    through the teacher's frozen head (what the DDMP flies): the head is steep in some directions of
+    z, and an error there costs far more than the plain z-MSE says. That needs ``teacher``.
+    """
+    use_head = cfg.kind == "ddm" and cfg.action_weight > 0
+    if use_head and teacher is None:
+        raise ValueError("a DDM with action_weight > 0 needs the teacher (its head scores ẑ in action space)")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
@@ -86,7 +98,7 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     val_eps = rng.choice(episodes, int(len(episodes) * cfg.val_fraction), replace=False) if cfg.val_fraction else []
     is_val = np.isin(data["episode"], val_eps)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13)
+    model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout)
     if init is not None:
         model.load_state_dict(torch.load(init, map_location="cpu", weights_only=True)["state_dict"])
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
@@ -100,14 +112,37 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
         bar = tqdm(total=cfg.epochs * n_batches, desc=cfg.kind, unit="batch", dynamic_ncols=True)
     t0, history = time.time(), []
 
-    def mse(rows: np.ndarray) -> float:
+    states = feats[:, :13]
+    head = None
+    if use_head:
+        head = teacher.head.eval()
+        for p in head.parameters():
+            p.requires_grad_(False)
+
+    def losses_of(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Per-sample target MSE and (DDM with head) action-space MSE."""
+        pred = model(feats[hist_idx[rows]])
+        lt = ((pred - target[rows]) ** 2).mean(dim=1)
+        if head is None:
+            return lt, None
+        s_t = states[rows]
+        a_hat = head(s_t, pred).clamp(-1.0, 1.0)
+        with torch.no_grad():
+            a_ref = head(s_t, target[rows]).clamp(-1.0, 1.0)
+        return lt, ((a_hat - a_ref) ** 2).mean(dim=1)
+
+    def mse(rows: np.ndarray) -> dict[str, float]:
         model.eval()
-        out = []
+        lt, la = [], []
         with torch.inference_mode():
             for s in range(0, len(rows), 4096):
-                r = torch.from_numpy(rows[s:s + 4096])
-                out.append(((model(feats[hist_idx[r]]) - target[r]) ** 2).mean(dim=1))
-        return float(torch.cat(out).mean()) if out else float("nan")
+                a, b = losses_of(torch.from_numpy(rows[s:s + 4096]))
+                lt.append(a)
+                la.append(b if b is not None else torch.zeros(0))
+        out = {"val_mse": float(torch.cat(lt).mean()) if lt else float("nan")}
+        if head is not None:
+            out["val_action_mse"] = float(torch.cat(la).mean())
+        return out
 
     for epoch in range(cfg.epochs):
         model.train()
@@ -115,7 +150,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
         losses = []
         for b in range(n_batches):
             rows = order[b * cfg.batch_size:(b + 1) * cfg.batch_size]
-            loss = ((model(feats[hist_idx[rows]]) - target[rows]) ** 2).mean()
+            lt, la = losses_of(rows)
+            loss = lt.mean() if la is None else lt.mean() + cfg.action_weight * la.mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -124,8 +160,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, mse=f"{np.mean(losses[-50:]):.4f}")
         sched.step()
-        history.append({"epoch": epoch + 1, "train_mse": float(np.mean(losses)),
-                        "val_mse": mse(va) if len(va) else None, "lr": opt.param_groups[0]["lr"]})
+        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
+                        **(mse(va) if len(va) else {"val_mse": None}), "lr": opt.param_groups[0]["lr"]})
         log.info("%s epoch %d: %s", cfg.kind, epoch + 1, history[-1])
     if bar is not None:
         bar.close()
@@ -135,7 +171,7 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     meta = {k: v for k, v in result.items() if k != "history"}
     torch.save({"kind": cfg.kind, "state_dict": model.state_dict(),
                 "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
-                          "embed_dim": feats.shape[1] - 13},
+                          "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
                 "train_config": cfg.model_dump(mode="json"), "meta": meta}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
@@ -146,7 +182,7 @@ def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
     if blob.get("kind") not in KINDS:
         raise ValueError(f"{path} is not a student/DDM checkpoint (kind={blob.get('kind')!r})")
     m = blob["model"]
-    net = HistoryModel(m["arch"], m["out_dim"], m["history"], m.get("embed_dim", 128))
+    net = HistoryModel(m["arch"], m["out_dim"], m["history"], m.get("embed_dim", 128), m.get("readout", "mean"))
     net.load_state_dict(blob["state_dict"])
     net.eval()
     return net, blob

@@ -114,13 +114,15 @@ class TrainConfig(BaseModel):
     # current gate), phases 2 and 3. Without it the teacher flies with the gate out of the forward
     # camera's view 35 % of the time (measured), which no vision student can imitate.
     perception: float = Field(0.3, ge=0.0, description="reward for keeping the gate near the optical axis")
+    smooth: float = Field(0.0, ge=0.0, description="phases 2-3: penalty per squared rotor-command change per step")
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     checkpoint_every: int = Field(2_000_000, ge=1, description="env steps between checkpoints")
     world: WorldConfig = WorldConfig()
 
     def reward(self, phase: int) -> RewardConfig:
-        return RewardConfig.for_phase(phase, perception=self.perception if phase > 1 else 0.0)
+        return RewardConfig.for_phase(phase, perception=self.perception if phase > 1 else 0.0,
+                                      smooth=self.smooth if phase > 1 else 0.0)
 
 
 # --- logging ----------------------------------------------------------------------------------------
@@ -335,7 +337,7 @@ def plot_curves(log_csv: str | Path, out_png: str | Path) -> Path | None:
         ax2.set_ylabel("gates passed", color="tab:orange")
         ax = axes[1, j]
         for t in TERM_NAMES:
-            vals = [float(r[f"term_{t}"]) for r in rs]
+            vals = [float(r.get(f"term_{t}", 0.0) or 0.0) for r in rs]
             if any(abs(v) > 1e-9 for v in vals):
                 ax.plot(x, vals, label=t)
         ax.set_xlabel("env steps (M)")

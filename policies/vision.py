@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from policies.datasets import collect_detector_frames, collect_policy_data
@@ -35,16 +36,71 @@ class VisionConfig(BaseModel):
     detector_frames: int = Field(16_000, ge=10)
     detector: DetectorTrainConfig = DetectorTrainConfig(epochs=30)
     round0_steps: int = Field(80_000, ge=10)
-    dagger_rounds: int = Field(3, ge=0)
-    dagger_steps: int = Field(40_000, ge=10)
-    dagger_beta: tuple[float, ...] = Field((0.5, 0.2, 0.0), description="teacher-action probability per round")
+    dagger_rounds: int = Field(10, ge=0)
+    dagger_steps: int = Field(30_000, ge=10)
+    dagger_beta: tuple[float, ...] = Field((0.5, 0.25, 0.1, 0.0),
+                                           description="teacher-action probability per round (last one repeats)")
     history: int = Field(12, ge=1)
     ddm_epochs: int = Field(10, ge=1)
-    ddm_finetune_epochs: int = Field(3, ge=1)
-    student_epochs: int = Field(6, ge=1)
+    ddm_finetune_epochs: int = Field(2, ge=1)
+    student_epochs: int = Field(4, ge=1)
     students: tuple[str, ...] = ("student-tcn", "student-transformer")
+    workers: int = Field(2, ge=1, le=64, description="processes rendering policy data in parallel")
     seed: int = 0
     world: WorldConfig = WorldConfig()
+
+
+def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm_path: str | None,
+                    n_steps: int, out_path: str, seed: int, beta: float, progress: bool) -> dict:
+    """One process's share of a policy dataset (module level so it pickles for spawn)."""
+    import torch
+
+    from policies.networks import build_exportable
+
+    torch.set_num_threads(1)
+    teacher, _ = load_teacher(teacher_path)
+    detector = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True)).eval()
+    flyer = None
+    if ddm_path is not None:
+        ddm, _ = load_history_model(ddm_path)
+        flyer = TorchVisionFlyer(ddm, "ddm", teacher)
+    return collect_policy_data(WorldConfig.model_validate(world_json), teacher, detector, n_steps, out_path,
+                               seed=seed, flyer=flyer, beta=beta, progress=progress)
+
+
+def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path: Path, n_steps: int,
+                     out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
+                     progress: bool = True) -> dict:
+    """Render a policy dataset with ``cfg.workers`` processes (one seed each); merge into ``out_path``.
+
+    Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
+    """
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    from policies.students import load_policy_data
+
+    n = min(cfg.workers, n_steps)
+    shares = [n_steps // n + (i < n_steps % n) for i in range(n)]
+    parts = [out_path.with_name(f"{out_path.stem}.part{i}.npz") for i in range(n)]
+    args = [(cfg.world.model_dump(mode="json"), str(teacher_path), str(detector_path),
+             None if ddm_path is None else str(ddm_path), shares[i], str(parts[i]), seed * 1000 + i, beta,
+             progress and i == 0) for i in range(n)]
+    if n == 1:
+        infos = [_collect_worker(*args[0])]
+    else:
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+            infos = list(pool.map(_collect_worker, *zip(*args)))
+    np.savez_compressed(out_path, **load_policy_data(parts))
+    for p in parts:
+        p.unlink()
+    gates = [i["gates_mean"] * i["episodes"] for i in infos]
+    info = {"steps": sum(i["steps"] for i in infos), "episodes": sum(i["episodes"] for i in infos),
+            "projectiles": sum(i["projectiles"] for i in infos), "workers": n}
+    info["gates_mean"] = float(sum(gates) / max(1, info["episodes"]))
+    out_path.with_suffix(".json").write_text(json.dumps(info, indent=2))
+    log.info("%s: %s", out_path.name, info)
+    return info
 
 
 def _step(path: Path, what: str) -> bool:
@@ -74,21 +130,15 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
     det_path = out / "detector.pt"
     if _step(det_path, "detector"):
         train_detector(frames_dir, det_path, cfg.detector, progress=progress)
-    import torch
-
-    from policies.networks import build_exportable
-
-    detector = build_exportable("detector", torch.load(det_path, map_location="cpu", weights_only=True)).eval()
-
     data = [out / "policy_round0.npz"]
     if _step(data[0], "policy data round 0 (teacher flies)"):
-        collect_policy_data(cfg.world, teacher, detector, cfg.round0_steps, data[0], seed=cfg.seed + 100,
-                            progress=progress)
+        collect_parallel(cfg, teacher_path, det_path, cfg.round0_steps, data[0], seed=cfg.seed + 100,
+                         progress=progress)
 
     def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
         arch = "tcn" if kind == "student-tcn" else "transformer"
         sc = StudentTrainConfig(kind=kind, arch=arch, history=cfg.history, epochs=epochs, seed=cfg.seed)
-        train_history_model(data, path, sc, init=init, progress=progress)
+        train_history_model(data, path, sc, init=init, progress=progress, teacher=teacher)
 
     ddm_path = out / "ddm_round0.pt"
     if _step(ddm_path, "DDM round 0"):
@@ -96,11 +146,9 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
     for r in range(1, cfg.dagger_rounds + 1):
         d = out / f"policy_round{r}.npz"
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
-            ddm, _ = load_history_model(ddm_path)
-            flyer = TorchVisionFlyer(ddm, "ddm", teacher)
             beta = cfg.dagger_beta[min(r - 1, len(cfg.dagger_beta) - 1)]
-            collect_policy_data(cfg.world, teacher, detector, cfg.dagger_steps, d, seed=cfg.seed + 100 + r,
-                                flyer=flyer, beta=beta, progress=progress)
+            collect_parallel(cfg, teacher_path, det_path, cfg.dagger_steps, d, seed=cfg.seed + 100 + r,
+                             ddm_path=ddm_path, beta=beta, progress=progress)
         data.append(d)
         nxt = out / f"ddm_round{r}.pt"
         if _step(nxt, f"DDM round {r}"):

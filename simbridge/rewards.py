@@ -12,6 +12,9 @@ airborne projectile, weighted by its proximity ``max(0, 1 - gap/danger_m)`` (``g
 the spheres). The paper gives only "2 per airborne projectile"; a flat per-step penalty would reward
 ending the episode early, so it is scaled by the threat instead and the crash penalty stays dominant.
 
+``smooth`` (off by the paper's recipe) = -k·|a_t - a_{t-1}|², summed over the rotors: penalises
+bang-bang rotor switching, which a vision policy that must imitate the teacher cannot reproduce.
+
 ``perception`` (all phases, off by the paper's recipe) rewards keeping the current gate near the
 camera's optical axis: λ_perc · cos(angle between axis and gate direction).
 """
@@ -21,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-TERM_NAMES = ("alive", "position", "progress", "passed", "crashed", "projectile", "rate", "perception")
+TERM_NAMES = ("alive", "position", "progress", "passed", "crashed", "projectile", "rate", "perception", "smooth")
 
 
 class RewardConfig(BaseModel):
@@ -37,6 +40,7 @@ class RewardConfig(BaseModel):
     position: float = Field(0.0, ge=0.0)
     rate: float = Field(0.0, ge=0.0, description="per rad/s of body rate")
     perception: float = Field(0.0, ge=0.0)
+    smooth: float = Field(0.0, ge=0.0, description="per unit of squared rotor-command change per step")
 
     @classmethod
     def for_phase(cls, phase: int, **overrides: float) -> RewardConfig:
@@ -51,7 +55,8 @@ class RewardConfig(BaseModel):
 
 def reward_terms(cfg: RewardConfig, *, progress_m: np.ndarray, dist_m: np.ndarray, passed: np.ndarray,
                  crashed: np.ndarray, proj_gap_m: np.ndarray, proj_active: np.ndarray,
-                 omega_b_rad_s: np.ndarray, gate_cos: np.ndarray) -> dict[str, np.ndarray]:
+                 omega_b_rad_s: np.ndarray, gate_cos: np.ndarray,
+                 action_delta: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per-env reward terms (n,) for one control step; the reward is their sum."""
     threat = np.where(proj_active, np.clip(1.0 - proj_gap_m / cfg.projectile_danger_m, 0.0, 1.0), 0.0)
     n = progress_m.shape[0]
@@ -64,4 +69,5 @@ def reward_terms(cfg: RewardConfig, *, progress_m: np.ndarray, dist_m: np.ndarra
         "projectile": -cfg.projectile * threat.sum(axis=1),
         "rate": -cfg.rate * np.linalg.norm(omega_b_rad_s, axis=1),
         "perception": cfg.perception * gate_cos,
+        "smooth": np.zeros(n) if action_delta is None else -cfg.smooth * np.sum(action_delta ** 2, axis=1),
     }

@@ -287,7 +287,7 @@ class GateDodgeSim:
             gate_cos = np.einsum("ni,ni->n", r_wc[:, :, 2], to_gate) / np.maximum(np.linalg.norm(to_gate, axis=1), 1e-6)
         terms = reward_terms(self.reward_cfg, progress_m=progress, dist_m=dist_now, passed=passed, crashed=crashed,
                              proj_gap_m=gap, proj_active=self.proj.active, omega_b_rad_s=ph.omega_b_rad_s,
-                             gate_cos=gate_cos)
+                             gate_cos=gate_cos, action_delta=action - self.prev_action)
         reward = sum(terms.values())
         self.prev_action = action
         terminated = crashed | success

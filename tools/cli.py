@@ -112,9 +112,11 @@ def train() -> None:
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="TrainConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a TrainConfig field.")
+@click.option("--init", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from this SB3 checkpoint (.zip) instead, e.g. to fine-tune a finished phase.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: int | None,
-                      config_path: str | None, overrides: tuple[str, ...], progress: bool) -> None:
+                      config_path: str | None, overrides: tuple[str, ...], init: str | None, progress: bool) -> None:
     """PPO teacher with the 3-phase curriculum (hover, navigate, evade + navigate)."""
     from policies.teacher import TrainConfig, train_teacher
     from skywire.config import load_config
@@ -122,7 +124,7 @@ def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: 
     extra = (f"seed={seed}",) if seed is not None else ()
     cfg = load_config(TrainConfig, config_path, overrides + extra)
     phases = (phase,) if phase else (1, 2, 3)
-    summary = train_teacher(cfg, out_dir, phases=phases, steps=steps, progress=progress)
+    summary = train_teacher(cfg, out_dir, phases=phases, steps=steps, init=init, progress=progress)
     click.echo(json.dumps(summary, indent=2))
 
 
@@ -202,13 +204,19 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
 
 
 def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
-                   overrides: tuple[str, ...], progress: bool, arch: str | None = None) -> None:
+                   overrides: tuple[str, ...], progress: bool, arch: str | None = None,
+                   teacher_path: str | None = None) -> None:
     from policies.students import StudentTrainConfig, train_history_model
     from skywire.config import load_config
 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
-    res = train_history_model(list(data), out_path, cfg, init=init, progress=progress)
+    teacher = None
+    if kind == "ddm" and cfg.action_weight > 0:
+        from policies.teacher import load_teacher
+
+        teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+    res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher)
     _echo_json({k: v for k, v in res.items() if k != "history"})
 
 
@@ -239,11 +247,13 @@ def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: i
 
 
 @train.command("ddm")
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Teacher whose frozen head scores ẑ in action space (default: shipped zoo).")
 @lambda f: _apply(_history_options, f)
-def train_ddm_cmd(data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
-                  overrides: tuple[str, ...], progress: bool) -> None:
+def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str, epochs: int | None,
+                  init: str | None, overrides: tuple[str, ...], progress: bool) -> None:
     """Drone Dynamics Module: history -> the teacher's extrinsics z (DDMP = teacher head on it)."""
-    _train_history("ddm", data, out_path, epochs, init, overrides, progress)
+    _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path)
 
 
 @train.command("vision")

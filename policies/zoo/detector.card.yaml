@@ -1,7 +1,8 @@
 title: "detector — compact one-stage (YOLO-style, anchor-free) gate and projectile detector, 128-d embedding"
 summary: |
-  Four stride-2 conv blocks (16, 32, 48, 64 channels, BatchNorm, ReLU) on the 160×120 RGB frame;
-  heads at strides 8 and 16 predict per cell and class (gate, projectile) an objectness and a box.
+  Five stride-2 conv blocks (16, 32, 48, 64, 96 channels, BatchNorm, ReLU) on the 160×120 RGB
+  frame; heads at strides 8, 16 and 32 (boxes up to 24 px, up to 64 px, larger) predict per cell and
+  class (gate, projectile) an objectness and a box.
   Current and next gate are the tallest and second-tallest distinct gate detections (gates are
   square and upright: box height shrinks with distance). The embedding the vision policies see is
   108 L2-normalised pooled head features (the paper's) plus 20 decoded box values

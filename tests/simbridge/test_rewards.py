@@ -54,3 +54,12 @@ def test_hover_phase_rewards_being_at_the_target():
     at = sum(_terms(cfg, dist_m=np.array([0.0])).values())
     away = sum(_terms(cfg, dist_m=np.array([1.0]), omega_b_rad_s=np.array([[1.0, 0, 0]])).values())
     assert at > away
+
+
+def test_smooth_term_penalises_squared_rotor_command_change():
+    cfg = RewardConfig.for_phase(3, smooth=0.05)
+    assert RewardConfig.for_phase(3).smooth == 0.0  # off in the paper's recipe
+    assert _terms(cfg)["smooth"] == 0.0
+    assert _terms(cfg, action_delta=np.zeros((1, 4)))["smooth"] == 0.0
+    flip = _terms(cfg, action_delta=np.array([[2.0, -2.0, 0.0, 0.0]]))["smooth"]
+    assert flip == pytest.approx(-0.05 * 8.0)

@@ -1,0 +1,53 @@
+"""Student / DDM training on small synthetic datasets: the losses that are claimed are the ones optimised."""
+
+import numpy as np
+import pytest
+import torch
+
+from policies.networks import TeacherPolicy
+from policies.students import StudentTrainConfig, load_history_model, train_history_model
+
+
+def _dataset(path, teacher: TeacherPolicy, n_eps: int = 40, steps: int = 25, seed: int = 0):
+    """z is a fixed linear map of the embedding; the action is the teacher's head on (s, z), clipped."""
+    rng = np.random.default_rng(seed)
+    n = n_eps * steps
+    state = rng.normal(0, 1, (n, 13)).astype(np.float32)
+    emb = rng.normal(0, 1, (n, 128)).astype(np.float32)
+    w = np.random.default_rng(1).normal(0, 0.08, (128, 8)).astype(np.float32)
+    z = np.tanh(emb @ w).astype(np.float32)
+    with torch.no_grad():
+        action = teacher.head(torch.from_numpy(state), torch.from_numpy(z)).clamp(-1, 1).numpy()
+    np.savez(path, state=state, embedding=emb, z=z, action=action, privileged=np.zeros((n, 20), np.float32),
+             episode=np.repeat(np.arange(n_eps), steps).astype(np.int32),
+             step=np.tile(np.arange(steps), n_eps).astype(np.int32))
+    return path
+
+
+@pytest.fixture(scope="module")
+def teacher() -> TeacherPolicy:
+    torch.manual_seed(0)
+    return TeacherPolicy().eval()
+
+
+def test_ddm_action_loss_needs_the_teacher(tmp_path, teacher):
+    data = _dataset(tmp_path / "d.npz", teacher)
+    with pytest.raises(ValueError, match="needs the teacher"):
+        train_history_model([data], tmp_path / "m.pt", StudentTrainConfig(kind="ddm", epochs=1), progress=False)
+
+
+@pytest.mark.parametrize("action_weight", [0.0, 1.0])
+def test_ddm_training_lowers_its_validation_losses(tmp_path, teacher, action_weight):
+    data = _dataset(tmp_path / "d.npz", teacher)
+    cfg = StudentTrainConfig(kind="ddm", history=4, epochs=12, batch_size=32, lr=2e-3, val_fraction=0.2,
+                             action_weight=action_weight)
+    res = train_history_model([data], tmp_path / "m.pt", cfg, progress=False,
+                              teacher=teacher if action_weight else None)
+    first, last = res["history"][0], res["history"][-1]
+    assert last["val_mse"] < 0.8 * first["val_mse"]
+    if action_weight:
+        assert last["val_action_mse"] < first["val_action_mse"]
+    else:
+        assert "val_action_mse" not in last
+    model, blob = load_history_model(tmp_path / "m.pt")
+    assert blob["model"]["history"] == 4 and model.history == 4
