@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml
 setup: $(STAMP)
 
 fly: setup
-	$(BIN)/skydodge fly --policy teacher --layouts 3 --seconds 30
+	$(BIN)/skydodge fly --policy ddmp --layouts 3 --seconds 30
 
 test: setup
 	$(BIN)/pytest -q
@@ -43,12 +43,16 @@ train-teacher: setup
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
+	cp runs/vision/detector.json policies/zoo/detector.report.json
+	cp runs/vision/ddm_round7.json policies/zoo/ddm.report.json
+	for m in student-tcn student-transformer; do cp runs/vision/$$m.json policies/zoo/$$m.report.json; done
+	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
 
 zoo-eval: setup
-	for p in teacher ddmp student-transformer student-tcn; do \
-	  $(BIN)/skydodge eval --policy $$p --projectiles --json > policies/zoo/$$p.eval.projectiles.json && \
-	  $(BIN)/skydodge eval --policy $$p --no-projectiles --json > policies/zoo/$$p.eval.no_projectiles.json; \
+	for p in teacher ddmp student-transformer student-tcn; do r=$$( [ $$p = teacher ] && echo torch || echo onnx ); \
+	  $(BIN)/skydodge eval --policy $$p --runtime $$r --projectiles --json > policies/zoo/$$p.eval.projectiles.json && \
+	  $(BIN)/skydodge eval --policy $$p --runtime $$r --no-projectiles --json > policies/zoo/$$p.eval.no_projectiles.json; \
 	done
 
 cards: setup

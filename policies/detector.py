@@ -37,6 +37,8 @@ GATE, PROJECTILE = 0, 1
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)
+LOG_SIZE_MAX = 2.5  # box side <= e^2.5 strides: 2.4 frame widths at stride 32; keeps outputs O(1)
+TIE_BREAK = 1e-6
 EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
 GEOMETRY_DIM = 20
 GATE_CANDIDATES = 3  # distinct gate detections considered for current / next
@@ -100,8 +102,8 @@ def decode(outs: list[torch.Tensor], image_hw) -> torch.Tensor:  # noqa: ANN001 
         conf = torch.sigmoid(p[:, :, 0])
         cx = (xs + torch.sigmoid(p[:, :, 1]) * 2.0 - 0.5) * stride / img_w
         cy = (ys + torch.sigmoid(p[:, :, 2]) * 2.0 - 0.5) * stride / img_h
-        bw = torch.exp(p[:, :, 3].clamp(-6.0, 4.0)) * stride / img_w
-        bh = torch.exp(p[:, :, 4].clamp(-6.0, 4.0)) * stride / img_h
+        bw = torch.exp(p[:, :, 3].clamp(-6.0, LOG_SIZE_MAX)) * stride / img_w
+        bh = torch.exp(p[:, :, 4].clamp(-6.0, LOG_SIZE_MAX)) * stride / img_h
         boxes = torch.stack([conf, cx, cy, bw, bh], dim=-1)  # (B, C, h, w, 5)
         per_scale.append(boxes.permute(0, 2, 3, 1, 4).reshape(b, h * w, c, 5))
     return torch.cat(per_scale, dim=1)
@@ -120,14 +122,16 @@ def _iou_cxcywh(sel: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
 
 def distinct(cells: torch.Tensor, k: int) -> torch.Tensor:
     """The ``k`` most confident distinct boxes (greedy IoU suppression), (B, k, 5); absent ones zeroed."""
-    conf = cells[..., 0]
+    # A saturated sigmoid gives exact ties (conf == 1.0 in float32), and torch and onnxruntime break
+    # argmax ties differently; a tiny per-cell offset makes the first cell win in both.
+    key = cells[..., 0] - torch.arange(cells.shape[1], dtype=cells.dtype, device=cells.device) * TIE_BREAK
     found = []
     for _ in range(k):
-        idx = torch.argmax(conf, dim=1, keepdim=True)  # (B, 1)
+        idx = torch.argmax(key, dim=1, keepdim=True)  # (B, 1)
         sel = torch.gather(cells, 1, idx.unsqueeze(-1).expand(-1, -1, 5))  # (B, 1, 5)
-        sel_conf = torch.gather(conf, 1, idx)  # (B, 1): zero once suppressed
-        found.append(sel * (sel_conf > MIN_CONF).float().unsqueeze(-1))
-        conf = torch.where(_iou_cxcywh(sel, cells) > SUPPRESS_IOU, torch.zeros_like(conf), conf)
+        sel_key = torch.gather(key, 1, idx)  # (B, 1): -1 once suppressed
+        found.append(sel * (sel_key > MIN_CONF).float().unsqueeze(-1))
+        key = torch.where(_iou_cxcywh(sel, cells) > SUPPRESS_IOU, torch.full_like(key, -1.0), key)
     return torch.cat(found, dim=1)
 
 

@@ -36,7 +36,7 @@ class VisionConfig(BaseModel):
     detector_frames: int = Field(16_000, ge=10)
     detector: DetectorTrainConfig = DetectorTrainConfig(epochs=30)
     round0_steps: int = Field(80_000, ge=10)
-    dagger_rounds: int = Field(10, ge=0)
+    dagger_rounds: int = Field(7, ge=0)
     dagger_steps: int = Field(30_000, ge=10)
     dagger_beta: tuple[float, ...] = Field((0.5, 0.25, 0.1, 0.0),
                                            description="teacher-action probability per round (last one repeats)")

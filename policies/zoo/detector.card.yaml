@@ -10,8 +10,18 @@ summary: |
   frames labelled from sim ground truth.
 commands:
   - "skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt   # step 1-2: frames, detector"
+  - "skydodge train detector --data runs/vision/detector_frames --out runs/vision/detector.pt --epochs 30   # the same step alone"
   - "cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo"
 data: "16,000 frames rendered in the PyBullet world while flying the teacher (80 %) and the scripted controller (20 %) with per-episode rotor noise, 40 % of episodes started mid-course; 10 % held out (runs/vision/detector_frames)"
-wall_time: "see the training report below"
+wall_time: "frames 199 s, training 780 s (30 epochs) on 2 CPU cores"
 reports:
   "Training report (mAP@0.5 per class on the held-out frames)": detector.report.json
+facts:
+  - "mAP@0.5 on 1,600 held-out frames: current gate 0.85, projectile 0.93, next gate 0.05, other gates 0.16 (targets: gates ≥ 0.9, projectiles ≥ 0.8)"
+  - "box sides clamped to e^2.5 strides and argmax ties broken towards the first cell, so torch and onnxruntime agree (parity 3.8e-6)"
+notes: |
+  The gate target is missed: the current gate reaches 0.85, the next gate 0.05. Merged over all
+  gates the AP is 0.61 with about 4 gate boxes per frame against 1.85 in the ground truth: duplicate
+  boxes on the bars of close gates, which then take the "next gate" rank. Ranking the ground-truth
+  boxes by height is right 98.5 % (current) and 88 % (next) of the time, so better box quality, not
+  the ranking, is what is missing. Two scales instead of three gave current-gate AP 0.51.

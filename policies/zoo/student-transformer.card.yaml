@@ -7,13 +7,18 @@ summary: |
 commands:
   - "skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt"
   - "cp runs/vision/student-transformer.pt runs/vision/detector.pt policies/zoo/ && skydodge export --policy student-transformer --out policies/zoo"
-data: "all pipeline rounds (runs/vision/policy_round*.npz), see vision_report.json"
-wall_time: "see vision_report.json"
+data: "all 290,000 steps of the pipeline (teacher round 0 and 7 DAgger rounds, every step labelled by the teacher; see ddm.md); 5 % of episodes held out"
+wall_time: "1,096 s (4 epochs) on 2 CPU cores, after the shared data and detector (ddm.md)"
 facts:
-  - "AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every third of the epochs, batch 512"
+  - "AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every epoch (a third of 4 epochs, rounded), batch 512"
+  - "final validation action MSE 0.080 (student-transformer.report.json)"
 eval_command: |
   Measured with `skydodge eval --policy student-transformer --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
   (PyBullet engine with the camera, onnxruntime; paper: TCN 0.2 gates, Transformer 1.1 / 1.3).
 evals:
   "with projectiles": student-transformer.eval.projectiles.json
   "without projectiles": student-transformer.eval.no_projectiles.json
+reports:
+  "Training report (student-transformer.report.json)": student-transformer.report.json
+notes: |
+  Passes 0.85 gates per episode (paper 1.1 / 1.3); misses the ≥ 3.0 target. Crashes: tilt 91, gate frames 81, missed gates 37 of 212 episodes.
