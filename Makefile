@@ -44,7 +44,8 @@ train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
 	cp runs/vision/detector.json policies/zoo/detector.report.json
-	cp runs/vision/ddm_round7.json policies/zoo/ddm.report.json
+	$(BIN)/skydodge train ddm --init runs/vision/ddm_round7.pt $$(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$$r.npz; done) --epochs 3 --set lr=5e-4 --out runs/vision/ddm_ft.pt
+	cp runs/vision/ddm_ft.pt policies/zoo/ddm.pt && cp runs/vision/ddm_ft.json policies/zoo/ddm.report.json
 	for m in student-tcn student-transformer; do cp runs/vision/$$m.json policies/zoo/$$m.report.json; done
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
