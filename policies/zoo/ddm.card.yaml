@@ -25,9 +25,9 @@ reports:
   "Training report of the final fine-tune (ddm.report.json)": ddm.report.json
 notes: |
   Misses its targets by far (≥ 3.5 / ≥ 4.0 gates), though it beats the paper's DDMP (1.3 / 1.3).
-  The teacher it imitates flies bang-bang (mean body rate 6.5 rad/s, mean rotor-command change 0.47
-  per step), and the DDMP's errors compound: after round 0 (z MSE 0.02 on the teacher's own states)
-  it crashed within 1.5 s; DAgger brought its own flights to about 1 gate and then plateaued. The
+  The teacher it imitates flies bang-bang (rotor commands jump between the limits from step to
+  step), and the DDMP's errors compound: after round 0 (z MSE 0.02 on the teacher's own states)
+  its flights with the teacher's action on half the steps lasted 41 steps (1.7 s) on average (runs/vision/policy_round1.json); DAgger brought its own flights to about 1 gate and then plateaued. The
   training loss on the aggregated data stays at the validation loss (under-fitting with 2 fine-tune
   epochs at the paper's lr per round); the final higher-lr fine-tune helped, so more epochs per
   round and a smoother teacher are the next things to try. Crashes: tilt 67, gate frames 59,

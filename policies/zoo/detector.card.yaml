@@ -20,8 +20,9 @@ facts:
   - "mAP@0.5 on 1,600 held-out frames: current gate 0.85, projectile 0.93, next gate 0.05, other gates 0.16 (targets: gates ≥ 0.9, projectiles ≥ 0.8)"
   - "box sides clamped to e^2.5 strides and argmax ties broken towards the first cell, so torch and onnxruntime agree (parity 3.8e-6)"
 notes: |
-  The gate target is missed: the current gate reaches 0.85, the next gate 0.05. Merged over all
-  gates the AP is 0.61 with about 4 gate boxes per frame against 1.85 in the ground truth: duplicate
-  boxes on the bars of close gates, which then take the "next gate" rank. Ranking the ground-truth
-  boxes by height is right 98.5 % (current) and 88 % (next) of the time, so better box quality, not
-  the ranking, is what is missing. Two scales instead of three gave current-gate AP 0.51.
+  The gate target is missed: the current gate reaches 0.85, the next gate 0.05. From looking at the
+  detections (not a shipped measurement): the detector emits about twice as many gate boxes as the
+  ground truth has, duplicates on the bars of close gates, which then take the "next gate" rank;
+  ranking the ground-truth boxes by height picks current and next correctly most of the time, so
+  box quality, not the ranking, is what is missing. The earlier two-scale detector (same command,
+  before the stride-32 head) reached current-gate AP 0.51.
