@@ -160,13 +160,14 @@ class VisionRuntime:
         return np.clip(self.head(state=np.asarray(state, np.float32)[None], z=z)["action"][0], -1.0, 1.0)
 
 
-POLICIES = ("teacher", "student-tcn", "student-transformer", "ddmp")
+VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")  # camera + IMU only
+POLICIES = ("teacher",) + VISION_POLICIES
 
 
 def make_policy(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1):  # noqa: ANN201
     """A runtime for a shipped policy by name."""
     if name == "teacher":
         return TeacherRuntime(runtime, zoo, threads)
-    if name in POLICIES:
+    if name in VISION_POLICIES:
         return VisionRuntime(name, runtime, zoo, threads)
     raise ValueError(f"unknown policy {name!r}; choose from {POLICIES}")

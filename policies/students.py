@@ -133,15 +133,11 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
 
     def mse(rows: np.ndarray) -> dict[str, float]:
         model.eval()
-        lt, la = [], []
         with torch.inference_mode():
-            for s in range(0, len(rows), 4096):
-                a, b = losses_of(torch.from_numpy(rows[s:s + 4096]))
-                lt.append(a)
-                la.append(b if b is not None else torch.zeros(0))
-        out = {"val_mse": float(torch.cat(lt).mean()) if lt else float("nan")}
+            parts = [losses_of(torch.from_numpy(rows[s:s + 4096])) for s in range(0, len(rows), 4096)]
+        out = {"val_mse": float(torch.cat([t for t, _ in parts]).mean())}
         if head is not None:
-            out["val_action_mse"] = float(torch.cat(la).mean())
+            out["val_action_mse"] = float(torch.cat([a for _, a in parts]).mean())
         return out
 
     for epoch in range(cfg.epochs):

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -154,8 +155,6 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         if _step(nxt, f"DDM round {r}"):
             fit("ddm", cfg.ddm_finetune_epochs, ddm_path, nxt)
         ddm_path = nxt
-    import shutil
-
     shutil.copyfile(ddm_path, out / "ddm.pt")  # the last round is the shipped DDM
     report["ddm"] = str(out / "ddm.pt")
     for kind in cfg.students:

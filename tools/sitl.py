@@ -20,11 +20,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from companion.runtime import VISION_POLICIES
 from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
 
 log = logging.getLogger(__name__)
-VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")
 
 EPISODE_FIELDS = ("gates_passed", "gate_times_s", "crash_cause", "success", "duration_s", "projectiles_fired",
                   "projectiles_avoided")
