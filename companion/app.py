@@ -8,6 +8,10 @@ the policy and converts the action to rotor commands ``u = hover + a · (1 - hov
 ticks it holds the last command (zero-order hold). A SKYDODGE_EPISODE resets the policy's history.
 Anything it cannot trust goes to :class:`~companion.failsafe.Failsafe`.
 
+Timing: ``tick_ms`` is a tick's compute (state decode, perception, policy, command); the time spent
+waiting for the tick's camera frame to arrive is I/O and reported apart as ``frame_wait_ms`` (in
+lockstep SITL it is the bridge rendering and sending the frame; on a drone, the camera driver's latency).
+
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
 """
@@ -46,7 +50,8 @@ class Companion:
         self.camera = None
         self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz)
         self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
-        self.timer = TickTimer()
+        self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
+        self.frame_wait = TickTimer()  # waiting for the tick's camera frame to arrive (I/O, not compute)
         self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
         self._pk_act = self.encoder.packer("HIL_ACTUATOR_CONTROLS")
         self._pk_hb = self.encoder.packer("HEARTBEAT")
@@ -137,6 +142,7 @@ class Companion:
     def _tick(self, sample: Sample) -> None:
         cfg, pol = self.cfg, self.policy
         t0 = time.perf_counter()
+        waited = 0.0
         self.ticks += 1
         try:
             state, why = self.decoder.state(sample, self.prev_action, int(cfg.state_max_age_s * 1e6))
@@ -152,8 +158,11 @@ class Companion:
             frame = None
             if self.camera is not None:
                 if pol.needs_camera:
+                    tw = time.perf_counter()
                     frame = self.camera.frame_for(sample.time_usec, cfg.camera_timeout_s,
                                                   int(cfg.camera_max_age_s * 1e6))
+                    waited = time.perf_counter() - tw
+                    self.frame_wait.add(waited)
                     if frame is None:
                         self._fail(f"no camera frame: none for sample {sample.time_usec} us")
                         return
@@ -169,7 +178,7 @@ class Companion:
             self.prev_action = a
             self.failsafe.clear()
         finally:
-            self.timer.add(time.perf_counter() - t0)
+            self.timer.add(time.perf_counter() - t0 - waited)
 
     def _fail(self, reason: str) -> None:
         self.failsafe.trigger(reason)
@@ -241,6 +250,7 @@ class Companion:
             "samples": self.samples, "repeated_samples": self.repeated_samples, "ticks": self.ticks,
             "episodes": self.episodes, "commands": self.commands_sent,
             "events": dict(self.events), "tick_ms": self.timer.summary_ms(),
+            "frame_wait_ms": self.frame_wait.summary_ms(),
             "failsafe": {"entries": self.failsafe.entries, "by_reason": self.failsafe.by_reason},
             "bad_data": link.bad_data if link else 0, "framing": link.framing_stats() if link else {},
             "messages_in": link.messages_in if link else 0,

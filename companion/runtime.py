@@ -33,9 +33,14 @@ class Model(Protocol):
 
 
 class OnnxModel:
-    """An onnxruntime session with named float32 inputs/outputs, single-threaded by default."""
+    """An onnxruntime session with named float32 inputs/outputs, single-threaded by default.
 
-    def __init__(self, path: Path, threads: int = 1) -> None:
+    ``batch`` fixes the graphs' dynamic batch axis (onboard, one sample per tick: 1), so that
+    onnxruntime folds the shape arithmetic away at load time (the detector runs ~30 % fewer nodes);
+    ``None`` keeps it dynamic.
+    """
+
+    def __init__(self, path: Path, threads: int = 1, batch: int | None = 1) -> None:
         import onnxruntime as ort
 
         if not path.is_file():
@@ -44,6 +49,8 @@ class OnnxModel:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        if batch is not None:
+            opts.add_free_dimension_override_by_name("batch", batch)
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
         shape = self.session.get_inputs()[0].shape

@@ -10,7 +10,7 @@ import numpy as np
 
 
 class TickTimer:
-    """Durations (s) of control ticks (perception + policy)."""
+    """Durations (s) of something done once per control tick (the tick's compute, the wait for its frame)."""
 
     def __init__(self) -> None:
         self.durations: list[float] = []

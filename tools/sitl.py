@@ -229,7 +229,8 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
 
     The real-time factors fly the teacher (no perception). ``tick_ms`` and ``companion_rss_mb`` are
     measured on the DDMP when the zoo ships it (one tick = detector on the camera frame + DDM +
-    teacher head), else on the teacher; ``tick_policy`` says which.
+    teacher head), else on the teacher; ``tick_policy`` says which. A tick is compute only: the wait
+    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``.
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
@@ -254,6 +255,8 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
         "realtime_factor_camera": rf("teacher_onnx_camera"),
         "realtime_factor_vision": rf("onnx") if vision else None,
         "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in ("torch", "onnx")},
+        "frame_wait_ms": {rt: {k: comp(rt).get("frame_wait_ms", {}).get(k) for k in ("p50", "p99")}
+                          for rt in ("torch", "onnx")},
         "tick_policy": tick_policy,
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
         "sim_seconds": seconds,

@@ -195,6 +195,33 @@ def test_vision_tick_without_a_frame_is_a_failsafe():
     assert a["mode"] & mv.enum_value("MAV_MODE_FLAG_SAFETY_ARMED")
 
 
+class SlowFrames:
+    """A camera whose frame arrives ``wait_s`` after it is asked for."""
+
+    frames = 0
+
+    def __init__(self, wait_s):
+        self.wait_s = wait_s
+
+    def frame_for(self, time_usec, timeout_s, max_age_usec):
+        import time
+
+        time.sleep(self.wait_s)
+        return np.zeros((120, 160, 3), np.uint8)
+
+
+def test_tick_time_is_compute_and_the_frame_wait_is_reported_apart():
+    pol = FakePolicy(privileged=False, needs_camera=True)
+    comp = Companion(CompanionConfig(camera="sim:tcp:127.0.0.1:1"), policy=pol)
+    comp.camera = SlowFrames(0.02)
+    for step in range(0, 50, 10):
+        _answers(comp, _msgs(step, episode=step == 0))
+    assert len(pol.calls) == 5
+    s = comp.stats()
+    assert s["frame_wait_ms"]["n"] == 4 and s["frame_wait_ms"]["p50"] >= 20.0
+    assert s["tick_ms"]["n"] == 4 and s["tick_ms"]["max"] < 20.0
+
+
 def test_opencv_file_source_and_sim_stream_frames(tmp_path):
     import socket
 

@@ -99,3 +99,19 @@ def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_
     feed = random_inputs(input_shapes_for(name, blob), 4, np.random.default_rng(0))
     for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
         np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["detector", "ddm"])
+def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
+    from companion.runtime import OnnxModel, default_zoo
+    from policies.export import INPUT_SHAPES, random_inputs
+
+    path = default_zoo() / f"{name}.onnx"
+    fixed, dynamic = OnnxModel(path, batch=1), OnnxModel(path, batch=None)
+    feed = random_inputs(INPUT_SHAPES[name], 1, np.random.default_rng(3))
+    a, b = fixed(**feed), dynamic(**feed)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], atol=1e-6)
+    with pytest.raises(Exception, match="(?i)dimension|shape"):  # the onboard session takes one sample
+        fixed(**random_inputs(INPUT_SHAPES[name], 2, np.random.default_rng(3)))
+    assert len(dynamic(**random_inputs(INPUT_SHAPES[name], 2, np.random.default_rng(3)))[next(iter(a))]) == 2
