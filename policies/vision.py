@@ -6,6 +6,9 @@
 4. DDM and both students trained by MSE on all data so far.
 5. DAgger rounds: the DDMP (or a student) flies, the teacher labels what it visits; retrain.
 
+:func:`dagger` runs further DAgger rounds from any DDM on top of existing data (``skydodge train
+dagger``): how the shipped DDM went on from the pipeline's last round.
+
 Every step writes into ``out_dir`` and is skipped when its output already exists, so an
 interrupted run resumes where it stopped.
 """
@@ -164,4 +167,56 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         report[kind] = str(p)
     report["wall_s"]["total"] = round(time.time() - t0, 1)
     (out / "vision_report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+class DaggerConfig(BaseModel):
+    """Further DAgger rounds from a given DDM: it flies (no teacher mixing), the teacher labels, fine-tune."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    rounds: int = Field(4, ge=1)
+    steps: int = Field(30_000, ge=10, description="policy steps rendered per round")
+    epochs: int = Field(2, ge=1, description="fine-tune epochs per round, on all data so far")
+    lr: float = Field(5e-4, gt=0.0)
+    beta: float = Field(0.0, ge=0.0, le=1.0, description="probability that the teacher's action is flown")
+    workers: int = Field(2, ge=1, le=64)
+    history: int = Field(12, ge=1)
+    seed: int = 200
+    world: WorldConfig = WorldConfig()
+
+
+def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Path, ddm_path: str | Path,
+           data: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Rounds ``1..cfg.rounds`` into ``out_dir`` (``policy_r.npz``, ``ddm_r.pt``; resumable); ``ddm.pt`` = the last.
+
+    Each round the current DDMP flies ``cfg.steps`` steps, the teacher labels them, and the DDM is
+    fine-tuned from its current weights on ``data`` plus every round so far.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "dagger_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
+    teacher, _ = load_teacher(teacher_path)
+    vcfg = VisionConfig(workers=cfg.workers, world=cfg.world)
+    all_data = [Path(d) for d in data]
+    current = Path(ddm_path)
+    rounds = []
+    for r in range(1, cfg.rounds + 1):
+        d = out / f"policy_{r}.npz"
+        if _step(d, f"DAgger round {r} data (DDMP flies)"):
+            collect_parallel(vcfg, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
+                             ddm_path=current, beta=cfg.beta, progress=progress)
+        all_data.append(d)
+        nxt = out / f"ddm_{r}.pt"
+        if _step(nxt, f"DDM round {r}"):
+            sc = StudentTrainConfig(kind="ddm", history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r)
+            train_history_model(all_data, nxt, sc, init=current, progress=progress, teacher=teacher)
+        rounds.append({"round": r, "flown_by": str(current),
+                       "gates_mean": json.loads(d.with_suffix(".json").read_text())["gates_mean"],
+                       "ddm": str(nxt), "val": json.loads(nxt.with_suffix(".json").read_text())["final"]})
+        current = nxt
+    shutil.copyfile(current, out / "ddm.pt")
+    shutil.copyfile(current.with_suffix(".json"), out / "ddm.json")
+    report = {"start": str(ddm_path), "data": [str(d) for d in data], "rounds": rounds, "ddm": str(out / "ddm.pt")}
+    (out / "dagger_report.json").write_text(json.dumps(report, indent=2))
     return report

@@ -273,6 +273,33 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
     _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress))
 
 
+@train.command("dagger")
+@click.option("--ddm", "ddm_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="The DDM that flies the first round.")
+@click.option("--data", multiple=True, type=click.Path(exists=True, dir_okay=False),
+              help="Existing policy datasets to train on as well; repeat to combine.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Teacher that labels (default: shipped zoo).")
+@click.option("--detector", "detector_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Detector for the embeddings (default: shipped zoo).")
+@click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="DaggerConfig YAML/JSON file.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a DaggerConfig field, e.g. --set rounds=4 --set lr=5e-4.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def train_dagger_cmd(ddm_path: str, data: tuple[str, ...], out_dir: str, teacher_path: str | None,
+                     detector_path: str | None, config_path: str | None, overrides: tuple[str, ...],
+                     progress: bool) -> None:
+    """More DAgger rounds from a DDM: the DDMP flies, the teacher labels, fine-tune on all data (resumable)."""
+    from policies.vision import DaggerConfig, dagger
+    from skywire.config import load_config
+
+    cfg = load_config(DaggerConfig, config_path, overrides)
+    _echo_json(dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
+                      ddm_path, list(data), out_dir, progress=progress))
+
+
 @main.group()
 def bench() -> None:
     """Benchmarks (each prints one JSON object with --json)."""

@@ -62,3 +62,25 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
                                       "--no-progress"])
         assert r.exit_code == 0, r.output
         assert json.loads(r.output)["samples"] > 0
+
+
+def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
+    out, _ = vision_run
+    args = ["train", "dagger", "--ddm", str(out / "ddm.pt"), "--data", str(out / "policy_round0.npz"),
+            "--out", str(tmp_path / "dg"), "--teacher", str(teacher_zoo / "teacher.pt"),
+            "--detector", str(out / "detector.pt"), "--set", "rounds=2", "--set", "steps=24", "--set", "workers=1",
+            "--set", "epochs=1", "--no-progress"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert [x["round"] for x in rep["rounds"]] == [1, 2]
+    assert rep["rounds"][1]["flown_by"].endswith("ddm_1.pt")  # round 2 is flown by round 1's DDM
+    import numpy as np
+
+    assert len(np.load(tmp_path / "dg" / "policy_2.npz")["state"]) == 24
+    before = (tmp_path / "dg" / "ddm_2.pt").stat().st_mtime_ns
+    r = CliRunner().invoke(main, args)  # resumes: nothing is redone
+    assert r.exit_code == 0, r.output
+    assert (tmp_path / "dg" / "ddm_2.pt").stat().st_mtime_ns == before
+    r = CliRunner().invoke(main, args[:-1] + ["--set", "bogus=1"])
+    assert r.exit_code != 0 and "bogus" in r.output
