@@ -177,8 +177,8 @@ class DaggerConfig(BaseModel):
 
     rounds: int = Field(4, ge=1)
     steps: int = Field(30_000, ge=10, description="policy steps rendered per round")
-    epochs: int = Field(2, ge=1, description="fine-tune epochs per round, on all data so far")
-    lr: float = Field(5e-4, gt=0.0)
+    epochs: int = Field(3, ge=1, description="fine-tune epochs per round, on all data so far (lr halves each third)")
+    lr: float = Field(2.5e-4, gt=0.0)
     beta: float = Field(0.0, ge=0.0, le=1.0, description="probability that the teacher's action is flown")
     workers: int = Field(2, ge=1, le=64)
     history: int = Field(12, ge=1)
