@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import shutil
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -52,6 +53,17 @@ class VisionConfig(BaseModel):
     workers: int = Field(2, ge=1, le=64, description="processes rendering policy data in parallel")
     seed: int = 0
     world: WorldConfig = WorldConfig()
+
+
+def die_with_parent() -> None:
+    """Pool initializer: on Linux the worker is sent SIGTERM when the process that started it dies,
+    so a killed pipeline leaves no orphaned renderers behind (elsewhere a no-op)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
 
 
 def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm_path: str | None,
@@ -93,7 +105,7 @@ def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path:
     if n == 1:
         infos = [_collect_worker(*args[0])]
     else:
-        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn")) as pool:
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
             infos = list(pool.map(_collect_worker, *zip(*args)))
     np.savez_compressed(out_path, **load_policy_data(parts))
     for p in parts:
