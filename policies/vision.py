@@ -55,15 +55,19 @@ class VisionConfig(BaseModel):
     world: WorldConfig = WorldConfig()
 
 
-def die_with_parent() -> None:
+def die_with_parent(parent_pid: int | None = None) -> None:
     """Pool initializer: on Linux the worker is sent SIGTERM when the process that started it dies,
-    so a killed pipeline leaves no orphaned renderers behind (elsewhere a no-op)."""
+    so a killed pipeline leaves no orphaned renderers behind (elsewhere a no-op). A parent that died
+    while the worker was still starting (before this ran) is caught by comparing ``parent_pid``."""
     if sys.platform.startswith("linux"):
         import ctypes
+        import os
         import signal
 
         pr_set_pdeathsig = 1
         ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
+        if parent_pid is not None and os.getppid() != parent_pid:
+            os._exit(1)
 
 
 def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm_path: str | None,
@@ -92,6 +96,7 @@ def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path:
     Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
     """
     import multiprocessing as mp
+    import os
     from concurrent.futures import ProcessPoolExecutor
 
     from policies.students import load_policy_data
@@ -105,7 +110,8 @@ def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path:
     if n == 1:
         infos = [_collect_worker(*args[0])]
     else:
-        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
+        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                                 initargs=(os.getpid(),)) as pool:
             infos = list(pool.map(_collect_worker, *zip(*args)))
     np.savez_compressed(out_path, **load_policy_data(parts))
     for p in parts:
@@ -189,8 +195,8 @@ class DaggerConfig(BaseModel):
 
     rounds: int = Field(4, ge=1)
     steps: int = Field(30_000, ge=10, description="policy steps rendered per round")
-    epochs: int = Field(3, ge=1, description="fine-tune epochs per round, on all data so far (lr halves each third)")
-    lr: float = Field(2.5e-4, gt=0.0)
+    epochs: int = Field(2, ge=1, description="fine-tune epochs per round, on all data so far (lr halves each third)")
+    lr: float = Field(6.25e-5, gt=0.0)
     beta: float = Field(0.0, ge=0.0, le=1.0, description="probability that the teacher's action is flown")
     workers: int = Field(2, ge=1, le=64)
     history: int = Field(12, ge=1)

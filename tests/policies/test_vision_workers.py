@@ -14,7 +14,8 @@ from concurrent.futures import ProcessPoolExecutor
 from policies.vision import die_with_parent
 
 if __name__ == "__main__":
-    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=die_with_parent) as pool:
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
+                             initargs=(os.getpid(),)) as pool:
         pid = pool.submit(os.getpid).result()  # returns once the worker has run its initializer
         pool.submit(time.sleep, 60)  # a long task, like rendering a share of a dataset
         print(pid, flush=True)
@@ -47,3 +48,12 @@ def test_a_killed_parent_takes_its_render_workers_with_it(tmp_path):
         assert not _alive(worker), "render worker outlived its killed parent"
     finally:
         parent.kill()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux-only")
+def test_a_worker_whose_parent_is_already_gone_exits():
+    code = ("import os, sys; from policies.vision import die_with_parent; "
+            "die_with_parent(os.getppid() + 1); sys.exit(0)")  # as if the parent had died before this ran
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 1
+    code = "import os, sys; from policies.vision import die_with_parent; die_with_parent(os.getppid()); sys.exit(0)"
+    assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0
