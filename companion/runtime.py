@@ -94,7 +94,7 @@ def load_model(name: str, runtime: str = "onnx", zoo: Path | None = None, thread
     zoo = zoo or default_zoo()
     if runtime == "onnx":
         return OnnxModel(zoo / f"{name}.onnx", threads)
-    pt_name = {"teacher-head": "teacher"}.get(name, name)
+    pt_name = {"teacher-head": "teacher", "ddm-head": "ddm"}.get(name, name)
     return TorchModel(zoo / f"{pt_name}.pt", name, threads)
 
 
@@ -145,7 +145,9 @@ class VisionRuntime:
         self.kind = kind
         self.detector = load_model("detector", runtime, zoo, threads)
         self.model = load_model("ddm" if kind == "ddmp" else kind, runtime, zoo, threads)
-        self.head = load_model("teacher-head", runtime, zoo, threads) if kind == "ddmp" else None
+        # The DDMP flies the head its DDM was trained through (shipped with the DDM), so a retrained
+        # teacher does not silently change it.
+        self.head = load_model("ddm-head", runtime, zoo, threads) if kind == "ddmp" else None
         from skywire.history import HistoryBuffer
 
         self.history = HistoryBuffer(self.model.history_len or 12, FEATURE_DIM)

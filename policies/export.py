@@ -46,6 +46,7 @@ HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
 INPUT_SHAPES: dict[str, dict[str, tuple[int, ...]]] = {
     "teacher": {"state": (STATE_DIM,), "privileged": (PRIV_DIM,)},
     "teacher-head": {"state": (STATE_DIM,), "z": (Z_DIM,)},
+    "ddm-head": {"state": (STATE_DIM,), "z": (Z_DIM,)},
     "detector": {"image": (3, 120, 160)},
     "student-tcn": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
     "student-transformer": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
@@ -197,7 +198,8 @@ def input_shapes_for(name: str, blob: Mapping[str, Any]) -> dict[str, tuple[int,
     if meta_shapes:
         return {k: tuple(int(x) for x in v) for k, v in meta_shapes.items()}
     model = blob.get("model")
-    if isinstance(model, dict) and "history" in model:  # students / DDM: their own history length
+    if isinstance(model, dict) and "history" in model and IO_NAMES.get(name, ((),))[0] == ("history",):
+        # students / DDM: their own history length
         return {"history": (int(model["history"]), STATE_DIM + int(model.get("embed_dim", EMBED_DIM)))}
     if name not in INPUT_SHAPES:
         raise ValueError(f"no input shapes known for {name!r}; add it to policies.export.INPUT_SHAPES")
@@ -217,12 +219,12 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
 
 
 # Which checkpoint each exported artifact comes from (the teacher's head is a second graph of it).
-SOURCES: dict[str, str] = {"teacher": "teacher", "teacher-head": "teacher"}
+SOURCES: dict[str, str] = {"teacher": "teacher", "teacher-head": "teacher", "ddm-head": "ddm"}
 
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
     """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards."""
-    artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "teacher-head"],
+    artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "ddm-head"],
                  "student-tcn": ["detector", "student-tcn"],
                  "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
     return [export_model(a, Path(zoo) / f"{SOURCES.get(a, a)}.pt", out_dir, tol) for a in artifacts]

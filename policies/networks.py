@@ -210,6 +210,13 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         teacher = TeacherPolicy()
         teacher.load_state_dict(blob["state_dict"])
         return TeacherExport(teacher) if name == "teacher" else teacher.head
+    if name == "ddm-head":
+        if "head_state_dict" not in blob:
+            raise ValueError("this DDM checkpoint carries no teacher head (train it with a teacher: "
+                             "`skydodge train ddm --teacher …`)")
+        head = PolicyHead()
+        head.load_state_dict(blob["head_state_dict"])
+        return head
     if name in ("student-tcn", "student-transformer", "ddm"):
         cfg = blob["model"]
         net = HistoryModel(cfg["arch"], cfg["out_dim"], cfg["history"], cfg.get("embed_dim", EMBED_DIM),

@@ -165,10 +165,14 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
               "wall_s": round(time.time() - t0, 1), "final": history[-1], "history": history,
               "data": [str(p) for p in data_paths]}
     meta = {k: v for k, v in result.items() if k != "history"}
-    torch.save({"kind": cfg.kind, "state_dict": model.state_dict(),
-                "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
-                          "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
-                "train_config": cfg.model_dump(mode="json"), "meta": meta}, out_path)
+    blob = {"kind": cfg.kind, "state_dict": model.state_dict(),
+            "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
+                      "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
+            "train_config": cfg.model_dump(mode="json"), "meta": meta}
+    if cfg.kind == "ddm" and teacher is not None:
+        # The DDMP flies this head; it ships with the DDM so that a retrained teacher cannot change it.
+        blob["head_state_dict"] = teacher.head.state_dict()
+    torch.save(blob, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
 
@@ -187,10 +191,10 @@ def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
 class TorchVisionFlyer:
     """A student or DDMP as a DAgger flyer: (state, embedding, episode_start) -> action, in torch."""
 
-    def __init__(self, model: HistoryModel, kind: str, teacher: TeacherPolicy | None = None) -> None:
-        if kind == "ddm" and teacher is None:
-            raise ValueError("a DDMP flyer needs the teacher's head")
-        self.model, self.kind, self.teacher = model, kind, teacher
+    def __init__(self, model: HistoryModel, kind: str, head: torch.nn.Module | None = None) -> None:
+        if kind == "ddm" and head is None:
+            raise ValueError("a DDMP flyer needs a policy head (the one its DDM was trained through)")
+        self.model, self.kind, self.head = model, kind, head
         self.buf = HistoryBuffer(model.history, 13 + 128)
 
     def __call__(self, state: np.ndarray, embedding: np.ndarray, episode_start: bool) -> np.ndarray:
@@ -200,5 +204,5 @@ class TorchVisionFlyer:
         with torch.inference_mode():
             out = self.model(h)
             if self.kind == "ddm":
-                out = self.teacher.head(torch.from_numpy(state[None].astype(np.float32)), out)
+                out = self.head(torch.from_numpy(state[None].astype(np.float32)), out)
         return out.numpy()[0]

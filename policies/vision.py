@@ -82,8 +82,9 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
     detector = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True)).eval()
     flyer = None
     if ddm_path is not None:
-        ddm, _ = load_history_model(ddm_path)
-        flyer = TorchVisionFlyer(ddm, "ddm", teacher)
+        ddm, blob = load_history_model(ddm_path)
+        head = build_exportable("ddm-head", blob).eval() if "head_state_dict" in blob else teacher.head
+        flyer = TorchVisionFlyer(ddm, "ddm", head)
     return collect_policy_data(WorldConfig.model_validate(world_json), teacher, detector, n_steps, out_path,
                                seed=seed, flyer=flyer, beta=beta, progress=progress)
 

@@ -21,4 +21,6 @@ IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # history (B, k, 13 + 128) -> z (B, 8); the teacher's head then maps (state, z) to the action
     "ddm": (("history",), ("z",)),
     "teacher-head": (("state", "z"), ("action",)),
+    # the DDMP's head: the teacher head the DDM was trained through, shipped inside ddm.pt
+    "ddm-head": (("state", "z"), ("action",)),
 }

@@ -212,7 +212,7 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
     teacher = None
-    if kind == "ddm" and cfg.action_weight > 0:
+    if kind == "ddm":  # its head scores ẑ in training and ships with the DDM (the DDMP flies it)
         from policies.teacher import load_teacher
 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
@@ -248,7 +248,8 @@ def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: i
 
 @train.command("ddm")
 @click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Teacher whose frozen head scores ẑ in action space (default: shipped zoo).")
+              help="Teacher whose frozen head scores ẑ in action space and ships inside the DDM as the "
+                   "DDMP's head (default: shipped zoo).")
 @lambda f: _apply(_history_options, f)
 def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str, epochs: int | None,
                   init: str | None, overrides: tuple[str, ...], progress: bool) -> None:

@@ -9,7 +9,7 @@ summary: |
   (confidence, cx, cy, w, h of current gate, next gate, two projectiles). Trained from scratch on
   frames labelled from sim ground truth.
 commands:
-  - "skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt   # step 1-2: frames, detector"
+  - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # step 1-2: frames, detector"
   - "skydodge train detector --data runs/vision/detector_frames --out runs/vision/detector.pt --epochs 30   # the same step alone"
   - "cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo"
 data: "16,000 frames rendered in the PyBullet world while flying the teacher (80 %) and the scripted controller (20 %) with per-episode rotor noise, 40 % of episodes started mid-course; 10 % held out (runs/vision/detector_frames)"

@@ -5,7 +5,7 @@ summary: |
   teacher's action on all pipeline data (teacher unrolls and the DAgger rounds' DDMP-visited states,
   every step labelled by the teacher).
 commands:
-  - "skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt"
+  - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt"
   - "cp runs/vision/student-tcn.pt runs/vision/detector.pt policies/zoo/ && skydodge export --policy student-tcn --out policies/zoo"
 data: "all 290,000 steps of the pipeline (teacher round 0 and 7 DAgger rounds, every step labelled by the teacher; see ddm.md); 5 % of episodes held out"
 wall_time: "498 s (4 epochs) on 2 CPU cores, after the shared data and detector (ddm.md)"

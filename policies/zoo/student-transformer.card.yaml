@@ -5,7 +5,7 @@ summary: |
   teacher's action on all pipeline data (teacher unrolls and the DAgger rounds' DDMP-visited states,
   every step labelled by the teacher).
 commands:
-  - "skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt"
+  - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt"
   - "cp runs/vision/student-transformer.pt runs/vision/detector.pt policies/zoo/ && skydodge export --policy student-transformer --out policies/zoo"
 data: "all 290,000 steps of the pipeline (teacher round 0 and 7 DAgger rounds, every step labelled by the teacher; see ddm.md); 5 % of episodes held out"
 wall_time: "1,096 s (4 epochs) on 2 CPU cores, after the shared data and detector (ddm.md)"
@@ -22,3 +22,8 @@ reports:
   "Training report (student-transformer.report.json)": student-transformer.report.json
 notes: |
   Passes 0.85 gates per episode (paper 1.1 / 1.3); misses the ≥ 3.0 target. Crashes: tilt 91, gate frames 81, missed gates 37 of 212 episodes.
+  Tried and not kept: the DDM's recipe of a longer fine-tune at a higher lr (`skydodge train student
+  --arch transformer --init runs/vision/student-transformer.pt <rounds 0-7> --epochs 6 --set lr=5e-4`,
+  834 s): validation action MSE 0.080 → 0.056, but 0.90 / 0.59 gates (torch runtime), with 193 of
+  228 episodes ending on a gate frame: imitating the action directly does not gain from the lower loss
+  the way the DDM (through the teacher's head) did.

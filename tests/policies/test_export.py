@@ -77,7 +77,7 @@ def test_unknown_names_are_rejected(tmp_path):
         export_module(nn.Linear(2, 2), "nope", tmp_path, {"x": (2,)})
 
 
-SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transformer", "ddm"]
+SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transformer", "ddm", "ddm-head"]
 
 
 @pytest.mark.slow

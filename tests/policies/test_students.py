@@ -51,3 +51,20 @@ def test_ddm_training_lowers_its_validation_losses(tmp_path, teacher, action_wei
         assert "val_action_mse" not in last
     model, blob = load_history_model(tmp_path / "m.pt")
     assert blob["model"]["history"] == 4 and model.history == 4
+
+
+def test_a_ddm_ships_the_head_it_was_trained_through(tmp_path, teacher):
+    from policies.networks import build_exportable
+
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    cfg = StudentTrainConfig(kind="ddm", history=4, epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "m.pt", cfg, progress=False, teacher=teacher)
+    _, blob = load_history_model(tmp_path / "m.pt")
+    head = build_exportable("ddm-head", blob)
+    s, z = torch.randn(5, 13), torch.randn(5, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(head(s, z), teacher.head(s, z), rtol=0, atol=0)
+    train_history_model([data], tmp_path / "n.pt", cfg.model_copy(update={"action_weight": 0.0}), progress=False)
+    _, bare = load_history_model(tmp_path / "n.pt")
+    with pytest.raises(ValueError, match="no teacher head"):
+        build_exportable("ddm-head", bare)
