@@ -37,15 +37,20 @@ clean:
 .PHONY: train-teacher train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
-	cp runs/teacher/teacher.pt policies/zoo/teacher.pt
+	$(BIN)/skydodge train teacher --phase 3 --init runs/teacher/phase3.zip --set 'gamma=[0.99,0.99,0.95]' --steps 6000000 --out runs/teacher_fast95
+	cp runs/teacher_fast95/teacher.pt policies/zoo/teacher.pt && cp runs/teacher_fast95/summary.json policies/zoo/teacher_speed_summary.json
 	$(BIN)/skydodge export --policy teacher --out policies/zoo
 
+VISION_DATA = $(foreach r,0 1 2 3 4 5 6 7,--data runs/vision/policy_round$(r).npz)
+# The vision models imitate the curriculum teacher (before its speed fine-tune); the DDM ships its head.
+VISION_TEACHER = runs/teacher/teacher.pt
 train-vision: setup
-	$(BIN)/skydodge train vision --out runs/vision --teacher policies/zoo/teacher.pt
+	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
 	cp runs/vision/detector.json policies/zoo/detector.report.json
-	$(BIN)/skydodge train ddm --init runs/vision/ddm_round7.pt $$(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$$r.npz; done) --epochs 3 --set lr=5e-4 --out runs/vision/ddm_ft.pt
-	cp runs/vision/ddm_ft.pt policies/zoo/ddm.pt && cp runs/vision/ddm_ft.json policies/zoo/ddm.report.json
+	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_round7.pt $(VISION_DATA) --epochs 3 --set lr=5e-4 --out runs/vision/ddm_ft.pt
+	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft.pt $(VISION_DATA) --epochs 9 --set lr=5e-4 --out runs/vision/ddm_ft2.pt
+	cp runs/vision/ddm_ft2.pt policies/zoo/ddm.pt && cp runs/vision/ddm_ft2.json policies/zoo/ddm.report.json
 	for m in student-tcn student-transformer; do cp runs/vision/$$m.json policies/zoo/$$m.report.json; done
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
