@@ -224,19 +224,46 @@ def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:
     return out, "random-init (no trained teacher found)"
 
 
+def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[str, dict[str, float]]:
+    """Each onboard onnx graph on its own, back to back in this process (1 thread, batch 1, random
+    inputs): p50/p99 ms. Set beside the in-flight tick, it shows what the loop around the graphs costs."""
+    import numpy as np
+
+    from companion.runtime import OnnxModel
+    from policies.export import INPUT_SHAPES, random_inputs
+
+    out = {}
+    rng = np.random.default_rng(0)
+    for name in names:
+        model = OnnxModel(zoo / f"{name}.onnx")
+        feed = random_inputs(INPUT_SHAPES[name], 1, rng)
+        for _ in range(50):
+            model(**feed)
+        d = []
+        for _ in range(n):
+            t = time.perf_counter()
+            model(**feed)
+            d.append(time.perf_counter() - t)
+        ms = np.asarray(d) * 1e3
+        out[name] = {"p50": round(float(np.percentile(ms, 50)), 4), "p99": round(float(np.percentile(ms, 99)), 4)}
+    return out
+
+
 def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str, Any]:
     """Lockstep throughput with and without the camera, companion tick latency and memory per runtime.
 
     The real-time factors fly the teacher (no perception). ``tick_ms`` and ``companion_rss_mb`` are
     measured on the DDMP when the zoo ships it (one tick = detector on the camera frame + DDM +
     teacher head), else on the teacher; ``tick_policy`` says which. A tick is compute only: the wait
-    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``.
+    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``graph_ms_onnx``
+    times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
         cfg = EvalConfig(layouts=1, seconds=seconds, seed_base=0, projectiles=True)
         vision = all((z / f"{n}.onnx").is_file() and (z / f"{n}.pt").is_file() for n in ("detector", "ddm"))
         tick_policy = "ddmp" if vision else "teacher"
+        graphs = graph_latency_ms(z, ("detector", "ddm", "ddm-head") if vision else ("teacher",))
         runs = {
             "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx"),
             "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam"),
@@ -258,6 +285,7 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
         "frame_wait_ms": {rt: {k: comp(rt).get("frame_wait_ms", {}).get(k) for k in ("p50", "p99")}
                           for rt in ("torch", "onnx")},
         "tick_policy": tick_policy,
+        "graph_ms_onnx": graphs,
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
         "sim_seconds": seconds,
         "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},
