@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from skywire.models import IO_NAMES
+from skywire.models import IO_NAMES, checkpoint_of
 
 log = logging.getLogger(__name__)
 
@@ -36,8 +36,7 @@ class OnnxModel:
     """An onnxruntime session with named float32 inputs/outputs, single-threaded by default.
 
     ``batch`` fixes the graphs' dynamic batch axis (onboard, one sample per tick: 1), so that
-    onnxruntime folds the shape arithmetic away at load time (the detector runs ~30 % fewer nodes);
-    ``None`` keeps it dynamic.
+    onnxruntime folds the shape arithmetic away at load time; ``None`` keeps it dynamic.
     """
 
     def __init__(self, path: Path, threads: int = 1, batch: int | None = 1) -> None:
@@ -94,8 +93,7 @@ def load_model(name: str, runtime: str = "onnx", zoo: Path | None = None, thread
     zoo = zoo or default_zoo()
     if runtime == "onnx":
         return OnnxModel(zoo / f"{name}.onnx", threads)
-    pt_name = {"teacher-head": "teacher", "ddm-head": "ddm"}.get(name, name)
-    return TorchModel(zoo / f"{pt_name}.pt", name, threads)
+    return TorchModel(zoo / f"{checkpoint_of(name)}.pt", name, threads)
 
 
 class TeacherRuntime:

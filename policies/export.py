@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable
-from skywire.models import IO_NAMES, ONNX_OPSET
+from skywire.models import IO_NAMES, ONNX_OPSET, checkpoint_of
 
 log = logging.getLogger(__name__)
 
@@ -218,8 +218,6 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
     return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_card=extra)
 
 
-# Which checkpoint each exported artifact comes from (the teacher's head is a second graph of it).
-SOURCES: dict[str, str] = {"teacher": "teacher", "teacher-head": "teacher", "ddm-head": "ddm"}
 
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
@@ -227,4 +225,4 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
     artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "ddm-head"],
                  "student-tcn": ["detector", "student-tcn"],
                  "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
-    return [export_model(a, Path(zoo) / f"{SOURCES.get(a, a)}.pt", out_dir, tol) for a in artifacts]
+    return [export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol) for a in artifacts]

@@ -89,10 +89,10 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
                                seed=seed, flyer=flyer, beta=beta, progress=progress)
 
 
-def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path: Path, n_steps: int,
+def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path, detector_path: Path, n_steps: int,
                      out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
                      progress: bool = True) -> dict:
-    """Render a policy dataset with ``cfg.workers`` processes (one seed each); merge into ``out_path``.
+    """Render a policy dataset with ``workers`` processes (one seed each); merge into ``out_path``.
 
     Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
     """
@@ -102,10 +102,10 @@ def collect_parallel(cfg: VisionConfig, teacher_path: str | Path, detector_path:
 
     from policies.students import load_policy_data
 
-    n = min(cfg.workers, n_steps)
+    n = min(workers, n_steps)
     shares = [n_steps // n + (i < n_steps % n) for i in range(n)]
     parts = [out_path.with_name(f"{out_path.stem}.part{i}.npz") for i in range(n)]
-    args = [(cfg.world.model_dump(mode="json"), str(teacher_path), str(detector_path),
+    args = [(world.model_dump(mode="json"), str(teacher_path), str(detector_path),
              None if ddm_path is None else str(ddm_path), shares[i], str(parts[i]), seed * 1000 + i, beta,
              progress and i == 0) for i in range(n)]
     if n == 1:
@@ -155,7 +155,7 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         train_detector(frames_dir, det_path, cfg.detector, progress=progress)
     data = [out / "policy_round0.npz"]
     if _step(data[0], "policy data round 0 (teacher flies)"):
-        collect_parallel(cfg, teacher_path, det_path, cfg.round0_steps, data[0], seed=cfg.seed + 100,
+        collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.round0_steps, data[0], seed=cfg.seed + 100,
                          progress=progress)
 
     def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
@@ -170,8 +170,8 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         d = out / f"policy_round{r}.npz"
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
             beta = cfg.dagger_beta[min(r - 1, len(cfg.dagger_beta) - 1)]
-            collect_parallel(cfg, teacher_path, det_path, cfg.dagger_steps, d, seed=cfg.seed + 100 + r,
-                             ddm_path=ddm_path, beta=beta, progress=progress)
+            collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.dagger_steps, d,
+                             seed=cfg.seed + 100 + r, ddm_path=ddm_path, beta=beta, progress=progress)
         data.append(d)
         nxt = out / f"ddm_round{r}.pt"
         if _step(nxt, f"DDM round {r}"):
@@ -216,14 +216,13 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     out.mkdir(parents=True, exist_ok=True)
     (out / "dagger_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
     teacher, _ = load_teacher(teacher_path)
-    vcfg = VisionConfig(workers=cfg.workers, world=cfg.world)
     all_data = [Path(d) for d in data]
     current = Path(ddm_path)
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
-            collect_parallel(vcfg, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
+            collect_parallel(cfg.world, cfg.workers, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
                              ddm_path=current, beta=cfg.beta, progress=progress)
         all_data.append(d)
         nxt = out / f"ddm_{r}.pt"

@@ -24,3 +24,10 @@ IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # the DDMP's head: the teacher head the DDM was trained through, shipped inside ddm.pt
     "ddm-head": (("state", "z"), ("action",)),
 }
+
+# artifact -> the checkpoint (``<name>.pt``) it is built from, where that is not its own name
+CHECKPOINT_OF: dict[str, str] = {"teacher-head": "teacher", "ddm-head": "ddm"}
+
+
+def checkpoint_of(artifact: str) -> str:
+    return CHECKPOINT_OF.get(artifact, artifact)

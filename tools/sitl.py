@@ -230,6 +230,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
     import numpy as np
 
     from companion.runtime import OnnxModel
+    from companion.telemetry import TickTimer
     from policies.export import INPUT_SHAPES, random_inputs
 
     out = {}
@@ -239,13 +240,13 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
         feed = random_inputs(INPUT_SHAPES[name], 1, rng)
         for _ in range(50):
             model(**feed)
-        d = []
+        timer = TickTimer()
         for _ in range(n):
             t = time.perf_counter()
             model(**feed)
-            d.append(time.perf_counter() - t)
-        ms = np.asarray(d) * 1e3
-        out[name] = {"p50": round(float(np.percentile(ms, 50)), 4), "p99": round(float(np.percentile(ms, 99)), 4)}
+            timer.add(time.perf_counter() - t)
+        s = timer.summary_ms(skip_first=0)
+        out[name] = {"p50": s["p50"], "p99": s["p99"]}
     return out
 
 

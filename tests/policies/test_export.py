@@ -84,10 +84,11 @@ SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transf
 @pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_path):
     from companion.runtime import default_zoo
-    from policies.export import SOURCES, input_shapes_for, random_inputs
+    from policies.export import input_shapes_for, random_inputs
+    from skywire.models import checkpoint_of
 
     zoo = default_zoo()
-    pt = zoo / f"{SOURCES.get(name, name)}.pt"
+    pt = zoo / f"{checkpoint_of(name)}.pt"
     if not pt.exists():
         pytest.fail(f"shipped checkpoint missing: {pt}")
     card = export_model(name, pt, tmp_path)
