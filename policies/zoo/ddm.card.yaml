@@ -40,6 +40,7 @@ notes: |
   dagger --ddm runs/vision/ddm_ft2.pt …`): at lr 2.5e-4 (3 epochs per round) the next DDMP's own
   flights fell from 2.75 to 1.67 gates per episode; at lr 6.25e-5 (2 epochs) they stayed at 2.73,
   then 2.44 (runs/dagger/policy_*.json); a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the
-  head needs ẑ without lag; 3 more epochs from this DDM (lr 1.25e-4, action-space weight 3) on these
+  head needs ẑ without lag; 3 more epochs from this DDM (`skydodge train ddm --init runs/vision/ddm_ft2.pt
+  <rounds 0-7> --data runs/dagger/policy_{1,2,3}.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3`) on these
   steps plus those 3 DAgger rounds (360,000 steps): 3.02 / 2.64 gates, no gain beyond the noise. Crashes (with projectiles, 131 episodes): tilt 41, gate frames 36,
   missed gates 16, projectile 1; success 37.

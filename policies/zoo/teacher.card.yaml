@@ -15,7 +15,7 @@ data: "none: on-policy simulation, 4 M + 12 M + 24 M environment steps (1024 env
 wall_time: "31 min (1,857 s) on 2 CPU cores for the curriculum: phase 1 177 s, phase 2 550 s, phase 3 1,129 s (teacher_summary.json); the fine-tune 852 s (teacher_speed_summary.json), but it shared the cores with a test run for about 10 of those minutes: alone it runs at ≈ 23,000 steps/s, ≈ 4.5 min"
 facts:
   - "phases: 1 hover (4 M steps, γ 0.99), 2 navigate (12 M, γ 0.99, R_passed 100, R_crashed 5, λ_dist 10), 3 evade + navigate (24 M, γ 0.98, R_crashed 50, R_projectile 2)"
-  - "speed fine-tune: phase 3's rewards and settings, γ 0.98 → 0.95, 6 M steps from the curriculum's phase-3 weights; time to gate 1.55 / 1.50 s → 1.41 / 1.36 s, gates 5.00 / 5.00 → 4.97 / 5.00 (γ 0.96 gave 1.44 / 1.42 s, 4.91 / 4.99 gates), gate in view 72 % → 71 %"
+  - "speed fine-tune: phase 3's rewards and settings, γ 0.98 → 0.95, 6 M steps from the curriculum's phase-3 weights; time to gate 1.55 / 1.50 s → 1.41 / 1.36 s, gates 5.00 / 5.00 → 4.97 / 5.00 (the same command with gamma=[0.99,0.99,0.96], scored with `skydodge eval --policy teacher --zoo DIR`, gave 1.44 / 1.42 s, 4.91 / 4.99 gates), gate in view 72 % → 71 %"
   - "the vision models (detector data, DDM, students) were trained with the curriculum teacher (runs/teacher/teacher.pt, before this fine-tune); the DDMP flies that teacher's head, which ships inside ddm.pt (ddm-head.onnx), so this fine-tune does not change the DDMP"
   - "over MAVLink (`skydodge fly --policy teacher --layouts 20 --seconds 30 [--no-projectiles] --json`): 4.91 / 5.00 gates, 1.40 / 1.36 s, real-time factor 10.9× / 10.1×"
   - "curves: teacher_curves.png (curriculum), teacher_speed_curves.png (fine-tune); per-rollout log: teacher_log.csv"
