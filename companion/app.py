@@ -197,6 +197,20 @@ class Companion:
         return self._pk_hb(*self._hb_static, self._mode_armed if armed else self._mode_disarmed, 0,
                            self._state_critical if self.failsafe.active else self._state_active, 3)
 
+    def _recv(self, timeout_s: float) -> list[Any]:
+        """The link's next messages; with ``spin_s`` it polls (busy) that long before it blocks."""
+        spin = min(self.cfg.spin_s, timeout_s)
+        if spin > 0.0:
+            end = time.perf_counter() + spin
+            while True:
+                msgs = self.link.recv(0.0)
+                if msgs:
+                    return msgs
+                if time.perf_counter() >= end:
+                    break
+            timeout_s -= spin
+        return self.link.recv(timeout_s)
+
     # --- the loop -------------------------------------------------------------------------------------------------
     def run(self) -> int:
         cfg, link = self.cfg, self.link
@@ -210,7 +224,7 @@ class Companion:
                 now = time.monotonic()
                 starved = now - last_imu > cfg.imu_timeout_s
                 wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
-                msgs = link.recv(min(wait, cfg.heartbeat_period_s))
+                msgs = self._recv(min(wait, cfg.heartbeat_period_s))
                 out = b"".join(self.handle(m) for m in msgs)
                 now = time.monotonic()
                 if self.samples != seen:
@@ -251,6 +265,7 @@ class Companion:
             "episodes": self.episodes, "commands": self.commands_sent,
             "events": dict(self.events), "tick_ms": self.timer.summary_ms(),
             "frame_wait_ms": self.frame_wait.summary_ms(),
+            "stage_ms": self.policy.stage_ms() if hasattr(self.policy, "stage_ms") else {},
             "failsafe": {"entries": self.failsafe.entries, "by_reason": self.failsafe.by_reason},
             "bad_data": link.bad_data if link else 0, "framing": link.framing_stats() if link else {},
             "messages_in": link.messages_in if link else 0,

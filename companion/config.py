@@ -35,6 +35,8 @@ class CompanionConfig(BaseModel):
     camera_max_age_s: float = Field(0.1, gt=0.0, description="sim time: oldest frame a vision policy may use")
     failsafe: Literal["cut", "hover"] = Field("cut", description="cut: disarm, rotors off; hover: hover command")
     failsafe_period_s: float = Field(0.02, gt=0.0, description="resend the safe command this often while starved")
+    spin_s: float = Field(0.0, ge=0.0, le=1.0, description="poll the link (busy) this long before blocking on it: "
+                          "a core kept awake for a lower, steadier tick latency; 0 blocks at once")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(191, ge=0, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")

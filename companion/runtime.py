@@ -11,6 +11,7 @@ runs; ``"torch"`` loads the ``.pt`` state dicts into :mod:`policies.networks` mo
 from __future__ import annotations
 
 import logging
+import time
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -146,9 +147,14 @@ class VisionRuntime:
         # The DDMP flies the head its DDM was trained through (shipped with the DDM), so a retrained
         # teacher does not silently change it.
         self.head = load_model("ddm-head", runtime, zoo, threads) if kind == "ddmp" else None
+        from companion.telemetry import TickTimer
         from skywire.history import HistoryBuffer
 
         self.history = HistoryBuffer(self.model.history_len or 12, FEATURE_DIM)
+        # Per-stage compute of each act() (s): where a control tick's time goes.
+        self.stages = {"image": TickTimer(), "detector": TickTimer(), "model": TickTimer()}
+        if self.head is not None:
+            self.stages["head"] = TickTimer()
 
     def reset(self) -> None:
         self.history.reset()
@@ -156,15 +162,31 @@ class VisionRuntime:
     def embed(self, frame: Any) -> np.ndarray:
         return self.detector(image=image_tensor(frame))["embedding"][0]
 
+    def stage_ms(self) -> dict[str, dict[str, float | int]]:
+        """p50/p99/max ms of each stage of act(): frame to tensor, detector, history model, head."""
+        return {k: t.summary_ms() for k, t in self.stages.items()}
+
     def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: Any | None) -> np.ndarray:
         if frame is None:
             raise ValueError(f"{self.kind} needs a camera frame every tick")
-        feats = np.concatenate([np.asarray(state, np.float32), self.embed(frame)])
-        hist = self.history.push(feats)[None]
+        st, clock = self.stages, time.perf_counter
+        t0 = clock()
+        image = image_tensor(frame)
+        t1 = clock()
+        emb = self.detector(image=image)["embedding"][0]
+        t2 = clock()
+        state32 = np.asarray(state, np.float32)
+        hist = self.history.push(np.concatenate([state32, emb]))[None]
+        out = self.model(history=hist)
+        t3 = clock()
+        st["image"].add(t1 - t0)
+        st["detector"].add(t2 - t1)
+        st["model"].add(t3 - t2)
         if self.head is None:
-            return np.clip(self.model(history=hist)["action"][0], -1.0, 1.0)
-        z = self.model(history=hist)["z"]
-        return np.clip(self.head(state=np.asarray(state, np.float32)[None], z=z)["action"][0], -1.0, 1.0)
+            return np.clip(out["action"][0], -1.0, 1.0)
+        action = self.head(state=state32[None], z=out["z"])["action"][0]
+        st["head"].add(clock() - t3)
+        return np.clip(action, -1.0, 1.0)
 
 
 VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")  # camera + IMU only

@@ -90,6 +90,8 @@ class BridgeConfig(BaseModel):
     connect_timeout_s: float = Field(60.0, gt=0.0, description="wait this long for the companion to connect")
     companion_timeout_s: float = Field(2.0, gt=0.0, description="companion silence (wall time) that ends the run")
     resend_after_s: float = Field(0.25, gt=0.0, description="lockstep: resend an unanswered sample after this long")
+    spin_s: float = Field(0.001, ge=0.0, le=1.0, description="lockstep: poll (busy) this long for the answer before "
+                          "blocking on the socket; a core kept awake for a shorter round trip. 0 blocks at once")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     linger_s: float = Field(2.0, ge=0.0, description="after the run, wait this long for the companion to hang up")
     layouts: int = Field(1, ge=1, le=10_000)
@@ -337,9 +339,20 @@ class SitlBridge:
             return self._pk_heartbeat(*self._hb_fields)
         return b""
 
-    def _read(self, timeout: float) -> list[mv.Frame]:
-        """Frames that arrive within ``timeout`` (wall); raises when the companion has hung up."""
-        ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
+    def _read(self, timeout: float, spin_s: float = 0.0) -> list[mv.Frame]:
+        """Frames that arrive within ``timeout`` (wall), polling the first ``spin_s`` of it;
+        raises when the companion has hung up."""
+        timeout = max(0.0, timeout)
+        spin = min(spin_s, timeout)
+        ready: list = []
+        if spin > 0.0:
+            end = time.perf_counter() + spin
+            sel = select.select
+            while not ready and time.perf_counter() < end:
+                ready = sel([self._sock], [], [], 0.0)[0]
+            timeout -= spin
+        if not ready:
+            ready = select.select([self._sock], [], [], timeout)[0]
         if not ready:
             return []
         try:
@@ -487,7 +500,7 @@ class SitlBridge:
                         resend = now + cfg.resend_after_s
                         st.resent_samples += 1
                         self._send(sample)
-                    frames = self._read(min(left, resend - now))
+                    frames = self._read(min(left, resend - now), cfg.spin_s)
                     if frames:
                         got = self._take_commands(frames, t_usec)
                 st.wait_s += time.perf_counter() - w0
@@ -592,7 +605,7 @@ class SitlBridge:
             "layouts": self.cfg.layouts, "seconds_per_layout": self.cfg.seconds, "seed_base": self.cfg.seed_base,
             "projectiles": self.cfg.projectiles, "n_gates": self.world.course.n_gates,
             "error": self.error,
-            "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3)},
+            "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3), "spin_s": self.cfg.spin_s},
         }
 
 

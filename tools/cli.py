@@ -347,6 +347,9 @@ def _fly_policy_choices() -> list[str]:
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=None, help="JPEG camera frames (default raw).")
 @click.option("--realtime", is_flag=True, help="Pace to the wall clock instead of lockstep.")
 @click.option("--companion-timeout", default=2.0, show_default=True, help="Companion silence (s) that ends the run.")
+@click.option("--spin", "spin_s", default=0.001, show_default=True, type=click.FloatRange(0.0, 1.0),
+              help="Lockstep: poll (busy) this many seconds for each answer before blocking on the socket "
+                   "(0: block at once).")
 @click.option("--connect-timeout", default=60.0, show_default=True, help="Wait this long for the companion (s).")
 @click.option("--signing-key", default=None, help="MAVLink 2 signing key: 64 hex characters or a file.")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write onboard + chase video (.mp4).")
@@ -357,8 +360,9 @@ def _fly_policy_choices() -> list[str]:
 @_world_options
 def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int, host: str, port: int,
              camera: bool, camera_port: int, jpeg_quality: int | None, realtime: bool, companion_timeout: float,
-             connect_timeout: float, signing_key: str | None, record: str | None, results_json: str | None,
-             ready_file: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+             spin_s: float, connect_timeout: float, signing_key: str | None, record: str | None,
+             results_json: str | None, ready_file: str | None, as_json: bool, config_path: str | None,
+             overrides: tuple[str, ...]) -> None:
     """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
     from simbridge.bridge import BridgeConfig, serve
     from simbridge.config import WorldConfig
@@ -369,7 +373,8 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
     world = load_config(WorldConfig, config_path, overrides)
     cfg = build_config(BridgeConfig, {
         "host": host, "port": port, "camera": camera, "camera_port": camera_port, "camera_jpeg_quality": jpeg_quality,
-        "realtime": realtime, "companion_timeout_s": companion_timeout, "connect_timeout_s": connect_timeout,
+        "realtime": realtime, "companion_timeout_s": companion_timeout, "spin_s": spin_s,
+        "connect_timeout_s": connect_timeout,
         "layouts": layouts, "seconds": seconds, "seed_base": seed_base, "projectiles": projectiles,
         "signing_key": signing_key, "record": record})
     try:
@@ -432,12 +437,16 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 @click.option("--port", default=0, show_default=True, help="MAVLink TCP port (0: a free one).")
 @click.option("--signing-key", default=None, help="Sign the link (MAVLink 2): 64 hex characters or a file.")
 @click.option("--tlog", type=click.Path(dir_okay=False), default=None, help="The companion writes a .tlog here.")
+@click.option("--spin", "spin_s", default=0.001, show_default=True, type=click.FloatRange(0.0, 1.0),
+              help="Both processes poll (busy) this many seconds for the other's message before blocking: "
+                   "a shorter lockstep round trip for two cores kept awake; 0 blocks at once.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 @_world_options
 @click.pass_context
 def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int,
             seconds: float, seed_base: int, camera: bool, record: str | None, port: int, signing_key: str | None,
-            tlog: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+            tlog: str | None, spin_s: float, as_json: bool, config_path: str | None,
+            overrides: tuple[str, ...]) -> None:
     """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
     from policies.evaluate import EvalConfig, format_table
     from skywire.config import build_config
@@ -447,7 +456,7 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
                                     "projectiles": projectiles})
     try:
         res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides, camera=camera,
-                  record=record, signing_key=signing_key, port=port, tlog=tlog,
+                  record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s,
                   verbose=ctx.find_root().params.get("verbose", 0))
     except SitlError as exc:
         click.echo(f"fly failed: {exc}", err=True)

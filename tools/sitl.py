@@ -101,11 +101,12 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         config_path: str | None = None, overrides: tuple[str, ...] = (), camera: bool = False,
         record: str | None = None, signing_key: str | None = None, port: int = 0, tlog: str | None = None,
         companion_timeout_s: float = 5.0, timeout_s: float | None = None, workdir: str | Path | None = None,
-        verbose: int = 0, companion_overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+        verbose: int = 0, companion_overrides: tuple[str, ...] = (), spin_s: float = 0.001) -> dict[str, Any]:
     """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
 
-    Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError`
-    when either side fails (with both processes' log tails).
+    ``spin_s`` > 0 makes both processes poll that long for the other's message before blocking
+    (bridge ``--spin``, companion ``spin_s``). Returns :func:`policies.evaluate.evaluate`'s dict
+    (plus ``wire``); raises :class:`SitlError` when either side fails (with both processes' log tails).
     """
     from simbridge.config import WorldConfig
     from skywire.config import load_config
@@ -114,7 +115,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     camera = camera or policy in VISION_POLICIES  # a vision policy flies on the camera stream
     world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
     # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
-    companion_overrides = (f"thrust_to_weight={world.airframe.thrust_to_weight}",) + tuple(companion_overrides)
+    companion_overrides = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={spin_s}") + tuple(
+        companion_overrides)
     tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if workdir is None else None
     wd = Path(tmp.name if tmp is not None else workdir)
     wd.mkdir(parents=True, exist_ok=True)
@@ -135,7 +137,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
         "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(results),
         "--ready-file", str(ready), "--companion-timeout", str(companion_timeout_s),
-        "--camera" if camera else "--no-camera"] + key_args
+        "--camera" if camera else "--no-camera", "--spin", str(spin_s)] + key_args
     if record:
         sitl_cmd += ["--record", str(record)]
     if config_path:
@@ -253,10 +255,13 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
 def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str, Any]:
     """Lockstep throughput with and without the camera, companion tick latency and memory per runtime.
 
-    The real-time factors fly the teacher (no perception). ``tick_ms`` and ``companion_rss_mb`` are
+    The real-time factors fly the teacher (no perception), both processes polling 1 ms for each
+    other's message before they block (:func:`fly`'s ``spin_s``); ``realtime_factor_no_spin`` is the
+    same flight with both blocking at once. ``tick_ms`` and ``companion_rss_mb`` are
     measured on the DDMP when the zoo ships it (one tick = detector on the camera frame + DDM +
     teacher head), else on the teacher; ``tick_policy`` says which. A tick is compute only: the wait
-    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``graph_ms_onnx``
+    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``tick_stages_ms``
+    splits a vision tick into its stages (frame to tensor, detector, DDM, head); ``graph_ms_onnx``
     times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
@@ -267,6 +272,7 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
         graphs = graph_latency_ms(z, ("detector", "ddm", "ddm-head") if vision else ("teacher",))
         runs = {
             "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx"),
+            "teacher_onnx_no_spin": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_block", spin_s=0.0),
             "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam"),
             "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx"),
             "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch"),
@@ -280,15 +286,19 @@ def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str
 
     return {
         "realtime_factor": rf("teacher_onnx"),
+        "realtime_factor_no_spin": rf("teacher_onnx_no_spin"),
         "realtime_factor_camera": rf("teacher_onnx_camera"),
         "realtime_factor_vision": rf("onnx") if vision else None,
         "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in ("torch", "onnx")},
         "frame_wait_ms": {rt: {k: comp(rt).get("frame_wait_ms", {}).get(k) for k in ("p50", "p99")}
                           for rt in ("torch", "onnx")},
         "tick_policy": tick_policy,
+        "tick_stages_ms": {rt: {k: {q: v.get(q) for q in ("p50", "p99")}
+                                for k, v in comp(rt).get("stage_ms", {}).items()} for rt in ("torch", "onnx")},
         "graph_ms_onnx": graphs,
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
         "sim_seconds": seconds,
+        "spin_s": runs["teacher_onnx"]["wire"]["bridge"].get("spin_s"),
         "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},
         "episodes": {name: runs[name]["episodes"] for name in runs},
         "gates_passed_mean": {name: runs[name]["gates_passed_mean"] for name in runs},

@@ -276,3 +276,35 @@ def test_flight_controller_messages_decode_like_sitl():
     state, why = dec.state(sample, np.zeros(4), 50_000)
     assert why == "" and sample.tick
     np.testing.assert_allclose(state[:9], [-2.0, 1.0, 0.0, 0.1, -0.2, -0.3, 0.0, 0.0, np.pi / 2], atol=1e-6)
+
+
+class PollLink(SilentLink):
+    """A link whose message arrives at the ``ready_at``-th call to recv; records the timeouts asked for."""
+
+    def __init__(self, msgs, ready_at):
+        super().__init__(msgs)
+        self.timeouts, self.ready_at = [], ready_at
+
+    def recv(self, timeout):
+        self.timeouts.append(timeout)
+        if len(self.timeouts) >= self.ready_at and self.queue:
+            return [self.queue.pop(0)]
+        return []
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.5])
+def test_spin_polls_before_it_blocks(spin_s):
+    link = PollLink(_msgs(0, episode=True)[:1], ready_at=3)
+    comp = Companion(CompanionConfig(spin_s=spin_s), policy=FakePolicy(), link=link)
+    msgs = comp._recv(1.0)
+    if spin_s:
+        assert len(msgs) == 1 and link.timeouts == [0.0, 0.0, 0.0]  # found while polling, never blocked
+    else:
+        assert msgs == [] and link.timeouts == [1.0]  # blocks at once
+
+
+def test_spin_gives_up_after_its_budget_and_blocks_for_the_rest():
+    link = PollLink([], ready_at=1)
+    comp = Companion(CompanionConfig(spin_s=0.01), policy=FakePolicy(), link=link)
+    assert comp._recv(0.5) == []
+    assert set(link.timeouts[:-1]) == {0.0} and link.timeouts[-1] == pytest.approx(0.49)

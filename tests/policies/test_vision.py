@@ -85,3 +85,17 @@ def test_scripted_policy_is_privileged_and_vision_policies_are_not():
     for name in FLOORS:
         p = make_policy(name, "onnx")
         assert not p.privileged and p.needs_camera
+
+
+def test_vision_runtime_times_each_stage_of_its_tick():
+    from companion.runtime import make_policy
+
+    _require("detector.onnx")
+    policy = make_policy("ddmp", "onnx")
+    state = np.zeros(13, np.float32)
+    frame = np.random.default_rng(0).integers(0, 255, (120, 160, 3), dtype=np.uint8)
+    for _ in range(5):
+        policy.act(state, None, frame)
+    stages = policy.stage_ms()
+    assert set(stages) == {"image", "detector", "model", "head"}
+    assert all(s["n"] == 4 and 0.0 < s["p50"] <= s["max"] for s in stages.values())  # first act is warm-up

@@ -48,14 +48,15 @@ def stop(*procs):
             p.wait(5)
 
 
-def test_fly_over_tcp_matches_in_process_eval(teacher_zoo):
+@pytest.mark.parametrize("spin_s", [0.0, 0.001], ids=["blocking", "polling"])
+def test_fly_over_tcp_matches_in_process_eval(teacher_zoo, spin_s):
     from companion.runtime import make_policy
     from policies.evaluate import EvalConfig, evaluate
     from simbridge.config import WorldConfig
     from tools.sitl import fly
 
     cfg = EvalConfig(layouts=2, seconds=2.0, seed_base=3)
-    wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo)
+    wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo, spin_s=spin_s)
     local = evaluate(make_policy("teacher", "onnx", teacher_zoo), WorldConfig(), cfg)
     for k in ("episodes", "gates_passed_mean", "crash_causes", "projectiles_encountered_mean"):
         assert wire[k] == local[k], k
@@ -65,6 +66,7 @@ def test_fly_over_tcp_matches_in_process_eval(teacher_zoo):
     assert br["stale_commands"] == br["parser"]["garbage_bytes"] == 0
     assert comp["failsafe"]["entries"] == 0 and comp["exit_reason"] == "run end"
     assert comp["events"]["episode_end"] == wire["episodes"]
+    assert br["spin_s"] == spin_s
 
 
 def test_other_rates_and_airframe_travel_to_the_companion(teacher_zoo):

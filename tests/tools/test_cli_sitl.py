@@ -85,7 +85,8 @@ def test_bench_sitl_json(teacher_zoo):
     res = CliRunner().invoke(main, ["bench", "sitl", "--seconds", "0.5", "--zoo", str(teacher_zoo), "--json"])
     assert res.exit_code == 0, res.output
     data = json.loads(res.output)
-    assert data["realtime_factor"] > 0 and data["realtime_factor_camera"] > 0
+    assert data["realtime_factor"] > 0 and data["realtime_factor_camera"] > 0 and data["realtime_factor_no_spin"] > 0
+    assert data["spin_s"] == 0.001
     for rt in ("torch", "onnx"):
         assert data["tick_ms"][rt]["p50"] > 0 and data["tick_ms"][rt]["p99"] >= data["tick_ms"][rt]["p50"]
         assert data["companion_rss_mb"][rt] > 0
