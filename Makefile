@@ -26,6 +26,7 @@ test: setup
 
 bench: setup
 	$(BIN)/skydodge bench env --json
+	$(BIN)/skydodge bench sitl --json
 
 lint: setup
 	$(BIN)/ruff check .

@@ -173,9 +173,14 @@ def quat_enu_flu_to_ned_frd(q_enu_flu_xyzw: np.ndarray) -> np.ndarray:
     return matrix_to_quat(R_NED_ENU @ quat_to_matrix(q_enu_flu_xyzw) @ R_FLU_FRD)
 
 
+def matrix_enu_flu_of_ned_frd(q_ned_frd_xyzw: np.ndarray) -> np.ndarray:
+    """Rotation matrix ENU<-FLU (sim) of an attitude quaternion NED<-FRD (MAVLink, ``[x, y, z, w]``)."""
+    return R_NED_ENU.T @ quat_to_matrix(q_ned_frd_xyzw) @ R_FLU_FRD
+
+
 def quat_ned_frd_to_enu_flu(q_ned_frd_xyzw: np.ndarray) -> np.ndarray:
     """Attitude NED<-FRD (MAVLink) to ENU<-FLU (sim), both ``[x, y, z, w]``."""
-    return matrix_to_quat(R_NED_ENU.T @ quat_to_matrix(q_ned_frd_xyzw) @ R_FLU_FRD)
+    return matrix_to_quat(matrix_enu_flu_of_ned_frd(q_ned_frd_xyzw))
 
 
 def specific_force_flu(accel_world_enu_m_s2: np.ndarray, q_enu_flu_xyzw: np.ndarray) -> np.ndarray:

@@ -524,7 +524,8 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
 
 
 @bench.command("sitl")
-@click.option("--seconds", default=10.0, show_default=True, help="Simulated seconds per measured flight.")
+@click.option("--seconds", default=30.0, show_default=True,
+              help="Simulated seconds per measured flight (30 s: 720 control ticks for the p99).")
 @click.option("--zoo", type=click.Path(file_okay=False), default=None,
               help="Weights folder (default: shipped zoo; a random teacher when it has none).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")

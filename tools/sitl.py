@@ -252,7 +252,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
     return out
 
 
-def bench_sitl(seconds: float = 10.0, zoo: str | Path | None = None) -> dict[str, Any]:
+def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str, Any]:
     """Lockstep throughput with and without the camera, companion tick latency and memory per runtime.
 
     The real-time factors fly the teacher (no perception), both processes polling 1 ms for each

@@ -36,6 +36,7 @@ def test_quaternion_roundtrips():
     np.testing.assert_allclose(F.quat_to_matrix(F.matrix_to_quat(m)), m, atol=1e-12)
     back = F.quat_ned_frd_to_enu_flu(F.quat_enu_flu_to_ned_frd(q))
     np.testing.assert_allclose(F.quat_to_matrix(back), m, atol=1e-12)
+    np.testing.assert_allclose(F.matrix_enu_flu_of_ned_frd(F.quat_enu_flu_to_ned_frd(q)), m, atol=1e-12)
     rpy = rng.uniform([-3, -1.5, -3], [3, 1.5, 3], (50, 3))
     np.testing.assert_allclose(F.quat_to_rpy(F.rpy_to_quat(rpy)), rpy, atol=1e-9)
 
