@@ -177,6 +177,41 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     return result
 
 
+def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[str, Any]:
+    """A uniform "model soup": the element-wise mean of the weights of fine-tunes of one model.
+
+    The checkpoints must share kind, architecture and (for DDMs) the head they were trained through;
+    the soup keeps that head and the first checkpoint's configuration. Averaging only makes sense for
+    fine-tunes from a common ancestor (one loss basin); the caller has to score the result.
+    """
+    if len(paths) < 2:
+        raise ValueError(f"a soup needs at least two checkpoints, got {len(paths)}")
+    blobs = [torch.load(p, map_location="cpu", weights_only=True) for p in paths]
+    first = blobs[0]
+    for p, b in zip(paths, blobs):
+        if b.get("kind") not in KINDS:
+            raise ValueError(f"{p} is not a student/DDM checkpoint (kind={b.get('kind')!r})")
+        if b["kind"] != first["kind"] or b["model"] != first["model"]:
+            raise ValueError(f"{p} ({b['kind']}, {b['model']}) does not match {paths[0]} "
+                             f"({first['kind']}, {first['model']})")
+        if b["state_dict"].keys() != first["state_dict"].keys() or any(
+                b["state_dict"][k].shape != v.shape for k, v in first["state_dict"].items()):
+            raise ValueError(f"{p}: weights differ in names or shapes from {paths[0]}")
+        heads = ("head_state_dict" in b, "head_state_dict" in first)
+        if heads[0] != heads[1] or heads[0] and any(
+                not torch.equal(b["head_state_dict"][k], v) for k, v in first["head_state_dict"].items()):
+            raise ValueError(f"{p} was trained through another policy head than {paths[0]}")
+    state = {k: (sum(b["state_dict"][k].double() for b in blobs) / len(blobs)).to(v.dtype)
+             for k, v in first["state_dict"].items()}
+    meta = {"soup_of": [str(p) for p in paths], "ingredients": [b.get("meta", {}) for b in blobs]}
+    blob = dict(first, state_dict=state, meta=meta)
+    torch.save(blob, out_path)
+    result = {"kind": first["kind"], "soup_of": meta["soup_of"]}
+    Path(out_path).with_suffix(".json").write_text(json.dumps(result | {"ingredients": meta["ingredients"]},
+                                                              indent=2))
+    return result
+
+
 def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if blob.get("kind") not in KINDS:

@@ -257,6 +257,19 @@ def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str
     _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path)
 
 
+@train.command("soup")
+@click.argument("checkpoints", nargs=-1, required=True, type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt.")
+def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
+    """Average the weights of fine-tunes of one student/DDM (a uniform model soup); score it after."""
+    from policies.students import average_checkpoints
+
+    try:
+        _echo_json(average_checkpoints(list(checkpoints), out_path))
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+
+
 @train.command("vision")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
 @click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None)

@@ -84,3 +84,23 @@ def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
     assert (tmp_path / "dg" / "ddm_2.pt").stat().st_mtime_ns == before
     r = CliRunner().invoke(main, args[:-1] + ["--set", "bogus=1"])
     assert r.exit_code != 0 and "bogus" in r.output
+
+
+def test_soup_averages_the_weights_of_fine_tunes_and_refuses_mismatches(vision_run, tmp_path):
+    import torch
+
+    out, _ = vision_run
+    a, b = out / "ddm_round0.pt", out / "ddm_round1.pt"
+    res = CliRunner().invoke(main, ["train", "soup", str(a), str(b), "--out", str(tmp_path / "soup.pt")])
+    assert res.exit_code == 0, res.output
+    soup = torch.load(tmp_path / "soup.pt", weights_only=True)
+    ba, bb = (torch.load(p, weights_only=True) for p in (a, b))
+    for k, v in soup["state_dict"].items():
+        torch.testing.assert_close(v, (ba["state_dict"][k] + bb["state_dict"][k]) / 2)
+    assert soup["kind"] == "ddm" and soup["meta"]["soup_of"] == [str(a), str(b)]
+    assert all(torch.equal(v, ba["head_state_dict"][k]) for k, v in soup["head_state_dict"].items())
+    tcn = out / "student-tcn.pt"
+    bad = CliRunner().invoke(main, ["train", "soup", str(a), str(tcn), "--out", str(tmp_path / "x.pt")])
+    assert bad.exit_code == 2 and "does not match" in bad.output and not (tmp_path / "x.pt").exists()
+    one = CliRunner().invoke(main, ["train", "soup", str(a), "--out", str(tmp_path / "y.pt")])
+    assert one.exit_code == 2 and "at least two" in one.output
