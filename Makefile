@@ -34,7 +34,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
 
-# Retrain every shipped model from scratch (about 2.5 h on 2 CPU cores), export, score, write cards.
+# Retrain every shipped model from scratch (about 4.5 h on 2 CPU cores), export, score, write cards.
 .PHONY: train-teacher train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
@@ -45,13 +45,23 @@ train-teacher: setup
 VISION_DATA = $(foreach r,0 1 2 3 4 5 6 7,--data runs/vision/policy_round$(r).npz)
 # The vision models imitate the curriculum teacher (before its speed fine-tune); the DDM ships its head.
 VISION_TEACHER = runs/teacher/teacher.pt
+DAGGER_DATA = $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --data runs/dagger_lr25e-5_try/policy_2.npz
+DDM_SOUP = runs/vision/ddm_ft2.pt runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
 	cp runs/vision/detector.json policies/zoo/detector.report.json
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_round7.pt $(VISION_DATA) --epochs 3 --set lr=5e-4 --out runs/vision/ddm_ft.pt
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft.pt $(VISION_DATA) --epochs 9 --set lr=5e-4 --out runs/vision/ddm_ft2.pt
-	cp runs/vision/ddm_ft2.pt policies/zoo/ddm.pt && cp runs/vision/ddm_ft2.json policies/zoo/ddm.report.json
+	# More DAgger data flown by ddm_ft2: 3 gentle rounds; a branch at lr 2.5e-4 (its round-2 data kept); one 300k-step round
+	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher $(VISION_TEACHER) $(VISION_DATA) --set rounds=3 --out runs/dagger
+	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher $(VISION_TEACHER) $(VISION_DATA) --set rounds=2 --set lr=2.5e-4 --set epochs=3 --out runs/dagger_lr25e-5_try
+	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher $(VISION_TEACHER) $(DAGGER_DATA) --set rounds=1 --set steps=300000 --set epochs=6 --set lr=2.5e-4 --set seed=300 --out runs/dagger_big
+	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --epochs 3 --set lr=1.25e-4 --set action_weight=3 --out runs/vision/ddm_ft3.pt
+	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --out runs/vision/ddm_ft4.pt
+	# The shipped DDM: the weight average of the fine-tunes of ddm_ft2 (a uniform model soup)
+	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
+	cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/ddm_soup.json policies/zoo/ddm.report.json
 	for m in student-tcn student-transformer; do cp runs/vision/$$m.json policies/zoo/$$m.report.json; done
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done

@@ -1,46 +1,99 @@
-title: "ddm — Drone Dynamics Module (Transformer on 12 steps of [s_t ⊕ embedding] → ẑ ∈ R^8); DDMP = teacher head on (s_t, ẑ)"
-summary: |
-  The Drone Dynamics Module reads the last k = 12 control steps (0.5 s at 24 Hz) of the drone state
-  s_t (13) and the frozen detector's 128-d frame embedding, and predicts the teacher's privileged
-  latent z_t. The DDMP flies the teacher's frozen policy head on (s_t, ẑ_t): camera and IMU only.
-  The teacher is the curriculum teacher (runs/teacher/teacher.pt, before the shipped teacher's
+title: ddm — Drone Dynamics Module (Transformer on 12 steps of [s_t ⊕ embedding] → ẑ ∈ R^8); DDMP = teacher head on (s_t, ẑ)
+summary: 'The Drone Dynamics Module reads the last k = 12 control steps (0.5 s at 24 Hz) of the drone state
+
+  s_t (13) and the frozen detector''s 128-d frame embedding, and predicts the teacher''s privileged
+
+  latent z_t. The DDMP flies the teacher''s frozen policy head on (s_t, ẑ_t): camera and IMU only.
+
+  The teacher is the curriculum teacher (runs/teacher/teacher.pt, before the shipped teacher''s
+
   speed fine-tune); its head ships inside ddm.pt and is exported as ddm-head.onnx.
+
   Trained by MSE to z_t on teacher unrolls, then DAgger rounds in which the DDMP flies and the
+
   teacher labels the states it visits.
+
+  The shipped weights are a uniform model soup: the element-wise mean of the weights of four
+
+  fine-tunes of one DDM (ddm_ft2 and three fine-tunes of it), made by `skydodge train soup`.
+
+  '
 commands:
-  - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # frames, detector, data, DDM, DAgger, students"
-  - "skydodge train ddm --init runs/vision/ddm_round7.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 3 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft.pt   # fine-tune on all rounds"
-  - "skydodge train ddm --init runs/vision/ddm_ft.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 9 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft2.pt   # longer fine-tune (lr halves every 3 epochs)"
-  - "cp runs/vision/ddm_ft2.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo"
-data: "290,000 control steps: 80,000 with the teacher flying (439 episodes, 4.96 gates each), then 7 DAgger rounds × 30,000 steps with the DDMP flying and the teacher labelling (teacher-action probability 0.5, 0.25, 0.1, 0, 0, 0, 0; the DDMP's own episodes passed 0.21, 0.31, 0.27, 1.59, 0.84, 1.07, 0.69 gates); 5 % of episodes held out"
-wall_time: "DDM 63 min in all (round 0: 10 epochs, 494 s; rounds 1-7: 2 fine-tune epochs each, 114-259 s; fine-tunes: 3 epochs, 498 s, then 9 epochs, 1,505 s); data rendering ≈ 21 min with 2 worker processes; whole pipeline ≈ 2 h on 2 CPU cores, partly shared with other jobs"
+- 'skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # frames, detector, data, DDM, DAgger, students'
+- 'skydodge train ddm --init runs/vision/ddm_round7.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 3 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft.pt   #
+  fine-tune on all rounds'
+- 'skydodge train ddm --init runs/vision/ddm_ft.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 9 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft2.pt   #
+  longer fine-tune (lr halves every 3 epochs)'
+- 'skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher runs/teacher/teacher.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --set rounds=3 --out runs/dagger   #
+  3 gentle DAgger rounds (lr 6.25e-5, 2 epochs)'
+- 'skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher runs/teacher/teacher.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --set rounds=2 --set lr=2.5e-4 --set
+  epochs=3 --out runs/dagger_lr25e-5_try   # a branch at lr 2.5e-4; its round-2 data are kept'
+- 'skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher runs/teacher/teacher.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --data runs/dagger/policy_1.npz --data
+  runs/dagger/policy_2.npz --data runs/dagger/policy_3.npz --data runs/dagger_lr25e-5_try/policy_2.npz --set rounds=1 --set steps=300000 --set epochs=6 --set lr=2.5e-4 --set seed=300 --out runs/dagger_big   #
+  300,000 steps flown by ddm_ft2, then 6 epochs on all 710,000'
+- skydodge train ddm --init runs/vision/ddm_ft2.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --data runs/dagger/policy_1.npz --data runs/dagger/policy_2.npz --data
+  runs/dagger/policy_3.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft3.pt
+- skydodge train ddm --init runs/vision/ddm_ft2.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --data runs/dagger/policy_1.npz --data runs/dagger/policy_2.npz --data
+  runs/dagger/policy_3.npz --data runs/dagger_lr25e-5_try/policy_2.npz --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --teacher runs/teacher/teacher.pt
+  --out runs/vision/ddm_ft4.pt
+- skydodge train soup runs/vision/ddm_ft2.pt runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt --out runs/vision/ddm_soup.pt
+- cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
+data: '710,000 control steps: 80,000 with the teacher flying (439 episodes, 4.96 gates each), then 7 DAgger rounds × 30,000 steps with the DDMP flying and the teacher labelling (teacher-action probability
+  0.5, 0.25, 0.1, 0, 0, 0, 0; the DDMP''s own episodes passed 0.21, 0.31, 0.27, 1.59, 0.84, 1.07, 0.69 gates): the 290,000 steps ddm_ft2 was trained on; then 4 DAgger rounds × 30,000 flown by ddm_ft2 and
+  its fine-tunes (2.75, 2.73, 2.44, 1.67 gates per episode) and one of 300,000 flown by ddm_ft2 (2,383 episodes, 2.87 gates each); 5 % of episodes held out'
+wall_time: 'DDM ≈ 2.6 h in all on 2 CPU cores (round 0: 10 epochs, 494 s; rounds 1-7: 2 epochs each, 114-259 s; ddm_ft 498 s; ddm_ft2 1,505 s; ddm_ft3 502 s; runs/dagger_big 2,110 s of training after 21
+  min of rendering; ddm_ft4 987 s; the soup: seconds); data rendering ≈ 21 min for the first 290,000 steps, ≈ 35 min for the 420,000 more, with 2 worker processes; whole pipeline ≈ 4.5 h on 2 CPU cores,
+  partly shared with other jobs'
 facts:
-  - "AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every third of the epochs, batch 512; loss = MSE(ẑ, z) + 1.0 · MSE(clip(head(s, ẑ)), clip(head(s, z)))"
-  - "fine-tunes on all 290,000 steps after the last DAgger round: 3 epochs from lr 5e-4 halving every epoch (validation z MSE 0.084 → 0.077; DDMP 1.35 / 1.20 → 1.86 / 1.58 gates), then 9 epochs from lr 5e-4 halving every 3 (validation z MSE 0.074, action-space MSE 0.051, training loss 0.064; DDMP → 2.73 / 2.94 gates; ddm.report.json)"
-  - "run to run spread: the same weights on the torch runtime score 2.67 / 2.49 gates (success 28 % / 22 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these 20 layouts are noise"
-eval_command: |
-  Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
+- AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every third of the epochs, batch 512; loss = MSE(ẑ, z) + 1.0 · MSE(clip(head(s, ẑ)), clip(head(s, z)))
+- 'fine-tunes on all 290,000 steps after the last DAgger round: 3 epochs from lr 5e-4 halving every epoch (validation z MSE 0.084 → 0.077; DDMP 1.35 / 1.20 → 1.86 / 1.58 gates), then 9 epochs from lr 5e-4
+  halving every 3 (ddm_ft2: validation z MSE 0.074, action-space MSE 0.051; DDMP 2.73 / 2.94 gates)'
+- 'soup ingredients (validation sets differ with the data): ddm_ft2; ddm_ft3 (val z MSE 0.056, action 0.033 on its 380,000 steps; 3.02 / 2.64 gates alone); runs/dagger_big/ddm_1 (val z MSE 0.085, action
+  0.045 on 710,000 steps; 2.97 / 2.46 alone); ddm_ft4 (val z MSE 0.081, action 0.040); ddm.report.json lists each one''s training summary'
+- 'choosing the soup on held-out layouts (seeds 1000-1019, with / without projectiles): ddm_ft2 2.92 / 2.57 gates, soup of ddm_ft2 + ddm_ft3 + dagger_big 3.55 / 3.11, + ddm_ft4 3.30 / 3.55, + the two gentle
+  DAgger DDMs instead 3.08 / 2.91; seeds 2000-2019: soup of three 3.23 / 3.40, of four 3.40 / 3.29'
+- 'run to run spread: the same weights on the torch runtime score 3.36 / 3.46 gates (success 47 % / 45 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
+  20 layouts are noise'
+eval_command: 'Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
+
   (PyBullet engine with the camera, onnxruntime; targets ≥ 3.5 gates with projectiles, ≥ 4.0 without,
+
   time to gate ≤ 1.6 s; paper: 1.3 and 1.3 gates).
+
+  '
 evals:
-  "with projectiles": ddmp.eval.projectiles.json
-  "without projectiles": ddmp.eval.no_projectiles.json
+  with projectiles: ddmp.eval.projectiles.json
+  without projectiles: ddmp.eval.no_projectiles.json
 reports:
-  "Training report of the final fine-tune (ddm.report.json)": ddm.report.json
-notes: |
-  Misses its gate targets (≥ 3.5 / ≥ 4.0) though it doubles the paper's DDMP (1.3 / 1.3); time to gate
-  (1.60 / 1.54 s) meets its target (≤ 1.6 s) just. The teacher it imitates flies bang-bang (rotor
-  commands jump between the limits from step to step), and the DDMP's errors compound: after round 0
-  (z MSE 0.02 on the teacher's own states) its flights with the teacher's action on half the steps
-  lasted 41 steps (1.7 s) on average (runs/vision/policy_round1.json); DAgger brought its own flights
-  to about 1 gate. What lifted it most was training longer at a higher learning rate on the
-  aggregated data: the per-round fine-tunes (2 epochs at lr 1e-4) under-fitted (training loss ≈
-  validation loss), the two fine-tunes above went 1.35 → 1.86 → 2.73 gates with projectiles.
-  Tried and not kept (same 290,000 steps): more DAgger rounds flown by this DDM (`skydodge train
-  dagger --ddm runs/vision/ddm_ft2.pt …`): at lr 2.5e-4 (3 epochs per round) the next DDMP's own
-  flights fell from 2.75 to 1.67 gates per episode; at lr 6.25e-5 (2 epochs) they stayed at 2.73,
-  then 2.44 (runs/dagger/policy_*.json); a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the
-  head needs ẑ without lag; 3 more epochs from this DDM (`skydodge train ddm --init runs/vision/ddm_ft2.pt
-  <rounds 0-7> --data runs/dagger/policy_{1,2,3}.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3`) on these
-  steps plus those 3 DAgger rounds (360,000 steps): 3.02 / 2.64 gates, no gain beyond the noise. Crashes (with projectiles, 131 episodes): tilt 41, gate frames 36,
-  missed gates 16, projectile 1; success 37.
+  The soup and its ingredients (ddm.report.json): ddm.report.json
+notes: 'Misses its gate targets (≥ 3.5 / ≥ 4.0): 3.46 with projectiles is within the noise of 3.5, 3.57
+
+  without is short of 4.0; time to gate (1.57 / 1.54 s) meets its target (≤ 1.6 s). It flies 2.7× the
+
+  paper''s DDMP (1.3 / 1.3 gates). The teacher it imitates flies bang-bang (rotor commands jump
+
+  between the limits from step to step), and the DDMP''s errors compound: after round 0 (z MSE 0.02
+
+  on the teacher''s own states) its flights with the teacher''s action on half the steps lasted 41
+
+  steps (1.7 s) on average (runs/vision/policy_round1.json); DAgger brought its own flights to about
+
+  1 gate. What lifted it: training longer at a higher learning rate on the aggregated data (1.35 →
+
+  1.86 → 2.73 gates with projectiles), then averaging the weights of fine-tunes that alone were no
+
+  better than their parent (2.73 → 3.46). More DAgger rounds on their own did not help: the DDMP''s
+
+  own flights went 2.75 → 1.67 gates per episode at lr 2.5e-4 (3 epochs per round) and 2.73 → 2.44
+
+  at lr 6.25e-5 (2 epochs), runs/dagger*/policy_*.json; their data are in the soup''s fine-tunes.
+
+  Also tried: a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the head needs ẑ without lag;
+
+  int8 dynamic quantisation of ddm.onnx (faster tick): z error against the teacher 0.022 → 0.041 on
+
+  training states, not flown. Crashes (with projectiles, 114 episodes): tilt 45, gate frames 8,
+
+  missed gates 8; success 53.
+
+  '
