@@ -116,8 +116,11 @@ def test_fly_leaves_no_orphans_when_interrupted(teacher_zoo, sig):
     import sys
     import time
 
+    # SIGINT as a terminal's Ctrl-C finds it: a test run started in the background without job control
+    # inherits SIGINT ignored (POSIX shells), and Python keeps it ignored.
     fly = subprocess.Popen([sys.executable, "-m", "tools.cli", "fly", "--zoo", str(teacher_zoo), "--layouts", "1",
-                            "--seconds", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                            "--seconds", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         t0 = time.monotonic()
         while len(kids := _children(fly.pid)) < 2:  # sitl and companion both started
