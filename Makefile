@@ -46,7 +46,7 @@ VISION_DATA = $(foreach r,0 1 2 3 4 5 6 7,--data runs/vision/policy_round$(r).np
 # The vision models imitate the curriculum teacher (before its speed fine-tune); the DDM ships its head.
 VISION_TEACHER = runs/teacher/teacher.pt
 DAGGER_DATA = $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --data runs/dagger_lr25e-5_try/policy_2.npz
-DDM_SOUP = runs/vision/ddm_ft2.pt runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt
+DDM_SOUP = runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
@@ -59,7 +59,7 @@ train-vision: setup
 	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher $(VISION_TEACHER) $(DAGGER_DATA) --set rounds=1 --set steps=300000 --set epochs=6 --set lr=2.5e-4 --set seed=300 --out runs/dagger_big
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --epochs 3 --set lr=1.25e-4 --set action_weight=3 --out runs/vision/ddm_ft3.pt
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --out runs/vision/ddm_ft4.pt
-	# The shipped DDM: the weight average of the fine-tunes of ddm_ft2 (a uniform model soup)
+	# The shipped DDM: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup)
 	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
 	cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/ddm_soup.json policies/zoo/ddm.report.json
 	for m in student-tcn student-transformer; do cp runs/vision/$$m.json policies/zoo/$$m.report.json; done

@@ -13,9 +13,9 @@ summary: 'The Drone Dynamics Module reads the last k = 12 control steps (0.5 s a
 
   teacher labels the states it visits.
 
-  The shipped weights are a uniform model soup: the element-wise mean of the weights of four
+  The shipped weights are a uniform model soup: the element-wise mean of the weights of three
 
-  fine-tunes of one DDM (ddm_ft2 and three fine-tunes of it), made by `skydodge train soup`.
+  fine-tunes of one DDM (ddm_ft2), made by `skydodge train soup`.
 
   '
 commands:
@@ -36,7 +36,7 @@ commands:
 - skydodge train ddm --init runs/vision/ddm_ft2.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --data runs/dagger/policy_1.npz --data runs/dagger/policy_2.npz --data
   runs/dagger/policy_3.npz --data runs/dagger_lr25e-5_try/policy_2.npz --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --teacher runs/teacher/teacher.pt
   --out runs/vision/ddm_ft4.pt
-- skydodge train soup runs/vision/ddm_ft2.pt runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt --out runs/vision/ddm_soup.pt
+- skydodge train soup runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt --out runs/vision/ddm_soup.pt
 - cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
 data: '710,000 control steps: 80,000 with the teacher flying (439 episodes, 4.96 gates each), then 7 DAgger rounds × 30,000 steps with the DDMP flying and the teacher labelling (teacher-action probability
   0.5, 0.25, 0.1, 0, 0, 0, 0; the DDMP''s own episodes passed 0.21, 0.31, 0.27, 1.59, 0.84, 1.07, 0.69 gates): the 290,000 steps ddm_ft2 was trained on; then 4 DAgger rounds × 30,000 flown by ddm_ft2 and
@@ -50,9 +50,9 @@ facts:
   halving every 3 (ddm_ft2: validation z MSE 0.074, action-space MSE 0.051; DDMP 2.73 / 2.94 gates)'
 - 'soup ingredients (validation sets differ with the data): ddm_ft2; ddm_ft3 (val z MSE 0.056, action 0.033 on its 380,000 steps; 3.02 / 2.64 gates alone); runs/dagger_big/ddm_1 (val z MSE 0.085, action
   0.045 on 710,000 steps; 2.97 / 2.46 alone); ddm_ft4 (val z MSE 0.081, action 0.040); ddm.report.json lists each one''s training summary'
-- 'choosing the soup on held-out layouts (seeds 1000-1019, with / without projectiles): ddm_ft2 2.92 / 2.57 gates, soup of ddm_ft2 + ddm_ft3 + dagger_big 3.55 / 3.11, + ddm_ft4 3.30 / 3.55, + the two gentle
-  DAgger DDMs instead 3.08 / 2.91; seeds 2000-2019: soup of three 3.23 / 3.40, of four 3.40 / 3.29'
-- 'run to run spread: the same weights on the torch runtime score 3.36 / 3.46 gates (success 47 % / 45 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
+- 'choosing the soup on held-out layouts (with / without projectiles; seeds 1000-1019, then 2000-2019): ddm_ft2 alone 2.92 / 2.57; ddm_ft2 + ddm_ft3 + dagger_big 3.55 / 3.11, 3.23 / 3.40; + ddm_ft4 3.30
+  / 3.55, 3.40 / 3.29; ddm_ft3 + dagger_big + ddm_ft4 (shipped) 3.70 / 3.40, 3.71 / 3.33; ddm_ft2 + ddm_ft3 + dagger_big + the two gentle DAgger DDMs 3.08 / 2.91 (first set only)'
+- 'run to run spread: the same weights on the torch runtime score 3.54 / 3.30 gates (success 53 % / 46 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
   20 layouts are noise'
 eval_command: 'Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
 
@@ -66,11 +66,11 @@ evals:
   without projectiles: ddmp.eval.no_projectiles.json
 reports:
   The soup and its ingredients (ddm.report.json): ddm.report.json
-notes: 'Misses its gate targets (≥ 3.5 / ≥ 4.0): 3.46 with projectiles is within the noise of 3.5, 3.57
+notes: 'Meets ≥ 3.5 gates with projectiles (3.58, within the noise of it) and time to gate ≤ 1.6 s
 
-  without is short of 4.0; time to gate (1.57 / 1.54 s) meets its target (≤ 1.6 s). It flies 2.7× the
+  (1.56 / 1.52 s); misses ≥ 4.0 gates without projectiles (3.35). It flies 2.6-2.8× the paper''s
 
-  paper''s DDMP (1.3 / 1.3 gates). The teacher it imitates flies bang-bang (rotor commands jump
+  DDMP (1.3 / 1.3 gates). The teacher it imitates flies bang-bang (rotor commands jump
 
   between the limits from step to step), and the DDMP''s errors compound: after round 0 (z MSE 0.02
 
@@ -82,7 +82,7 @@ notes: 'Misses its gate targets (≥ 3.5 / ≥ 4.0): 3.46 with projectiles is wi
 
   1.86 → 2.73 gates with projectiles), then averaging the weights of fine-tunes that alone were no
 
-  better than their parent (2.73 → 3.46). More DAgger rounds on their own did not help: the DDMP''s
+  better than their parent (2.73 → 3.58). More DAgger rounds on their own did not help: the DDMP''s
 
   own flights went 2.75 → 1.67 gates per episode at lr 2.5e-4 (3 epochs per round) and 2.73 → 2.44
 
@@ -92,8 +92,8 @@ notes: 'Misses its gate targets (≥ 3.5 / ≥ 4.0): 3.46 with projectiles is wi
 
   int8 dynamic quantisation of ddm.onnx (faster tick): z error against the teacher 0.022 → 0.041 on
 
-  training states, not flown. Crashes (with projectiles, 114 episodes): tilt 45, gate frames 8,
+  training states, not flown. Crashes (with projectiles, 111 episodes): tilt 33, gate frames 10,
 
-  missed gates 8; success 53.
+  missed gates 5, projectile 1; success 62.
 
   '
