@@ -199,17 +199,7 @@ class Companion:
 
     def _recv(self, timeout_s: float) -> list[Any]:
         """The link's next messages; with ``spin_s`` it polls (busy) that long before it blocks."""
-        spin = min(self.cfg.spin_s, timeout_s)
-        if spin > 0.0:
-            end = time.perf_counter() + spin
-            while True:
-                msgs = self.link.recv(0.0)
-                if msgs:
-                    return msgs
-                if time.perf_counter() >= end:
-                    break
-            timeout_s -= spin
-        return self.link.recv(timeout_s)
+        return mv.poll_then_wait(self.link.recv, timeout_s, self.cfg.spin_s)
 
     # --- the loop -------------------------------------------------------------------------------------------------
     def run(self) -> int:

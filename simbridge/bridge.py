@@ -339,20 +339,9 @@ class SitlBridge:
             return self._pk_heartbeat(*self._hb_fields)
         return b""
 
-    def _read(self, timeout: float, spin_s: float = 0.0) -> list[mv.Frame]:
-        """Frames that arrive within ``timeout`` (wall), polling the first ``spin_s`` of it;
-        raises when the companion has hung up."""
-        timeout = max(0.0, timeout)
-        spin = min(spin_s, timeout)
-        ready: list = []
-        if spin > 0.0:
-            end = time.perf_counter() + spin
-            sel = select.select
-            while not ready and time.perf_counter() < end:
-                ready = sel([self._sock], [], [], 0.0)[0]
-            timeout -= spin
-        if not ready:
-            ready = select.select([self._sock], [], [], timeout)[0]
+    def _read(self, timeout: float) -> list[mv.Frame]:
+        """Frames that arrive within ``timeout`` (wall); raises when the companion has hung up."""
+        ready, _, _ = select.select([self._sock], [], [], max(0.0, timeout))
         if not ready:
             return []
         try:
@@ -500,7 +489,7 @@ class SitlBridge:
                         resend = now + cfg.resend_after_s
                         st.resent_samples += 1
                         self._send(sample)
-                    frames = self._read(min(left, resend - now), cfg.spin_s)
+                    frames = mv.poll_then_wait(self._read, min(left, resend - now), cfg.spin_s)
                     if frames:
                         got = self._take_commands(frames, t_usec)
                 st.wait_s += time.perf_counter() - w0

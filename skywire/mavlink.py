@@ -41,11 +41,12 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cache, lru_cache
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import Any, TypeVar
 
 os.environ.setdefault("MAVLINK20", "1")  # before mavutil is imported anywhere: MAVLink 2 dialect modules
 
@@ -181,6 +182,27 @@ def mavlink_connection(device: str, **kwargs: Any):  # noqa: ANN201 - a pymavlin
 
 
 # --- signing -------------------------------------------------------------------------------------------
+
+_T = TypeVar("_T")
+
+
+def poll_then_wait(recv: Callable[[float], list[_T]], timeout_s: float, spin_s: float) -> list[_T]:
+    """``recv(0.0)`` over and over (busy) for up to ``spin_s`` until it returns something, then
+    ``recv(rest of timeout_s)``: a lockstep peer polling for its answer wakes without the scheduler's
+    delay, at the price of a core kept busy; ``spin_s = 0`` is plain ``recv(timeout_s)``."""
+    timeout_s = max(0.0, timeout_s)
+    spin = min(spin_s, timeout_s)
+    if spin > 0.0:
+        end = time.perf_counter() + spin
+        while True:
+            got = recv(0.0)
+            if got:
+                return got
+            if time.perf_counter() >= end:
+                break
+        timeout_s -= spin
+    return recv(timeout_s)
+
 
 def parse_signing_key(spec: str | bytes | None) -> bytes | None:
     """A 32-byte secret key from 64 hex characters, or from a file holding them (or 32 raw bytes)."""
