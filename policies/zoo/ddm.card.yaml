@@ -1,23 +1,14 @@
 title: ddm — Drone Dynamics Module (Transformer on 12 steps of [s_t ⊕ embedding] → ẑ ∈ R^8); DDMP = teacher head on (s_t, ẑ)
-summary: 'The Drone Dynamics Module reads the last k = 12 control steps (0.5 s at 24 Hz) of the drone state
-
-  s_t (13) and the frozen detector''s 128-d frame embedding, and predicts the teacher''s privileged
-
-  latent z_t. The DDMP flies the teacher''s frozen policy head on (s_t, ẑ_t): camera and IMU only.
-
-  The teacher is the curriculum teacher (runs/teacher/teacher.pt, before the shipped teacher''s
-
+summary: |
+  The Drone Dynamics Module reads the last k = 12 control steps (0.5 s at 24 Hz) of the drone state
+  s_t (13) and the frozen detector's 128-d frame embedding, and predicts the teacher's privileged
+  latent z_t. The DDMP flies the teacher's frozen policy head on (s_t, ẑ_t): camera and IMU only.
+  The teacher is the curriculum teacher (runs/teacher/teacher.pt, before the shipped teacher's
   speed fine-tune); its head ships inside ddm.pt and is exported as ddm-head.onnx.
-
   Trained by MSE to z_t on teacher unrolls, then DAgger rounds in which the DDMP flies and the
-
   teacher labels the states it visits.
-
   The shipped weights are a uniform model soup: the element-wise mean of the weights of three
-
   fine-tunes of one DDM (ddm_ft2), made by `skydodge train soup`.
-
-  '
 commands:
 - 'skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # frames, detector, data, DDM, DAgger, students'
 - 'skydodge train ddm --init runs/vision/ddm_round7.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 3 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft.pt   #
@@ -52,48 +43,32 @@ facts:
   0.045 on 710,000 steps; 2.97 / 2.46 alone); ddm_ft4 (val z MSE 0.081, action 0.040); ddm.report.json lists each one''s training summary'
 - 'choosing the soup on held-out layouts (with / without projectiles; seeds 1000-1019, then 2000-2019): ddm_ft2 alone 2.92 / 2.57; ddm_ft2 + ddm_ft3 + dagger_big 3.55 / 3.11, 3.23 / 3.40; + ddm_ft4 3.30
   / 3.55, 3.40 / 3.29; ddm_ft3 + dagger_big + ddm_ft4 (shipped) 3.70 / 3.40, 3.71 / 3.33; ddm_ft2 + ddm_ft3 + dagger_big + the two gentle DAgger DDMs 3.08 / 2.91 (first set only)'
+- 'the held-out scores come from the same commands as the shipped ones, on a copy of the zoo: `skydodge train soup A.pt B.pt … --out Z/ddm.pt && skydodge export --policy ddmp --zoo Z --out Z && skydodge
+  eval --policy ddmp --runtime onnx --zoo Z --seed-base 1000 [--no-projectiles] --json` (Z a copy of policies/zoo; seed base 2000 for the second set)'
 - 'run to run spread: the same weights on the torch runtime score 3.54 / 3.30 gates (success 53 % / 46 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
   20 layouts are noise'
-eval_command: 'Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
-
+eval_command: |
+  Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
   (PyBullet engine with the camera, onnxruntime; targets ≥ 3.5 gates with projectiles, ≥ 4.0 without,
-
   time to gate ≤ 1.6 s; paper: 1.3 and 1.3 gates).
-
-  '
 evals:
   with projectiles: ddmp.eval.projectiles.json
   without projectiles: ddmp.eval.no_projectiles.json
 reports:
   The soup and its ingredients (ddm.report.json): ddm.report.json
-notes: 'Meets ≥ 3.5 gates with projectiles (3.58, within the noise of it) and time to gate ≤ 1.6 s
-
-  (1.56 / 1.52 s); misses ≥ 4.0 gates without projectiles (3.35). It flies 2.6-2.8× the paper''s
-
+notes: |
+  Meets ≥ 3.5 gates with projectiles (3.58, within the noise of it) and time to gate ≤ 1.6 s
+  (1.56 / 1.52 s); misses ≥ 4.0 gates without projectiles (3.35). It flies 2.6-2.8× the paper's
   DDMP (1.3 / 1.3 gates). The teacher it imitates flies bang-bang (rotor commands jump
-
-  between the limits from step to step), and the DDMP''s errors compound: after round 0 (z MSE 0.02
-
-  on the teacher''s own states) its flights with the teacher''s action on half the steps lasted 41
-
+  between the limits from step to step), and the DDMP's errors compound: after round 0 (z MSE 0.02
+  on the teacher's own states) its flights with the teacher's action on half the steps lasted 41
   steps (1.7 s) on average (runs/vision/policy_round1.json); DAgger brought its own flights to about
-
   1 gate. What lifted it: training longer at a higher learning rate on the aggregated data (1.35 →
-
   1.86 → 2.73 gates with projectiles), then averaging the weights of fine-tunes that alone were no
-
-  better than their parent (2.73 → 3.58). More DAgger rounds on their own did not help: the DDMP''s
-
+  better than their parent (2.73 → 3.58). More DAgger rounds on their own did not help: the DDMP's
   own flights went 2.75 → 1.67 gates per episode at lr 2.5e-4 (3 epochs per round) and 2.73 → 2.44
-
-  at lr 6.25e-5 (2 epochs), runs/dagger*/policy_*.json; their data are in the soup''s fine-tunes.
-
+  at lr 6.25e-5 (2 epochs), runs/dagger*/policy_*.json; their data are in the soup's fine-tunes.
   Also tried: a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the head needs ẑ without lag;
-
-  int8 dynamic quantisation of ddm.onnx (faster tick): z error against the teacher 0.022 → 0.041 on
-
-  training states, not flown. Crashes (with projectiles, 111 episodes): tilt 33, gate frames 10,
-
+  int8 dynamic quantisation of ddm.onnx (faster tick; tried by hand with onnxruntime.quantization):
+  z error against the teacher 0.022 → 0.041 on training states, not flown. Crashes (with projectiles, 111 episodes): tilt 33, gate frames 10,
   missed gates 5, projectile 1; success 62.
-
-  '
