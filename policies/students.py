@@ -77,8 +77,13 @@ def features(data: dict[str, np.ndarray]) -> np.ndarray:
 
 def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg: StudentTrainConfig,
                         init: str | Path | None = None, progress: bool = True,
-                        teacher: TeacherPolicy | None = None) -> dict[str, Any]:
+                        teacher: TeacherPolicy | None = None,
+                        init_encoder: str | Path | None = None) -> dict[str, Any]:
     """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report.
+
+    ``init_encoder`` starts the input scaling and the TCN/Transformer encoder from another history
+    model of the same architecture (e.g. a student from the DDM, whose encoder already reads the
+    embedding history); the readout head starts fresh. ``init`` and ``init_encoder`` exclude each other.
 
     A DDM's loss is the paper's MSE to z plus, with ``cfg.action_weight`` > 0, the same error seen
     through the teacher's frozen head (what the DDMP flies): the head is steep in some directions of
@@ -99,8 +104,12 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     is_val = np.isin(data["episode"], val_eps)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
     model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout)
+    if init is not None and init_encoder is not None:
+        raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
     if init is not None:
         model.load_state_dict(torch.load(init, map_location="cpu", weights_only=True)["state_dict"])
+    if init_encoder is not None:
+        load_encoder(model, init_encoder)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = max(1, round(cfg.epochs * cfg.lr_step_fraction))
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.5)
@@ -164,6 +173,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     result = {"kind": cfg.kind, "samples": len(tr), "val_samples": len(va), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "final": history[-1], "history": history,
               "data": [str(p) for p in data_paths]}
+    if init_encoder is not None:
+        result["init_encoder"] = str(init_encoder)
     meta = {k: v for k, v in result.items() if k != "history"}
     blob = {"kind": cfg.kind, "state_dict": model.state_dict(),
             "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
@@ -175,6 +186,28 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     torch.save(blob, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def load_encoder(model: HistoryModel, path: str | Path) -> list[str]:
+    """Copy the input scaling and encoder weights of the history model at ``path`` into ``model``.
+
+    The source may be of another kind (a DDM into a student) but must share the encoder's
+    architecture, history length and embedding size; returns the names of the copied tensors.
+    """
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    if blob.get("kind") not in KINDS:
+        raise ValueError(f"{path} is not a student/DDM checkpoint (kind={blob.get('kind')!r})")
+    m = blob["model"]
+    want = {"arch": model.arch, "history": model.history, "embed_dim": model.scale.inv_scale.numel() - 13}
+    have = {"arch": m["arch"], "history": m["history"], "embed_dim": m.get("embed_dim", 128)}
+    if have != want:
+        raise ValueError(f"{path}: encoder {have} does not fit this model's {want}")
+    part = {k: v for k, v in blob["state_dict"].items() if k.startswith(("encoder.", "scale."))}
+    missing = [k for k in model.state_dict() if k.startswith(("encoder.", "scale.")) and k not in part]
+    if missing:
+        raise ValueError(f"{path}: encoder weights missing: {missing[:3]}")
+    model.load_state_dict(part, strict=False)
+    return sorted(part)
 
 
 def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[str, Any]:

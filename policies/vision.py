@@ -81,10 +81,12 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
     teacher, _ = load_teacher(teacher_path)
     detector = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True)).eval()
     flyer = None
-    if ddm_path is not None:
-        ddm, blob = load_history_model(ddm_path)
-        head = build_exportable("ddm-head", blob).eval() if "head_state_dict" in blob else teacher.head
-        flyer = TorchVisionFlyer(ddm, "ddm", head)
+    if ddm_path is not None:  # a DDM (its DDMP flies) or a student
+        model, blob = load_history_model(ddm_path)
+        head = None
+        if blob["kind"] == "ddm":
+            head = build_exportable("ddm-head", blob).eval() if "head_state_dict" in blob else teacher.head
+        flyer = TorchVisionFlyer(model, blob["kind"], head)
     return collect_policy_data(WorldConfig.model_validate(world_json), teacher, detector, n_steps, out_path,
                                seed=seed, flyer=flyer, beta=beta, progress=progress)
 
@@ -190,7 +192,7 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
 
 
 class DaggerConfig(BaseModel):
-    """Further DAgger rounds from a given DDM: it flies (no teacher mixing), the teacher labels, fine-tune."""
+    """More DAgger rounds from a given DDM or student: it flies (no teacher mixing), the teacher labels, fine-tune."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
@@ -210,7 +212,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     """Rounds ``1..cfg.rounds`` into ``out_dir`` (``policy_r.npz``, ``ddm_r.pt``; resumable); ``ddm.pt`` = the last.
 
     Each round the current DDMP flies ``cfg.steps`` steps, the teacher labels them, and the DDM is
-    fine-tuned from its current weights on ``data`` plus every round so far.
+    fine-tuned from its current weights on ``data`` plus every round so far. ``ddm_path`` may also be
+    a student checkpoint: then the student flies and is fine-tuned (the files keep the ``ddm`` names).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -218,6 +221,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     teacher, _ = load_teacher(teacher_path)
     all_data = [Path(d) for d in data]
     current = Path(ddm_path)
+    _, start = load_history_model(current)
+    kind = start["kind"]
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"
@@ -227,7 +232,7 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
         all_data.append(d)
         nxt = out / f"ddm_{r}.pt"
         if _step(nxt, f"DDM round {r}"):
-            sc = StudentTrainConfig(kind="ddm", history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r)
+            sc = StudentTrainConfig(kind=kind, history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r)
             train_history_model(all_data, nxt, sc, init=current, progress=progress, teacher=teacher)
         rounds.append({"round": r, "flown_by": str(current),
                        "gates_mean": json.loads(d.with_suffix(".json").read_text())["gates_mean"],
@@ -235,6 +240,7 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
         current = nxt
     shutil.copyfile(current, out / "ddm.pt")
     shutil.copyfile(current.with_suffix(".json"), out / "ddm.json")
-    report = {"start": str(ddm_path), "data": [str(d) for d in data], "rounds": rounds, "ddm": str(out / "ddm.pt")}
+    report = {"start": str(ddm_path), "kind": kind, "data": [str(d) for d in data], "rounds": rounds,
+              "ddm": str(out / "ddm.pt")}
     (out / "dagger_report.json").write_text(json.dumps(report, indent=2))
     return report

@@ -205,7 +205,7 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
 
 def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
                    overrides: tuple[str, ...], progress: bool, arch: str | None = None,
-                   teacher_path: str | None = None) -> None:
+                   teacher_path: str | None = None, init_encoder: str | None = None) -> None:
     from policies.students import StudentTrainConfig, train_history_model
     from skywire.config import load_config
 
@@ -216,7 +216,11 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
         from policies.teacher import load_teacher
 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
-    res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher)
+    try:
+        res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher,
+                                  init_encoder=init_encoder)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
     _echo_json({k: v for k, v in res.items() if k != "history"})
 
 
@@ -226,6 +230,9 @@ _history_options = [
     click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt."),
     click.option("--epochs", type=click.IntRange(min=1), default=None),
     click.option("--init", type=click.Path(exists=True, dir_okay=False), default=None, help="Fine-tune from here."),
+    click.option("--init-encoder", type=click.Path(exists=True, dir_okay=False), default=None,
+                 help="Start the encoder (not the head) from this student/DDM of the same architecture, "
+                      "e.g. a student from the DDM."),
     click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a StudentTrainConfig field."),
     click.option("--progress/--no-progress", default=True, show_default=True),
 ]
@@ -241,9 +248,10 @@ def _apply(options, f):  # noqa: ANN001, ANN202
 @click.option("--arch", type=click.Choice(["tcn", "transformer"]), required=True)
 @lambda f: _apply(_history_options, f)
 def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
-                      overrides: tuple[str, ...], progress: bool) -> None:
+                      init_encoder: str | None, overrides: tuple[str, ...], progress: bool) -> None:
     """Vision student: k-step history of [state ⊕ embedding] -> action, MSE to the teacher."""
-    _train_history(f"student-{arch}", data, out_path, epochs, init, overrides, progress, arch=arch)
+    _train_history(f"student-{arch}", data, out_path, epochs, init, overrides, progress, arch=arch,
+                   init_encoder=init_encoder)
 
 
 @train.command("ddm")
@@ -252,9 +260,10 @@ def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: i
                    "DDMP's head (default: shipped zoo).")
 @lambda f: _apply(_history_options, f)
 def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str, epochs: int | None,
-                  init: str | None, overrides: tuple[str, ...], progress: bool) -> None:
+                  init: str | None, init_encoder: str | None, overrides: tuple[str, ...], progress: bool) -> None:
     """Drone Dynamics Module: history -> the teacher's extrinsics z (DDMP = teacher head on it)."""
-    _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path)
+    _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path,
+                   init_encoder=init_encoder)
 
 
 @train.command("soup")
@@ -288,8 +297,10 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
 
 
 @train.command("dagger")
-@click.option("--ddm", "ddm_path", type=click.Path(exists=True, dir_okay=False), required=True,
-              help="The DDM that flies the first round.")
+@click.option("--ddm", "ddm_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="The DDM whose DDMP flies the first round.")
+@click.option("--student", "student_path", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Or a student that flies (and is fine-tuned) instead.")
 @click.option("--data", multiple=True, type=click.Path(exists=True, dir_okay=False),
               help="Existing policy datasets to train on as well; repeat to combine.")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True)
@@ -302,16 +313,19 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a DaggerConfig field, e.g. --set rounds=4 --set lr=5e-4.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
-def train_dagger_cmd(ddm_path: str, data: tuple[str, ...], out_dir: str, teacher_path: str | None,
-                     detector_path: str | None, config_path: str | None, overrides: tuple[str, ...],
-                     progress: bool) -> None:
-    """More DAgger rounds from a DDM: the DDMP flies, the teacher labels, fine-tune on all data (resumable)."""
+def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple[str, ...], out_dir: str,
+                     teacher_path: str | None, detector_path: str | None, config_path: str | None,
+                     overrides: tuple[str, ...], progress: bool) -> None:
+    """More DAgger rounds from a DDM (or a student): it flies, the teacher labels, fine-tune on all data (resumable)."""
     from policies.vision import DaggerConfig, dagger
     from skywire.config import load_config
 
+    if (ddm_path is None) == (student_path is None):
+        raise click.UsageError("give the model that flies: --ddm or --student (one of them)")
+
     cfg = load_config(DaggerConfig, config_path, overrides)
     _echo_json(dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
-                      ddm_path, list(data), out_dir, progress=progress))
+                      ddm_path or student_path, list(data), out_dir, progress=progress))
 
 
 @main.group()

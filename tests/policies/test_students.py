@@ -68,3 +68,29 @@ def test_a_ddm_ships_the_head_it_was_trained_through(tmp_path, teacher):
     _, bare = load_history_model(tmp_path / "n.pt")
     with pytest.raises(ValueError, match="no teacher head"):
         build_exportable("ddm-head", bare)
+
+
+def test_a_student_can_start_from_the_ddms_encoder_but_not_from_another_architecture(tmp_path, teacher):
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    ddm_cfg = StudentTrainConfig(kind="ddm", history=4, epochs=1, batch_size=32, action_weight=0.0)
+    train_history_model([data], tmp_path / "ddm.pt", ddm_cfg, progress=False)
+    ddm, _ = load_history_model(tmp_path / "ddm.pt")
+    # lr 0: the copied encoder must come out of training exactly as it went in; the head is fresh
+    st_cfg = StudentTrainConfig(kind="student-transformer", history=4, epochs=1, batch_size=32, lr=1e-12,
+                                weight_decay=0.0)
+    res = train_history_model([data], tmp_path / "st.pt", st_cfg, progress=False, init_encoder=tmp_path / "ddm.pt")
+    assert res["init_encoder"] == str(tmp_path / "ddm.pt")
+    student, blob = load_history_model(tmp_path / "st.pt")
+    for k, v in ddm.state_dict().items():
+        if k.startswith("encoder."):
+            torch.testing.assert_close(student.state_dict()[k], v, rtol=0, atol=1e-9)
+    assert student.head[-1].out_features == 4 and blob["kind"] == "student-transformer"
+    with pytest.raises(ValueError, match="does not fit"):
+        train_history_model([data], tmp_path / "tcn.pt", st_cfg.model_copy(update={"kind": "student-tcn"}),
+                            progress=False, init_encoder=tmp_path / "ddm.pt")
+    with pytest.raises(ValueError, match="does not fit"):
+        train_history_model([data], tmp_path / "h6.pt", st_cfg.model_copy(update={"history": 6}),
+                            progress=False, init_encoder=tmp_path / "ddm.pt")
+    with pytest.raises(ValueError, match="not both"):
+        train_history_model([data], tmp_path / "x.pt", st_cfg, progress=False, init=tmp_path / "st.pt",
+                            init_encoder=tmp_path / "ddm.pt")

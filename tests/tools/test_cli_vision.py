@@ -86,6 +86,33 @@ def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
     assert r.exit_code != 0 and "bogus" in r.output
 
 
+def test_a_student_from_the_ddms_encoder_flies_its_own_dagger_round(vision_run, tmp_path, teacher_zoo):
+    import torch
+
+    out, _ = vision_run
+    st = tmp_path / "st.pt"
+    r = CliRunner().invoke(main, ["train", "student", "--arch", "transformer", "--init-encoder", str(out / "ddm.pt"),
+                                  "--data", str(out / "policy_round0.npz"), "--out", str(st), "--epochs", "1",
+                                  "--no-progress"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["init_encoder"] == str(out / "ddm.pt")
+    args = ["train", "dagger", "--student", str(st), "--data", str(out / "policy_round0.npz"),
+            "--out", str(tmp_path / "dg"), "--teacher", str(teacher_zoo / "teacher.pt"),
+            "--detector", str(out / "detector.pt"), "--set", "rounds=1", "--set", "steps=24", "--set", "workers=1",
+            "--set", "epochs=1", "--no-progress"]
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["kind"] == "student-transformer" and rep["rounds"][0]["flown_by"] == str(st)
+    assert torch.load(tmp_path / "dg" / "ddm.pt", weights_only=True)["kind"] == "student-transformer"
+    both = CliRunner().invoke(main, args[:2] + ["--ddm", str(out / "ddm.pt")] + args[2:])
+    assert both.exit_code == 2 and "one of them" in both.output
+    tcn = CliRunner().invoke(main, ["train", "student", "--arch", "tcn", "--init-encoder", str(out / "ddm.pt"),
+                                    "--data", str(out / "policy_round0.npz"), "--out", str(tmp_path / "t.pt"),
+                                    "--no-progress"])
+    assert tcn.exit_code == 2 and "does not fit" in tcn.output
+
+
 def test_soup_averages_the_weights_of_fine_tunes_and_refuses_mismatches(vision_run, tmp_path):
     import torch
 
