@@ -63,11 +63,10 @@ train-vision: setup
 	# The shipped DDM: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup)
 	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
 	cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/ddm_soup.json policies/zoo/ddm.report.json
-	# The shipped student Transformer: the soup DDM's encoder, 3 epochs on all 710,000 steps, then two DAgger rounds it flies
+	# The shipped student Transformer: the soup DDM's encoder, 3 epochs on all 710,000 steps, then a DAgger round it flies
 	$(BIN)/skydodge train student --arch transformer --init-encoder runs/vision/ddm_soup.pt $(ALL_DATA) --epochs 3 --set lr=1.25e-4 --out runs/student2/st_enc.pt
 	$(BIN)/skydodge train dagger --student runs/student2/st_enc.pt --teacher $(VISION_TEACHER) $(ALL_DATA) --set rounds=1 --set steps=100000 --set epochs=3 --set lr=1.25e-4 --set seed=500 --out runs/student2/dagger
-	$(BIN)/skydodge train dagger --student runs/student2/dagger/ddm_1.pt --teacher $(VISION_TEACHER) $(ALL_DATA) --data runs/student2/dagger/policy_1.npz --set rounds=1 --set steps=100000 --set epochs=2 --set lr=1.25e-4 --set seed=510 --out runs/student2/dagger2
-	cp runs/student2/STUDENT_PICK.pt policies/zoo/student-transformer.pt && cp runs/student2/STUDENT_PICK.json policies/zoo/student-transformer.report.json
+	cp runs/student2/dagger/ddm_1.pt policies/zoo/student-transformer.pt && cp runs/student2/dagger/ddm_1.json policies/zoo/student-transformer.report.json
 	cp runs/vision/student-tcn.json policies/zoo/student-tcn.report.json
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
