@@ -72,3 +72,10 @@ notes: |
   int8 dynamic quantisation of ddm.onnx (faster tick; tried by hand with onnxruntime.quantization):
   z error against the teacher 0.022 → 0.041 on training states, not flown. Crashes (with projectiles, 111 episodes): tilt 33, gate frames 10,
   missed gates 5, projectile 1; success 62.
+  A fourth ingredient, not kept: 3 epochs from the soup on the 710,000 steps plus the student
+  Transformer's 100,000 DAgger steps and the 100,000 of its second round (`skydodge train ddm --init
+  runs/vision/ddm_soup.pt <the 13 datasets> --data runs/student2/dagger/policy_1.npz --data
+  runs/student2/dagger2/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=2
+  --out runs/vision/ddm_ft5.pt`, 1,586 s). Held-out seeds 1000-1019 | 2000-2019, with / without
+  projectiles: alone 3.52 / 3.69 | 3.29 / 3.17, in a soup of four 3.83 / 3.39 | 3.48 / 3.47, against
+  the shipped soup's 3.70 / 3.40 | 3.71 / 3.33: the same within the noise.
