@@ -177,6 +177,7 @@ class HistoryModel(nn.Module):
         if readout not in self.READOUTS:
             raise ValueError(f"readout must be one of {self.READOUTS}, got {readout!r}")
         self.arch, self.history, self.out_dim, self.readout = arch, history, out_dim, readout
+        self.embed_dim = embed_dim
         in_dim = STATE_DIM + embed_dim
         self.scale = Scale(STATE_SCALE + [1.0] * embed_dim)
         self.encoder = TCNEncoder(in_dim) if arch == "tcn" else TransformerEncoder(in_dim, history)

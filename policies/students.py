@@ -188,26 +188,27 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     return result
 
 
-def load_encoder(model: HistoryModel, path: str | Path) -> list[str]:
-    """Copy the input scaling and encoder weights of the history model at ``path`` into ``model``.
-
-    The source may be of another kind (a DDM into a student) but must share the encoder's
-    architecture, history length and embedding size; returns the names of the copied tensors.
-    """
+def load_checkpoint(path: str | Path) -> dict[str, Any]:
+    """A student/DDM checkpoint's blob (``kind``, ``model``, ``state_dict``, …); refuses other files."""
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if blob.get("kind") not in KINDS:
         raise ValueError(f"{path} is not a student/DDM checkpoint (kind={blob.get('kind')!r})")
-    m = blob["model"]
-    want = {"arch": model.arch, "history": model.history, "embed_dim": model.scale.inv_scale.numel() - 13}
+    return blob
+
+
+def load_encoder(model: HistoryModel, path: str | Path) -> None:
+    """Copy the input scaling and encoder weights of the history model at ``path`` into ``model``.
+
+    The source may be of another kind (a DDM into a student) but must share the encoder's
+    architecture, history length and embedding size (then its encoder has the same tensors).
+    """
+    m = (blob := load_checkpoint(path))["model"]
+    want = {"arch": model.arch, "history": model.history, "embed_dim": model.embed_dim}
     have = {"arch": m["arch"], "history": m["history"], "embed_dim": m.get("embed_dim", 128)}
     if have != want:
         raise ValueError(f"{path}: encoder {have} does not fit this model's {want}")
-    part = {k: v for k, v in blob["state_dict"].items() if k.startswith(("encoder.", "scale."))}
-    missing = [k for k in model.state_dict() if k.startswith(("encoder.", "scale.")) and k not in part]
-    if missing:
-        raise ValueError(f"{path}: encoder weights missing: {missing[:3]}")
-    model.load_state_dict(part, strict=False)
-    return sorted(part)
+    model.load_state_dict({k: v for k, v in blob["state_dict"].items() if k.startswith(("encoder.", "scale."))},
+                          strict=False)
 
 
 def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[str, Any]:
@@ -219,11 +220,9 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
     """
     if len(paths) < 2:
         raise ValueError(f"a soup needs at least two checkpoints, got {len(paths)}")
-    blobs = [torch.load(p, map_location="cpu", weights_only=True) for p in paths]
+    blobs = [load_checkpoint(p) for p in paths]
     first = blobs[0]
     for p, b in zip(paths, blobs):
-        if b.get("kind") not in KINDS:
-            raise ValueError(f"{p} is not a student/DDM checkpoint (kind={b.get('kind')!r})")
         if b["kind"] != first["kind"] or b["model"] != first["model"]:
             raise ValueError(f"{p} ({b['kind']}, {b['model']}) does not match {paths[0]} "
                              f"({first['kind']}, {first['model']})")
@@ -246,9 +245,7 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
 
 
 def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
-    blob = torch.load(path, map_location="cpu", weights_only=True)
-    if blob.get("kind") not in KINDS:
-        raise ValueError(f"{path} is not a student/DDM checkpoint (kind={blob.get('kind')!r})")
+    blob = load_checkpoint(path)
     m = blob["model"]
     net = HistoryModel(m["arch"], m["out_dim"], m["history"], m.get("embed_dim", 128), m.get("readout", "mean"))
     net.load_state_dict(blob["state_dict"])

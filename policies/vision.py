@@ -28,7 +28,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from policies.datasets import collect_detector_frames, collect_policy_data
 from policies.detector_train import DetectorTrainConfig, train_detector
-from policies.students import StudentTrainConfig, TorchVisionFlyer, load_history_model, train_history_model
+from policies.students import (
+    StudentTrainConfig,
+    TorchVisionFlyer,
+    load_checkpoint,
+    load_history_model,
+    train_history_model,
+)
 from policies.teacher import load_teacher
 from simbridge.config import WorldConfig
 
@@ -221,8 +227,7 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     teacher, _ = load_teacher(teacher_path)
     all_data = [Path(d) for d in data]
     current = Path(ddm_path)
-    _, start = load_history_model(current)
-    kind = start["kind"]
+    kind = load_checkpoint(current)["kind"]  # ddm or a student: what flies is what is fine-tuned
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"

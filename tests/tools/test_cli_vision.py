@@ -64,12 +64,17 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
         assert json.loads(r.output)["samples"] > 0
 
 
+def _dagger_args(flag: str, model, run, out_dir, teacher_zoo, rounds: int) -> list[str]:  # noqa: ANN001
+    """A tiny `train dagger` run (24 steps a round, one worker, one epoch) on the vision run's data."""
+    return ["train", "dagger", flag, str(model), "--data", str(run / "policy_round0.npz"), "--out", str(out_dir),
+            "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(run / "detector.pt"),
+            "--set", f"rounds={rounds}", "--set", "steps=24", "--set", "workers=1", "--set", "epochs=1",
+            "--no-progress"]
+
+
 def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
     out, _ = vision_run
-    args = ["train", "dagger", "--ddm", str(out / "ddm.pt"), "--data", str(out / "policy_round0.npz"),
-            "--out", str(tmp_path / "dg"), "--teacher", str(teacher_zoo / "teacher.pt"),
-            "--detector", str(out / "detector.pt"), "--set", "rounds=2", "--set", "steps=24", "--set", "workers=1",
-            "--set", "epochs=1", "--no-progress"]
+    args = _dagger_args("--ddm", out / "ddm.pt", out, tmp_path / "dg", teacher_zoo, rounds=2)
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
@@ -96,10 +101,7 @@ def test_a_student_from_the_ddms_encoder_flies_its_own_dagger_round(vision_run, 
                                   "--no-progress"])
     assert r.exit_code == 0, r.output
     assert json.loads(r.output)["init_encoder"] == str(out / "ddm.pt")
-    args = ["train", "dagger", "--student", str(st), "--data", str(out / "policy_round0.npz"),
-            "--out", str(tmp_path / "dg"), "--teacher", str(teacher_zoo / "teacher.pt"),
-            "--detector", str(out / "detector.pt"), "--set", "rounds=1", "--set", "steps=24", "--set", "workers=1",
-            "--set", "epochs=1", "--no-progress"]
+    args = _dagger_args("--student", st, out, tmp_path / "dg", teacher_zoo, rounds=1)
     r = CliRunner().invoke(main, args)
     assert r.exit_code == 0, r.output
     rep = json.loads(r.output)
