@@ -18,6 +18,7 @@ facts:
   - "speed fine-tune: phase 3's rewards and settings, γ 0.98 → 0.95, 6 M steps from the curriculum's phase-3 weights; time to gate 1.55 / 1.50 s → 1.41 / 1.36 s, gates 5.00 / 5.00 → 4.97 / 5.00 (the same command with gamma=[0.99,0.99,0.96], scored with `skydodge eval --policy teacher --zoo DIR`, gave 1.44 / 1.42 s, 4.91 / 4.99 gates), gate in view 72 % → 71 %"
   - "the vision models (detector data, DDM, students) were trained with the curriculum teacher (runs/teacher/teacher.pt, before this fine-tune); the DDMP flies that teacher's head, which ships inside ddm.pt (ddm-head.onnx), so this fine-tune does not change the DDMP"
   - "over MAVLink (`skydodge fly --policy teacher --layouts 20 --seconds 30 [--no-projectiles] --json`): 4.91 / 5.00 gates, 1.40 / 1.36 s, real-time factor 10.9× / 10.1×"
+  - "reproducible: the curriculum command rerun on a fresh checkout (2026-12-15, torch 2.13.0 CPU, 2,143 s) logged every one of its 1,223 rollout rows (teacher_log.csv) to the same digits, and its final head equals the head shipped inside ddm.pt bit for bit (max abs difference 0.0)"
   - "curves: teacher_curves.png (curriculum), teacher_speed_curves.png (fine-tune); per-rollout log: teacher_log.csv"
 eval_command: |
   Measured with `skydodge eval --policy teacher --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
