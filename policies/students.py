@@ -237,6 +237,7 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
              for k, v in first["state_dict"].items()}
     meta = {"soup_of": [str(p) for p in paths], "ingredients": [b.get("meta", {}) for b in blobs]}
     blob = dict(first, state_dict=state, meta=meta)
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     torch.save(blob, out_path)
     result = {"kind": first["kind"], "soup_of": meta["soup_of"]}
     Path(out_path).with_suffix(".json").write_text(json.dumps(result | {"ingredients": meta["ingredients"]},

@@ -120,9 +120,9 @@ def test_soup_averages_the_weights_of_fine_tunes_and_refuses_mismatches(vision_r
 
     out, _ = vision_run
     a, b = out / "ddm_round0.pt", out / "ddm_round1.pt"
-    res = CliRunner().invoke(main, ["train", "soup", str(a), str(b), "--out", str(tmp_path / "soup.pt")])
+    res = CliRunner().invoke(main, ["train", "soup", str(a), str(b), "--out", str(tmp_path / "new" / "soup.pt")])
     assert res.exit_code == 0, res.output
-    soup = torch.load(tmp_path / "soup.pt", weights_only=True)
+    soup = torch.load(tmp_path / "new" / "soup.pt", weights_only=True)
     ba, bb = (torch.load(p, weights_only=True) for p in (a, b))
     for k, v in soup["state_dict"].items():
         torch.testing.assert_close(v, (ba["state_dict"][k] + bb["state_dict"][k]) / 2)
