@@ -34,7 +34,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
 
-# Retrain every shipped model from scratch (about 4.5 h on 2 CPU cores), export, score, write cards.
+# Retrain every shipped model from scratch (about 5 h on 2 CPU cores), export, score, write cards.
 .PHONY: train-teacher train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
@@ -62,7 +62,10 @@ train-vision: setup
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --out runs/vision/ddm_ft4.pt
 	# The shipped DDM: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup)
 	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
-	cp runs/vision/ddm_soup.pt policies/zoo/ddm.pt && cp runs/vision/ddm_soup.json policies/zoo/ddm.report.json
+	# ... which flies one more DAgger round; the shipped DDM averages it with its fine-tune on that round
+	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_soup.pt --teacher $(VISION_TEACHER) --set rounds=1 --set steps=300000 --set epochs=3 --set lr=1.25e-4 --set seed=600 --out runs/dagger_soup
+	$(BIN)/skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt --out runs/vision2/ddm_soup2.pt
+	cp runs/vision2/ddm_soup2.pt policies/zoo/ddm.pt && cp runs/vision2/ddm_soup2.json policies/zoo/ddm.report.json
 	# The shipped student Transformer: the soup DDM's encoder, 3 epochs on all 710,000 steps, then a DAgger round it flies
 	$(BIN)/skydodge train student --arch transformer --init-encoder runs/vision/ddm_soup.pt $(ALL_DATA) --epochs 3 --set lr=1.25e-4 --out runs/student2/st_enc.pt
 	$(BIN)/skydodge train dagger --student runs/student2/st_enc.pt --teacher $(VISION_TEACHER) $(ALL_DATA) --set rounds=1 --set steps=100000 --set epochs=3 --set lr=1.25e-4 --set seed=500 --out runs/student2/dagger
