@@ -60,7 +60,7 @@ train-vision: setup
 	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_ft2.pt --teacher $(VISION_TEACHER) $(DAGGER_DATA) --set rounds=1 --set steps=300000 --set epochs=6 --set lr=2.5e-4 --set seed=300 --out runs/dagger_big
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --epochs 3 --set lr=1.25e-4 --set action_weight=3 --out runs/vision/ddm_ft3.pt
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --out runs/vision/ddm_ft4.pt
-	# The shipped DDM: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup)
+	# The first DDM soup: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup) ...
 	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
 	# ... which flies one more DAgger round; the shipped DDM averages it with its fine-tune on that round
 	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_soup.pt --teacher $(VISION_TEACHER) --set rounds=1 --set steps=300000 --set epochs=3 --set lr=1.25e-4 --set seed=600 --out runs/dagger_soup
