@@ -66,10 +66,12 @@ train-vision: setup
 	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_soup.pt --teacher $(VISION_TEACHER) --set rounds=1 --set steps=300000 --set epochs=3 --set lr=1.25e-4 --set seed=600 --out runs/dagger_soup
 	$(BIN)/skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt --out runs/vision2/ddm_soup2.pt
 	cp runs/vision2/ddm_soup2.pt policies/zoo/ddm.pt && cp runs/vision2/ddm_soup2.json policies/zoo/ddm.report.json
-	# The shipped student Transformer: the soup DDM's encoder, 3 epochs on all 710,000 steps, then a DAgger round it flies
+	# The student Transformer: the first soup's encoder, 3 epochs on all 710,000 steps, then a DAgger round it flies ...
 	$(BIN)/skydodge train student --arch transformer --init-encoder runs/vision/ddm_soup.pt $(ALL_DATA) --epochs 3 --set lr=1.25e-4 --out runs/student2/st_enc.pt
 	$(BIN)/skydodge train dagger --student runs/student2/st_enc.pt --teacher $(VISION_TEACHER) $(ALL_DATA) --set rounds=1 --set steps=100000 --set epochs=3 --set lr=1.25e-4 --set seed=500 --out runs/student2/dagger
-	cp runs/student2/dagger/ddm_1.pt policies/zoo/student-transformer.pt && cp runs/student2/dagger/ddm_1.json policies/zoo/student-transformer.report.json
+	# ... and the shipped one a second round it flies, fine-tuned on it and the 300,000 steps the first soup flew
+	$(BIN)/skydodge train dagger --student runs/student2/dagger/ddm_1.pt --teacher $(VISION_TEACHER) --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=800 --out runs/student3
+	cp runs/student3/ddm_1.pt policies/zoo/student-transformer.pt && cp runs/student3/ddm_1.json policies/zoo/student-transformer.report.json
 	cp runs/vision/student-tcn.json policies/zoo/student-tcn.report.json
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done

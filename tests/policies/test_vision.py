@@ -59,10 +59,10 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 
 
 # Floors sit below what the shipped models measure on these 3 layouts (seed base 100, no
-# projectiles, onnx): DDMP 4.13 gates, student-transformer 3.06. The shipped TCN student
+# projectiles, onnx): DDMP 4.13 gates, student-transformer 4.57. The shipped TCN student
 # crashes on take-off (0.0 gates, like the paper's 0.2); its floor is a strict xfail, so a TCN that
 # starts flying turns this red until the floor is raised.
-FLOORS = {"ddmp": 3.0, "student-transformer": 2.0, "student-tcn": 0.5}
+FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 0.5}
 XFAIL = {"student-tcn": "shipped TCN student measures 0.0 gates (README, student-tcn.md)"}
 
 
