@@ -62,16 +62,20 @@ train-vision: setup
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft2.pt $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz --epochs 3 --set lr=1.25e-4 --set action_weight=3 --set seed=1 --out runs/vision/ddm_ft4.pt
 	# The first DDM soup: the weight average of three fine-tunes of ddm_ft2 (a uniform model soup) ...
 	$(BIN)/skydodge train soup $(DDM_SOUP) --out runs/vision/ddm_soup.pt
-	# ... which flies one more DAgger round; the shipped DDM averages it with its fine-tune on that round
+	# ... which flies one more DAgger round; the second soup averages it with its fine-tune on that round
 	$(BIN)/skydodge train dagger --ddm runs/vision/ddm_soup.pt --teacher $(VISION_TEACHER) --set rounds=1 --set steps=300000 --set epochs=3 --set lr=1.25e-4 --set seed=600 --out runs/dagger_soup
 	$(BIN)/skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt --out runs/vision2/ddm_soup2.pt
-	cp runs/vision2/ddm_soup2.pt policies/zoo/ddm.pt && cp runs/vision2/ddm_soup2.json policies/zoo/ddm.report.json
 	# The student Transformer: the first soup's encoder, 3 epochs on all 710,000 steps, then a DAgger round it flies ...
 	$(BIN)/skydodge train student --arch transformer --init-encoder runs/vision/ddm_soup.pt $(ALL_DATA) --epochs 3 --set lr=1.25e-4 --out runs/student2/st_enc.pt
 	$(BIN)/skydodge train dagger --student runs/student2/st_enc.pt --teacher $(VISION_TEACHER) $(ALL_DATA) --set rounds=1 --set steps=100000 --set epochs=3 --set lr=1.25e-4 --set seed=500 --out runs/student2/dagger
 	# ... and the shipped one a second round it flies, fine-tuned on it and the 300,000 steps the first soup flew
 	$(BIN)/skydodge train dagger --student runs/student2/dagger/ddm_1.pt --teacher $(VISION_TEACHER) --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=800 --out runs/student3
 	cp runs/student3/ddm_1.pt policies/zoo/student-transformer.pt && cp runs/student3/ddm_1.json policies/zoo/student-transformer.report.json
+	# The shipped DDM: the third ingredient trains on the rounds flown by the first soup, the second soup and the student
+	$(BIN)/skydodge train dagger --ddm runs/vision2/ddm_soup2.pt --teacher $(VISION_TEACHER) --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=700 --out runs/dagger_soup2
+	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_soup.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --epochs 3 --set lr=1.25e-4 --out runs/vision3/ddm_c.pt
+	$(BIN)/skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt runs/vision3/ddm_c.pt --out runs/vision3/soup_1c.pt
+	cp runs/vision3/soup_1c.pt policies/zoo/ddm.pt && cp runs/vision3/soup_1c.json policies/zoo/ddm.report.json
 	cp runs/vision/student-tcn.json policies/zoo/student-tcn.report.json
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done

@@ -9,8 +9,9 @@ summary: |
   teacher labels the states it visits.
   The shipped weights are a soup of a soup (`skydodge train soup`, the element-wise mean of the
   weights): first the mean of three fine-tunes of one DDM (ddm_ft2), runs/vision/ddm_soup.pt;
-  then that soup flew one more DAgger round, was fine-tuned on it, and is averaged with that
-  fine-tune.
+  then that soup flew one more DAgger round and the shipped DDM averages it with two fine-tunes of
+  it: one on that round, one on that round plus the steps flown by the second soup and by the
+  student Transformer (student-transformer.md).
 commands:
 - 'skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # frames, detector, data, DDM, DAgger, students'
 - 'skydodge train ddm --init runs/vision/ddm_round7.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 3 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft.pt   #
@@ -33,12 +34,16 @@ commands:
 - 'skydodge train dagger --ddm runs/vision/ddm_soup.pt --teacher runs/teacher/teacher.pt --set rounds=1 --set steps=300000 --set epochs=3 --set lr=1.25e-4 --set seed=600 --out runs/dagger_soup   #
   the first soup flies 300,000 steps; 3 epochs from it on those steps alone'
 - skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt --out runs/vision2/ddm_soup2.pt
-- cp runs/vision2/ddm_soup2.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
+- 'skydodge train dagger --ddm runs/vision2/ddm_soup2.pt --teacher runs/teacher/teacher.pt --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=700 --out runs/dagger_soup2   # the second soup flies 150,000 steps (only its data are used)'
+- 'skydodge train dagger --student runs/student2/dagger/ddm_1.pt --teacher runs/teacher/teacher.pt --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=800 --out runs/student3   # the student flies 150,000 steps (student-transformer.md)'
+- skydodge train ddm --init runs/vision/ddm_soup.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --epochs 3 --set lr=1.25e-4 --teacher runs/teacher/teacher.pt --out runs/vision3/ddm_c.pt
+- skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt runs/vision3/ddm_c.pt --out runs/vision3/soup_1c.pt
+- cp runs/vision3/soup_1c.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
 data: '710,000 control steps: 80,000 with the teacher flying (439 episodes, 4.96 gates each), then 7 DAgger rounds × 30,000 steps with the DDMP flying and the teacher labelling (teacher-action probability
   0.5, 0.25, 0.1, 0, 0, 0, 0; the DDMP''s own episodes passed 0.21, 0.31, 0.27, 1.59, 0.84, 1.07, 0.69 gates): the 290,000 steps ddm_ft2 was trained on; then 4 DAgger rounds × 30,000 flown by ddm_ft2 and
-  its fine-tunes (2.75, 2.73, 2.44, 1.67 gates per episode) and one of 300,000 flown by ddm_ft2 (2,383 episodes, 2.87 gates each); then 300,000 more flown by the first soup (2,078 episodes, 3.57 gates each; runs/dagger_soup/policy_1.json), the only data of the last fine-tune; 5 % of episodes held out'
+  its fine-tunes (2.75, 2.73, 2.44, 1.67 gates per episode) and one of 300,000 flown by ddm_ft2 (2,383 episodes, 2.87 gates each); then 300,000 more flown by the first soup (2,078 episodes, 3.57 gates each; runs/dagger_soup/policy_1.json), the only data of the fine-tune runs/dagger_soup/ddm_1.pt; the last fine-tune (runs/vision3/ddm_c.pt) trains on those plus 150,000 flown by the second soup (959 episodes, 3.92 gates each) and 150,000 flown by the student Transformer (1,053 episodes, 3.24 gates each), 600,000 in all; 5 % of episodes held out'
 wall_time: 'DDM ≈ 2.7 h in all on 2 CPU cores (round 0: 10 epochs, 494 s; rounds 1-7: 2 epochs each, 114-259 s; ddm_ft 498 s; ddm_ft2 1,505 s; ddm_ft3 502 s; runs/dagger_big 2,110 s of training after 21
-  min of rendering; ddm_ft4 987 s; the soups: seconds; the last DAgger round ≈ 25 min of rendering + 478 s of training); data rendering ≈ 21 min for the first 290,000 steps, ≈ 35 min for the 420,000 more, with 2 worker processes; whole pipeline ≈ 5 h on 2 CPU cores,
+  min of rendering; ddm_ft4 987 s; the soups: seconds; the DAgger round of the first soup ≈ 25 min of rendering + 478 s of training; the rounds flown by the second soup and the student ≈ 18 and 15 min of rendering; ddm_c 1,129 s); data rendering ≈ 21 min for the first 290,000 steps, ≈ 35 min for the 420,000 more, with 2 worker processes; whole pipeline ≈ 5 h on 2 CPU cores,
   partly shared with other jobs'
 facts:
 - AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every third of the epochs, batch 512; loss = MSE(ẑ, z) + 1.0 · MSE(clip(head(s, ẑ)), clip(head(s, z)))
@@ -48,7 +53,8 @@ facts:
   0.045 on 710,000 steps; 2.97 / 2.46 alone); ddm_ft4 (val z MSE 0.081, action 0.040); ddm.report.json lists each one''s training summary'
 - 'choosing the soup on held-out layouts (with / without projectiles; seeds 1000-1019, then 2000-2019): ddm_ft2 alone 2.92 / 2.57; ddm_ft2 + ddm_ft3 + dagger_big 3.55 / 3.11, 3.23 / 3.40; + ddm_ft4 3.30
   / 3.55, 3.40 / 3.29; ddm_ft3 + dagger_big + ddm_ft4 (shipped) 3.70 / 3.40, 3.71 / 3.33; ddm_ft2 + ddm_ft3 + dagger_big + the two gentle DAgger DDMs 3.08 / 2.91 (first set only)'
-- 'choosing the second soup (same held-out seeds): the first soup 3.70 / 3.40, 3.71 / 3.33; its fine-tune on the 300,000 steps it flew (runs/dagger_soup/ddm_1.pt: val z MSE 0.065, action 0.038) alone 3.83 / 3.48 (first set only); the two averaged (shipped) 4.06 / 3.66, 3.69 / 3.58; with a third ingredient (the same fine-tune with a 3× action-space loss and seed 7, runs/vision2/ddm_aw3.pt) 3.66 / 3.45, 4.01 / 3.39; a second round flown by the shipped soup (`skydodge train dagger --ddm runs/vision2/ddm_soup2.pt --data runs/dagger_soup/policy_1.npz --set steps=150000 --set seed=700`, otherwise as above: its own flights 3.92 gates per episode, 3 epochs on 450,000) averaged with the shipped soup 3.37 / 3.39, 3.34 / 3.32 (missed gates 32-41 of about 100 episodes): not kept'
+- 'choosing the second soup (same held-out seeds): the first soup 3.70 / 3.40, 3.71 / 3.33; its fine-tune on the 300,000 steps it flew (runs/dagger_soup/ddm_1.pt: val z MSE 0.065, action 0.038) alone 3.83 / 3.48 (first set only); the two averaged (the second soup) 4.06 / 3.66, 3.69 / 3.58; with a third ingredient (the same fine-tune with a 3× action-space loss and seed 7, runs/vision2/ddm_aw3.pt) 3.66 / 3.45, 4.01 / 3.39; the round flown by the second soup (runs/dagger_soup2: its own flights 3.92 gates per episode; its fine-tune from the second soup, 3 epochs on 450,000) averaged with the second soup 3.37 / 3.39, 3.34 / 3.32 (missed gates 32-41 of about 100 episodes): not kept'
+- 'choosing the third soup (same held-out seeds): ddm_c (from the first soup, 3 epochs on the 600,000 steps flown by the first soup, the second soup and the student; val z MSE 0.049, action 0.029) averaged with the first soup 3.92 / 3.87, 3.84 / 3.63; the first soup, runs/dagger_soup/ddm_1.pt and ddm_c averaged (shipped) 4.19 / 3.83, 3.92 / 3.70, above the second soup on all four'
 - 'the held-out scores come from the same commands as the shipped ones, on a copy of the zoo: `skydodge train soup A.pt B.pt … --out Z/ddm.pt && skydodge export --policy ddmp --zoo Z --out Z && skydodge
   eval --policy ddmp --runtime onnx --zoo Z --seed-base 1000 [--no-projectiles] --json` (Z a copy of policies/zoo; seed base 2000 for the second set)'
 - 'run to run spread: the same weights on the torch runtime score 3.54 / 3.30 gates (success 53 % / 46 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
@@ -63,11 +69,14 @@ evals:
 reports:
   The soup and its ingredients (ddm.report.json): ddm.report.json
 notes: |
-  Meets ≥ 3.5 gates with projectiles (3.80) and time to gate ≤ 1.6 s (1.54 / 1.52 s); misses
-  ≥ 4.0 gates without projectiles (3.85). It flies 2.9-3.0× the paper's DDMP (1.3 / 1.3 gates).
+  Meets ≥ 3.5 gates with projectiles (4.05), ≥ 4.0 without (4.04) and time to gate ≤ 1.6 s
+  (1.53 / 1.50 s). It flies 3.1× the paper's DDMP (1.3 / 1.3 gates).
   The first soup flew 3.58 / 3.35; one DAgger round flown by it and the average of it with its
-  fine-tune on that round brought 3.80 / 3.85, with fewer tilt crashes (33 → 8 of the episodes
-  with projectiles) and more missed gates (5 → 21): missing a gate is now the first failure. The teacher it imitates flies bang-bang (rotor commands jump
+  fine-tune on that round (the second soup) brought 3.80 / 3.85, with fewer tilt crashes (33 → 8 of
+  the episodes with projectiles) and more missed gates (5 → 21): missing a gate became the first
+  failure. The third ingredient, fine-tuned on that round plus the steps flown by the second soup and
+  by the student Transformer (which crashes and recovers in other places), brought 4.05 / 4.04
+  (missed gates 19 / 17 of 100 / 107 episodes, gate frames 5 / 10, tilt 7 / 5; success 69 % / 70 %). The teacher it imitates flies bang-bang (rotor commands jump
   between the limits from step to step), and the DDMP's errors compound: after round 0 (z MSE 0.02
   on the teacher's own states) its flights with the teacher's action on half the steps lasted 41
   steps (1.7 s) on average (runs/vision/policy_round1.json); DAgger brought its own flights to about
@@ -80,7 +89,8 @@ notes: |
   int8 dynamic quantisation of ddm.onnx (faster tick; tried by hand with onnxruntime.quantization):
   z error against the teacher 0.022 → 0.041 on training states, not flown. Crashes of the first soup (with projectiles, 111 episodes): tilt 33, gate frames 10,
   missed gates 5, projectile 1; success 62. Of the shipped soup (101 / 104 episodes with / without
-  projectiles): missed gates 21 / 25, tilt 8 / 12, gate frames 6 / 3, projectile 2 / 0; success 64 / 64.
+  projectiles): missed gates 21 / 25, tilt 8 / 12, gate frames 6 / 3, projectile 2 / 0; success 64 / 64
+  (the second soup).
   A fourth ingredient, not kept: 3 epochs from the soup on the 710,000 steps plus the student
   Transformer's 100,000 DAgger steps and the 100,000 of its second round (`skydodge train ddm --init
   runs/vision/ddm_soup.pt <the 13 datasets> --data runs/student2/dagger/policy_1.npz --data

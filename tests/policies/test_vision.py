@@ -59,7 +59,7 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 
 
 # Floors sit below what the shipped models measure on these 3 layouts (seed base 100, no
-# projectiles, onnx): DDMP 4.13 gates, student-transformer 4.57. The shipped TCN student
+# projectiles, onnx): DDMP 3.76 gates, student-transformer 4.57. The shipped TCN student
 # crashes on take-off (0.0 gates, like the paper's 0.2); its floor is a strict xfail, so a TCN that
 # starts flying turns this red until the floor is raised.
 FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 0.5}
