@@ -43,6 +43,12 @@ notes: |
   data, +100,000 steps flown by the student at 3.15 gates each, 2 epochs) lost gates (2.90 / 2.26 | 2.98 / 2.23; more missed gates), and so did
   soups of st_enc and the first-round student (2.93 / 2.71 | –; 2.91 / 2.57 | 2.92 / 2.30). What the
   second round that helped had is fresh data the better DDMP flew and no old rounds in its mix.
+  A third round, not kept: `skydodge train dagger --student runs/student3/ddm_1.pt --teacher
+  runs/teacher/teacher.pt --data runs/dagger_soup2/policy_1.npz --set rounds=1 --set steps=150000
+  --set epochs=3 --set lr=1.25e-4 --set seed=900 --out runs/student4` (its own flights 4.18 gates per
+  episode, 3 epochs on those and the 150,000 steps the second DDM soup flew, 780 s): 2.53 / 2.06 |
+  3.39 / 2.73, with many more gate-frame crashes and missed gates; as with the DDM, the round after a
+  good one lost gates.
   Tried earlier and not kept: the DDM's recipe of a longer fine-tune at a higher lr from the scratch
   student (`--init runs/vision/student-transformer.pt <rounds 0-7> --epochs 6 --set lr=5e-4`): validation
   MSE 0.080 → 0.056 but 0.90 / 0.59 gates. What made the difference is the DDM's encoder as the start:
