@@ -75,7 +75,7 @@ notes: |
   fine-tune on that round (the second soup) brought 3.80 / 3.85, with fewer tilt crashes (33 → 8 of
   the episodes with projectiles) and more missed gates (5 → 21): missing a gate became the first
   failure. The third ingredient, fine-tuned on that round plus the steps flown by the second soup and
-  by the student Transformer (which crashes and recovers in other places), brought 4.05 / 4.04
+  by the student Transformer, brought 4.05 / 4.04
   (missed gates 19 / 17 of 100 / 107 episodes, gate frames 5 / 10, tilt 7 / 5; success 69 % / 70 %). The teacher it imitates flies bang-bang (rotor commands jump
   between the limits from step to step), and the DDMP's errors compound: after round 0 (z MSE 0.02
   on the teacher's own states) its flights with the teacher's action on half the steps lasted 41
