@@ -87,10 +87,9 @@ notes: |
   at lr 6.25e-5 (2 epochs), runs/dagger*/policy_*.json; their data are in the soup's fine-tunes.
   Also tried: a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the head needs ẑ without lag;
   int8 dynamic quantisation of ddm.onnx (faster tick; tried by hand with onnxruntime.quantization):
-  z error against the teacher 0.022 → 0.041 on training states, not flown. Crashes of the first soup (with projectiles, 111 episodes): tilt 33, gate frames 10,
-  missed gates 5, projectile 1; success 62. Of the shipped soup (101 / 104 episodes with / without
-  projectiles): missed gates 21 / 25, tilt 8 / 12, gate frames 6 / 3, projectile 2 / 0; success 64 / 64
-  (the second soup).
+  z error against the teacher 0.022 → 0.041 on training states; flown by hand later (not a shipped command): within the eval noise of the float graph, and no nearer the tick target on its own. Crashes of the first soup (with projectiles, 111 episodes): tilt 33, gate frames 10,
+  missed gates 5, projectile 1; success 62. Of the second soup (101 / 104 episodes with / without
+  projectiles): missed gates 21 / 25, tilt 8 / 12, gate frames 6 / 3, projectile 2 / 0; success 64 / 64.
   A fourth ingredient, not kept: 3 epochs from the soup on the 710,000 steps plus the student
   Transformer's 100,000 DAgger steps and the 100,000 of its second round (`skydodge train ddm --init
   runs/vision/ddm_soup.pt <the 13 datasets> --data runs/student2/dagger/policy_1.npz --data
