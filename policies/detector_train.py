@@ -16,7 +16,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.detector import GATE, N_CLASSES, PROJECTILE, STRIDES, Detector, decode
+from policies.detector import GATE, MIN_CONF, N_CLASSES, PROJECTILE, STRIDES, Detector, decode
 from simbridge.camera import CLASS_NAMES
 
 # Label classes (simbridge.camera.CLASS_NAMES) -> the network's visual classes.
@@ -38,6 +38,10 @@ class DetectorTrainConfig(BaseModel):
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     augment: bool = True
+    iou_objectness: bool = Field(False, description="objectness target at a positive cell = its box's IoU "
+                                                     "with the ground truth (YOLOv5) instead of 1")
+    flip: bool = Field(False, description="mirror a random half of each batch left-right (boxes with it): "
+                                           "gates and projectiles look the same mirrored")
 
 
 def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
@@ -46,6 +50,13 @@ def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
         raise FileNotFoundError(f"no frames_*.npz shards in {data_dir} (run `skydodge dataset detector`)")
     parts = [np.load(s) for s in shards]
     return {k: np.concatenate([p[k] for p in parts]) for k in ("images", "boxes", "classes")}
+
+
+def split_frames(n: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Held-out and training frame indices: the first ``val_fraction`` of a random permutation."""
+    perm = rng.permutation(n)
+    n_val = max(1, int(n * val_fraction))
+    return perm[:n_val], perm[n_val:]
 
 
 def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int]) -> list[np.ndarray]:
@@ -98,18 +109,28 @@ def _cells_to_boxes(p: torch.Tensor) -> torch.Tensor:
 OBJ_WEIGHT = 0.02  # objectness BCE is summed over every cell and class; boxes are averaged over positives
 
 
-def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
-    """Objectness BCE (all cells) + (1 - GIoU) of decoded boxes at positive cells."""
+def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor],
+                  iou_objectness: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+    """Objectness BCE (all cells) + (1 - GIoU) of decoded boxes at positive cells.
+
+    ``iou_objectness``: a positive cell's objectness target is its box's IoU with the ground truth
+    (detached, YOLOv5-style) instead of 1, so a confident box is also a well-placed one.
+    """
     obj_loss = torch.zeros(())
     box_terms = []
     for p, t in zip(outs, targets):
         pos = t[:, :, 0] > 0.5
-        obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
-            p[:, :, 0], t[:, :, 0], pos_weight=torch.tensor(5.0), reduction="sum")
+        obj_target = t[:, :, 0]
         if pos.any():
             pp, tt = p.permute(0, 1, 3, 4, 2)[pos], t.permute(0, 1, 3, 4, 2)[pos]
             pred = torch.cat([pp[:, :1], torch.sigmoid(pp[:, 1:3]), pp[:, 3:5]], dim=1)
-            box_terms.append(1.0 - _giou(_cells_to_boxes(pred), _cells_to_boxes(tt)))
+            giou = _giou(_cells_to_boxes(pred), _cells_to_boxes(tt))
+            box_terms.append(1.0 - giou)
+            if iou_objectness:
+                obj_target = obj_target.clone()
+                obj_target[pos] = giou.detach().clamp(min=0.0)
+        obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
+            p[:, :, 0], obj_target, pos_weight=torch.tensor(5.0), reduction="sum")
     b = outs[0].shape[0]
     box_loss = torch.cat(box_terms).mean() if box_terms else torch.zeros(())
     total = OBJ_WEIGHT * obj_loss / b + box_loss
@@ -125,6 +146,21 @@ def _augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return (img * gain + bias + noise).clamp(0.0, 1.0)
 
 
+def mirror_boxes(boxes: np.ndarray, width_px: int) -> np.ndarray:
+    """Pixel boxes (..., 4) ``[x0, y0, x1, y1]`` of the left-right mirrored image."""
+    out = boxes.copy()
+    out[..., 0], out[..., 2] = width_px - boxes[..., 2], width_px - boxes[..., 0]
+    return out
+
+
+def _mirror_half(img: torch.Tensor, targets: list[torch.Tensor], mirrored: list[torch.Tensor],
+                 gen: torch.Generator) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Mirror a random half of the batch, swapping in the targets built from the mirrored boxes."""
+    m = torch.rand(img.shape[0], generator=gen) < 0.5
+    img = torch.where(m.view(-1, 1, 1, 1), img.flip(-1), img)
+    return img, [torch.where(m.view(-1, 1, 1, 1, 1), b, a) for a, b in zip(targets, mirrored)]
+
+
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
 
@@ -136,11 +172,10 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     data = load_frames(data_dir)
     n = len(data["images"])
     rng = np.random.default_rng(cfg.seed)
-    perm = rng.permutation(n)
-    n_val = max(1, int(n * cfg.val_fraction))
-    val, tr = perm[:n_val], perm[n_val:]
+    val, tr = split_frames(n, cfg.val_fraction, rng)
     hw = data["images"].shape[1:3]
     targets = build_targets(data["boxes"], data["classes"], hw)
+    flipped = build_targets(mirror_boxes(data["boxes"], hw[1]), data["classes"], hw) if cfg.flip else None
     model = Detector()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(tr) // cfg.batch_size)
@@ -160,10 +195,13 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
         for s in range(steps_per_epoch):
             idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             img = to_tensor(data["images"][idx])
+            tgt = [torch.from_numpy(t[idx]) for t in targets]
+            if flipped is not None:
+                img, tgt = _mirror_half(img, tgt, [torch.from_numpy(t[idx]) for t in flipped], gen)
             if cfg.augment:
                 img = _augment(img, gen)
             outs, _ = model.heads(img)
-            loss, parts = detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets])
+            loss, parts = detector_loss(outs, tgt, cfg.iou_objectness)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -210,14 +248,32 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.5) -> np.ndarray:
     return np.array(keep, dtype=np.int64)
 
 
-def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128) -> list[list[tuple]]:
-    """Per image, (label class, score, box_px) after NMS; gates labelled by height rank (detector.py)."""
-    h, w = images.shape[1:3]
+def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Decoded cells (k, 5) (conf, cx, cy, w, h in image fractions) -> pixel boxes (k, 4) ``[x0, y0, x1,
+    y1]`` clipped to the image, as the ground truth is, and the unclipped box heights (k,) in pixels.
+
+    The gate ranking uses the unclipped height, as the graph's geometry does (:func:`policies.detector.
+    rank_gates`): a close gate cut by the frame edge is still the tallest.
+    """
+    h, w = hw
+    cx, cy, bw, bh = cells[:, 1] * w, cells[:, 2] * h, cells[:, 3] * w, cells[:, 4] * h
+    box = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
+    return np.clip(box, 0.0, [w, h, w, h]), bh
+
+
+def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128,
+               candidates: int | None = None) -> list[list[tuple]]:
+    """Per image, (label class, score, box_px) after NMS; gates labelled by height rank (detector.py).
+
+    ``candidates``: rank only that many of the most confident gates, as the embedding's geometry does
+    (``GATE_CANDIDATES``); None ranks every confident gate.
+    """
+    hw = images.shape[1:3]
     out: list[list[tuple]] = []
     with torch.inference_mode():
         for s in range(0, len(images), batch):
             outs, _ = model.heads(to_tensor(images[s:s + batch]))
-            cells = decode(outs, (h, w)).numpy()  # (B, cells, C, 5)
+            cells = decode(outs, hw).numpy()  # (B, cells, C, 5)
             for per in cells:
                 dets = []
                 for c in (GATE, PROJECTILE):
@@ -225,14 +281,15 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
                     m = sc > conf
                     if not m.any():
                         continue
-                    cx, cy, bw, bh = per[m, c, 1] * w, per[m, c, 2] * h, per[m, c, 3] * w, per[m, c, 4] * h
-                    bx = np.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], axis=1)
+                    bx, height = boxes_px(per[m, c], hw)
                     keep = nms(bx, sc[m])
                     if c == PROJECTILE:
                         dets += [(CLASS_NAMES.index("projectile"), float(sc[m][k]), bx[k]) for k in keep]
                         continue
-                    # Confident gates ranked by height: current, next, then the others.
-                    keep = sorted(keep, key=lambda k: -(bx[k, 3] - bx[k, 1]) if sc[m][k] > 0.25 else 0.0)
+                    # The confident gates (above MIN_CONF; only the `candidates` most confident of them
+                    # if given) ranked by height are current and next; all the others are "other".
+                    top = [k for k in keep[:candidates] if sc[m][k] > MIN_CONF]
+                    keep = sorted(top, key=lambda k: -height[k]) + [k for k in keep if k not in top]
                     for rank, k in enumerate(keep):
                         label = ("gate_current", "gate_next")[rank] if rank < 2 else "gate_other"
                         dets.append((CLASS_NAMES.index(label), float(sc[m][k]), bx[k]))
@@ -268,6 +325,17 @@ def average_precision(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
     return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
 
 
-def evaluate_map(model: Detector, images: np.ndarray, boxes: np.ndarray, classes: np.ndarray) -> dict[str, Any]:
-    dets = detections(model, images)
-    return {name: average_precision(dets, boxes, classes, c) for c, name in enumerate(CLASS_NAMES)}
+GATE_LABELS = tuple(c for c, net in TO_NET_CLASS.items() if net == GATE)
+
+
+def evaluate_map(model: Detector, images: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
+                 candidates: int | None = None) -> dict[str, Any]:
+    """AP@0.5 per label class, plus ``gate_any``: every gate box as one class (the network's own gate
+    class, before the height ranking names current and next). ``candidates``: see :func:`detections`."""
+    dets = detections(model, images, candidates=candidates)
+    out = {name: average_precision(dets, boxes, classes, c) for c, name in enumerate(CLASS_NAMES)}
+    any_gate = GATE_LABELS[0]
+    merged = [[(any_gate if c in GATE_LABELS else c, s, b) for c, s, b in d] for d in dets]
+    out["gate_any"] = average_precision(merged, boxes, np.where(np.isin(classes, GATE_LABELS), any_gate, classes),
+                                        any_gate)
+    return out

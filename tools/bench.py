@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
+
+from simbridge.camera import CLASS_NAMES
 
 
 def _rate(step, seconds: float, per_call: int = 1) -> float:
@@ -54,3 +57,65 @@ def bench_env(seconds: float = 3.0, batch_sizes: tuple[int, ...] = (1024, 4096, 
         "batched_by_n": {str(k): round(v, 1) for k, v in batched.items()},
         "batched_vs_pybullet": round(batched[best_n] / pyb, 1),
     }
+
+
+def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_frames: bool = False,
+                   n: int = 300) -> dict:
+    """The shipped (or ``zoo``'s) detector on auto-labelled frames: AP@0.5 per class and CPU latency.
+
+    Frames: the held-out split of ``data_dir`` that its training used (the checkpoint's ``val_fraction``
+    and ``seed``), or with ``all_frames`` every frame (for frames rendered with another seed, which the
+    detector never saw). ``map50`` ranks every confident gate by height (current, next, other);
+    ``map50_embedding_rule`` ranks only the three most confident, as the embedding's geometry does
+    (:func:`policies.detector.geometry`). Latency: one 160×120 frame, batch 1, 1 thread, ``n`` calls after a warm-up:
+    the torch module (decode and geometry included) and, when the zoo has it, ``detector.onnx``.
+    """
+    import torch
+
+    from companion.runtime import default_zoo
+    from companion.telemetry import TickTimer
+    from policies.detector import GATE_CANDIDATES
+    from policies.detector_train import DetectorTrainConfig, evaluate_map, load_frames, split_frames, to_tensor
+    from policies.networks import build_exportable
+
+    z = Path(zoo) if zoo else default_zoo()
+    path = z / "detector.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"no detector.pt in {z} (train one: `skydodge train detector`)")
+    blob = torch.load(path, map_location="cpu", weights_only=True)
+    model = build_exportable("detector", blob).eval()
+    data = load_frames(data_dir)
+    if all_frames:
+        idx = np.arange(len(data["images"]))
+    else:
+        cfg = DetectorTrainConfig(**blob.get("train_config", {}))
+        idx, _ = split_frames(len(data["images"]), cfg.val_fraction, np.random.default_rng(cfg.seed))
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        frames = data["images"][idx], data["boxes"][idx], data["classes"][idx]
+        map50 = evaluate_map(model, *frames)
+        as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
+        image = to_tensor(data["images"][idx[:1]])
+        timer = TickTimer()
+        with torch.inference_mode():
+            for i in range(n + 20):
+                t = time.perf_counter()
+                model(image)
+                if i >= 20:
+                    timer.add(time.perf_counter() - t)
+    finally:
+        torch.set_num_threads(threads)
+    latency = {"torch": {k: timer.summary_ms(skip_first=0)[k] for k in ("p50", "p99")}}
+    if (z / "detector.onnx").is_file():
+        from tools.sitl import graph_latency_ms
+
+        latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
+    def rounded(m: dict) -> dict:
+        return {k: None if v is None else round(v, 4) for k, v in m.items()}
+
+    return {"map50": rounded(map50), "map50_embedding_rule": rounded(as_embedded),
+            "frames": int(len(idx)), "split": "all" if all_frames else "held-out",
+            "objects": {name: int((data["classes"][idx] == c).sum()) for c, name in enumerate(CLASS_NAMES)},
+            "latency_ms": latency, "image_px": f"{data['images'].shape[2]}x{data['images'].shape[1]}",
+            "weights": str(path)}

@@ -550,6 +550,25 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
                        f"max abs diff {c['parity']['max_abs_diff']:.2e}")
 
 
+@bench.command("detector")
+@click.option("--data", "data_dir", type=click.Path(exists=True, file_okay=False), required=True,
+              help="Frames from `skydodge dataset detector`.")
+@click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
+@click.option("--all-frames", is_flag=True,
+              help="Score every frame, not the held-out split of training (frames rendered with another seed).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json: bool) -> None:
+    """Detector: mAP@0.5 per class on labelled frames, and CPU latency at the camera resolution."""
+    from tools.bench import bench_detector
+
+    res = bench_detector(data_dir, zoo=zoo, all_frames=all_frames)
+    if as_json:
+        _echo_json(res)
+    else:
+        for k, v in res.items():
+            click.echo(f"{k:12s} {v}")
+
+
 @bench.command("sitl")
 @click.option("--seconds", default=30.0, show_default=True,
               help="Simulated seconds per measured flight (30 s: 720 control ticks for the p99).")

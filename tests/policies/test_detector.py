@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from policies.detector import GATE, PROJECTILE, Detector, geometry
-from policies.detector_train import average_precision, build_targets, detector_loss
+from policies.detector_train import average_precision, boxes_px, build_targets, detector_loss, mirror_boxes
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
 
@@ -45,6 +45,43 @@ def test_targets_mark_centre_cell_and_neighbours():
     assert t8[0, PROJECTILE, 0].sum() >= 2 and t8[0, PROJECTILE, 0, 1, 1] == 1  # centre (12, 12) / 8
     assert t8[0, GATE, 0].sum() == 0 and t16[0, PROJECTILE, 0].sum() == 0
     np.testing.assert_allclose(np.exp(t16[0, GATE, 3, 4, 4]) * 16, 60.0, rtol=1e-6)
+
+
+def test_mirrored_boxes_give_mirrored_targets():
+    boxes = np.array([[[30.0, 20.0, 70.0, 70.0], [101.0, 50.0, 109.0, 57.0], [0.0, 0.0, 150.0, 120.0]]], np.float32)
+    classes = np.array([[CLASS_NAMES.index("gate_current"), CLASS_NAMES.index("projectile"),
+                         CLASS_NAMES.index("gate_other")]], np.int8)
+    mirrored = mirror_boxes(boxes, 160)
+    np.testing.assert_allclose(mirrored[0, 0], [90.0, 20.0, 130.0, 70.0])
+    for t, tm in zip(build_targets(boxes, classes, (120, 160)), build_targets(mirrored, classes, (120, 160))):
+        # 160 px is a whole number of cells at every stride: the objectness maps are mirror images
+        np.testing.assert_array_equal(tm[:, :, 0], t[:, :, 0, :, ::-1])
+        np.testing.assert_allclose(tm[:, :, 3:], t[:, :, 3:, :, ::-1])  # box sizes travel with them
+
+
+def test_boxes_px_clip_to_the_image_and_keep_the_height_for_ranking():
+    cells = np.array([[0.9, 0.95, 0.5, 0.3, 0.5],  # overhangs the right edge: x 128..176 px
+                      [0.8, 0.5, 0.05, 0.2, 0.4]], np.float32)  # overhangs the top: y -18..30 px
+    box, height = boxes_px(cells, (120, 160))
+    np.testing.assert_allclose(box, [[128.0, 30.0, 160.0, 90.0], [64.0, 0.0, 96.0, 30.0]], atol=1e-4)
+    np.testing.assert_allclose(height, [60.0, 48.0], atol=1e-4)
+
+
+@pytest.mark.parametrize("iou_objectness", [False, True])
+def test_objectness_target_of_a_misplaced_box(iou_objectness):
+    # A 60 px gate goes to the stride-16 head. Every cell predicts a 1-cell box (raw box outputs 0,
+    # IoU with the gate ~0.07) with objectness 0.9: the plain target (1) pushes a positive cell's
+    # objectness up, the IoU target pushes it down, towards the box's quality.
+    boxes = np.array([[[40.0, 40.0, 100.0, 100.0]]], np.float32)
+    targets = [torch.from_numpy(t) for t in build_targets(boxes, np.zeros((1, 1), np.int8), (120, 160))]
+    outs = [torch.zeros(t.shape, requires_grad=True) for t in targets]
+    with torch.no_grad():
+        for o in outs:
+            o[:, :, 0] = float(np.log(0.9 / 0.1))
+    loss, _ = detector_loss(outs, targets, iou_objectness=iou_objectness)
+    loss.backward()
+    grad = outs[1].grad[0, GATE, 0, 4, 4]  # the gate's centre cell (70, 70) / 16
+    assert (grad > 0) if iou_objectness else (grad < 0)
 
 
 def test_loss_is_finite_and_decreases_on_one_batch():

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from simbridge.camera import CLASS_NAMES
 from tools.cli import main
 
 TINY_VISION = ["--set", "detector_frames=24", "--set", "detector.epochs=1", "--set", "detector.batch_size=8",
@@ -52,6 +53,14 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
                                   "--epochs", "1", "--set", "batch_size=4", "--no-progress"])
     assert r.exit_code == 0, r.output
     assert "map50" in json.loads(r.output)
+    (tmp_path / "z").mkdir()
+    (tmp_path / "z" / "detector.pt").write_bytes((tmp_path / "d.pt").read_bytes())
+    r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
+                                  "--all-frames", "--json"])
+    assert r.exit_code == 0, r.output
+    bench = json.loads(r.output)
+    assert bench["frames"] == 6 and set(bench["map50"]) == {*CLASS_NAMES, "gate_any"}
+    assert bench["latency_ms"]["torch"]["p50"] > 0 and "onnx" not in bench["latency_ms"]  # no detector.onnx there
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
                                   "--no-progress"])
