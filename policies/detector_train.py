@@ -38,10 +38,8 @@ class DetectorTrainConfig(BaseModel):
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     augment: bool = True
-    iou_objectness: bool = Field(False, description="objectness target at a positive cell = its box's IoU "
-                                                     "with the ground truth (YOLOv5) instead of 1")
-    flip: bool = Field(False, description="mirror a random half of each batch left-right (boxes with it): "
-                                           "gates and projectiles look the same mirrored")
+    iou_objectness: bool = Field(False, description="objectness target at a positive cell = its box's GIoU "
+                                                     "with the ground truth, clamped at 0 (YOLOv5), instead of 1")
 
 
 def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
@@ -113,8 +111,8 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor],
                   iou_objectness: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
     """Objectness BCE (all cells) + (1 - GIoU) of decoded boxes at positive cells.
 
-    ``iou_objectness``: a positive cell's objectness target is its box's IoU with the ground truth
-    (detached, YOLOv5-style) instead of 1, so a confident box is also a well-placed one.
+    ``iou_objectness``: a positive cell's objectness target is its box's GIoU with the ground truth
+    (detached, clamped at 0; YOLOv5-style) instead of 1, so a confident box is also a well-placed one.
     """
     obj_loss = torch.zeros(())
     box_terms = []
@@ -146,21 +144,6 @@ def _augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return (img * gain + bias + noise).clamp(0.0, 1.0)
 
 
-def mirror_boxes(boxes: np.ndarray, width_px: int) -> np.ndarray:
-    """Pixel boxes (..., 4) ``[x0, y0, x1, y1]`` of the left-right mirrored image."""
-    out = boxes.copy()
-    out[..., 0], out[..., 2] = width_px - boxes[..., 2], width_px - boxes[..., 0]
-    return out
-
-
-def _mirror_half(img: torch.Tensor, targets: list[torch.Tensor], mirrored: list[torch.Tensor],
-                 gen: torch.Generator) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Mirror a random half of the batch, swapping in the targets built from the mirrored boxes."""
-    m = torch.rand(img.shape[0], generator=gen) < 0.5
-    img = torch.where(m.view(-1, 1, 1, 1), img.flip(-1), img)
-    return img, [torch.where(m.view(-1, 1, 1, 1, 1), b, a) for a, b in zip(targets, mirrored)]
-
-
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
 
@@ -175,7 +158,6 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     val, tr = split_frames(n, cfg.val_fraction, rng)
     hw = data["images"].shape[1:3]
     targets = build_targets(data["boxes"], data["classes"], hw)
-    flipped = build_targets(mirror_boxes(data["boxes"], hw[1]), data["classes"], hw) if cfg.flip else None
     model = Detector()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(tr) // cfg.batch_size)
@@ -195,13 +177,10 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
         for s in range(steps_per_epoch):
             idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             img = to_tensor(data["images"][idx])
-            tgt = [torch.from_numpy(t[idx]) for t in targets]
-            if flipped is not None:
-                img, tgt = _mirror_half(img, tgt, [torch.from_numpy(t[idx]) for t in flipped], gen)
             if cfg.augment:
                 img = _augment(img, gen)
             outs, _ = model.heads(img)
-            loss, parts = detector_loss(outs, tgt, cfg.iou_objectness)
+            loss, parts = detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets], cfg.iou_objectness)
             opt.zero_grad()
             loss.backward()
             opt.step()

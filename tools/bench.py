@@ -59,6 +59,10 @@ def bench_env(seconds: float = 3.0, batch_sizes: tuple[int, ...] = (1024, 4096, 
     }
 
 
+def _rounded(ap: dict) -> dict:
+    return {k: None if v is None else round(v, 4) for k, v in ap.items()}
+
+
 def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_frames: bool = False,
                    n: int = 300) -> dict:
     """The shipped (or ``zoo``'s) detector on auto-labelled frames: AP@0.5 per class and CPU latency.
@@ -67,8 +71,9 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     and ``seed``), or with ``all_frames`` every frame (for frames rendered with another seed, which the
     detector never saw). ``map50`` ranks every confident gate by height (current, next, other);
     ``map50_embedding_rule`` ranks only the three most confident, as the embedding's geometry does
-    (:func:`policies.detector.geometry`). Latency: one 160×120 frame, batch 1, 1 thread, ``n`` calls after a warm-up:
-    the torch module (decode and geometry included) and, when the zoo has it, ``detector.onnx``.
+    (:func:`policies.detector.geometry`). Latency: one 160×120 frame, batch 1, 1 thread, ``n`` calls
+    after a warm-up: the torch module (decode and geometry included) and, when the zoo has it,
+    ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
     """
     import torch
 
@@ -111,11 +116,8 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         from tools.sitl import graph_latency_ms
 
         latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
-    def rounded(m: dict) -> dict:
-        return {k: None if v is None else round(v, 4) for k, v in m.items()}
-
-    return {"map50": rounded(map50), "map50_embedding_rule": rounded(as_embedded),
+    return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded),
             "frames": int(len(idx)), "split": "all" if all_frames else "held-out",
             "objects": {name: int((data["classes"][idx] == c).sum()) for c, name in enumerate(CLASS_NAMES)},
             "latency_ms": latency, "image_px": f"{data['images'].shape[2]}x{data['images'].shape[1]}",
-            "weights": str(path)}
+            "weights": "shipped" if zoo is None else str(path)}

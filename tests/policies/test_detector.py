@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from policies.detector import GATE, PROJECTILE, Detector, geometry
-from policies.detector_train import average_precision, boxes_px, build_targets, detector_loss, mirror_boxes
+from policies.detector_train import average_precision, boxes_px, build_targets, detector_loss
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
 
@@ -45,18 +45,6 @@ def test_targets_mark_centre_cell_and_neighbours():
     assert t8[0, PROJECTILE, 0].sum() >= 2 and t8[0, PROJECTILE, 0, 1, 1] == 1  # centre (12, 12) / 8
     assert t8[0, GATE, 0].sum() == 0 and t16[0, PROJECTILE, 0].sum() == 0
     np.testing.assert_allclose(np.exp(t16[0, GATE, 3, 4, 4]) * 16, 60.0, rtol=1e-6)
-
-
-def test_mirrored_boxes_give_mirrored_targets():
-    boxes = np.array([[[30.0, 20.0, 70.0, 70.0], [101.0, 50.0, 109.0, 57.0], [0.0, 0.0, 150.0, 120.0]]], np.float32)
-    classes = np.array([[CLASS_NAMES.index("gate_current"), CLASS_NAMES.index("projectile"),
-                         CLASS_NAMES.index("gate_other")]], np.int8)
-    mirrored = mirror_boxes(boxes, 160)
-    np.testing.assert_allclose(mirrored[0, 0], [90.0, 20.0, 130.0, 70.0])
-    for t, tm in zip(build_targets(boxes, classes, (120, 160)), build_targets(mirrored, classes, (120, 160))):
-        # 160 px is a whole number of cells at every stride: the objectness maps are mirror images
-        np.testing.assert_array_equal(tm[:, :, 0], t[:, :, 0, :, ::-1])
-        np.testing.assert_allclose(tm[:, :, 3:], t[:, :, 3:, :, ::-1])  # box sizes travel with them
 
 
 def test_boxes_px_clip_to_the_image_and_keep_the_height_for_ranking():
