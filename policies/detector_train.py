@@ -22,6 +22,7 @@ from simbridge.camera import CLASS_NAMES
 # Label classes (simbridge.camera.CLASS_NAMES) -> the network's visual classes.
 TO_NET_CLASS = {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate_next"): GATE,
                 CLASS_NAMES.index("gate_other"): GATE, CLASS_NAMES.index("projectile"): PROJECTILE}
+GATE_LABELS = tuple(c for c, net in TO_NET_CLASS.items() if net == GATE)
 
 log = logging.getLogger(__name__)
 SIZE_SPLITS_PX = (24.0, 64.0)  # max box side up to these goes to the stride-8 / stride-16 head, larger: 32
@@ -245,7 +246,8 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
     """Per image, (label class, score, box_px) after NMS; gates labelled by height rank (detector.py).
 
     ``candidates``: rank only that many of the most confident gates, as the embedding's geometry does
-    (``GATE_CANDIDATES``); None ranks every confident gate.
+    (``GATE_CANDIDATES``; it suppresses duplicates at IoU 0.4, this NMS at 0.5); None ranks every
+    confident gate.
     """
     hw = images.shape[1:3]
     out: list[list[tuple]] = []
@@ -302,9 +304,6 @@ def average_precision(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
     mpre = np.maximum.accumulate(mpre[::-1])[::-1]
     idx = np.flatnonzero(mrec[1:] != mrec[:-1])
     return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
-
-
-GATE_LABELS = tuple(c for c, net in TO_NET_CLASS.items() if net == GATE)
 
 
 def evaluate_map(model: Detector, images: np.ndarray, boxes: np.ndarray, classes: np.ndarray,

@@ -59,7 +59,8 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
                                   "--all-frames", "--json"])
     assert r.exit_code == 0, r.output
     bench = json.loads(r.output)
-    assert bench["frames"] == 6 and set(bench["map50"]) == {*CLASS_NAMES, "gate_any"}
+    assert bench["frames"] == 6
+    assert set(bench["map50"]) == set(bench["map50_embedding_rule"]) == {*CLASS_NAMES, "gate_any"}
     assert bench["latency_ms"]["torch"]["p50"] > 0 and "onnx" not in bench["latency_ms"]  # no detector.onnx there
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
