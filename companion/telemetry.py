@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import resource
 import sys
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +28,19 @@ class TickTimer:
         return {"n": int(d.size), "p50": round(float(np.percentile(d, 50)), 4),
                 "p99": round(float(np.percentile(d, 99)), 4), "max": round(float(d.max()), 4)}
 
+
+
+def call_latency_ms(fn: Callable[[], object], n: int, warmup: int) -> dict[str, float]:
+    """p50/p99 ms of ``n`` back-to-back calls of ``fn`` after ``warmup`` untimed ones."""
+    for _ in range(warmup):
+        fn()
+    timer = TickTimer()
+    for _ in range(n):
+        t = time.perf_counter()
+        fn()
+        timer.add(time.perf_counter() - t)
+    s = timer.summary_ms(skip_first=0)
+    return {"p50": s["p50"], "p99": s["p99"]}
 
 def rss_mb() -> dict[str, float]:
     """Resident memory now and at its peak (MiB), from /proc when available."""

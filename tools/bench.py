@@ -78,7 +78,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     import torch
 
     from companion.runtime import default_zoo
-    from companion.telemetry import TickTimer
+    from companion.telemetry import call_latency_ms
     from policies.detector import GATE_CANDIDATES
     from policies.detector_train import DetectorTrainConfig, evaluate_map, load_frames, split_frames, to_tensor
     from policies.networks import build_exportable
@@ -102,16 +102,10 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         map50 = evaluate_map(model, *frames)
         as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
         image = to_tensor(data["images"][idx[:1]])
-        timer = TickTimer()
         with torch.inference_mode():
-            for i in range(n + 20):
-                t = time.perf_counter()
-                model(image)
-                if i >= 20:
-                    timer.add(time.perf_counter() - t)
+            latency = {"torch": call_latency_ms(lambda: model(image), n, warmup=20)}
     finally:
         torch.set_num_threads(threads)
-    latency = {"torch": {k: timer.summary_ms(skip_first=0)[k] for k in ("p50", "p99")}}
     if (z / "detector.onnx").is_file():
         from tools.sitl import graph_latency_ms
 

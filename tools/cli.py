@@ -13,6 +13,16 @@ def _echo_json(data: dict) -> None:
     click.echo(json.dumps(data, indent=None, sort_keys=False))
 
 
+def _echo_result(res: dict, as_json: bool) -> None:
+    """A benchmark's result: one JSON object, or a ``key value`` line per entry."""
+    if as_json:
+        _echo_json(res)
+        return
+    width = max(map(len, res), default=0) + 2
+    for k, v in res.items():
+        click.echo(f"{k:{width}s} {v}")
+
+
 class _Group(click.Group):
     """Turns expected errors (bad config, bad input) into a clean message and exit code 2."""
 
@@ -341,11 +351,7 @@ def bench_env_cmd(seconds: float, as_json: bool) -> None:
     from tools.bench import bench_env
 
     res = bench_env(seconds=seconds)
-    if as_json:
-        _echo_json(res)
-    else:
-        for k, v in res.items():
-            click.echo(f"{k:32s} {v}")
+    _echo_result(res, as_json)
 
 
 # --- SITL over MAVLink ------------------------------------------------------------------------------------
@@ -562,11 +568,7 @@ def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json
     from tools.bench import bench_detector
 
     res = bench_detector(data_dir, zoo=zoo, all_frames=all_frames)
-    if as_json:
-        _echo_json(res)
-    else:
-        for k, v in res.items():
-            click.echo(f"{k:12s} {v}")
+    _echo_result(res, as_json)
 
 
 @bench.command("sitl")
@@ -580,11 +582,7 @@ def bench_sitl_cmd(seconds: float, zoo: str | None, as_json: bool) -> None:
     from tools.sitl import bench_sitl
 
     res = bench_sitl(seconds=seconds, zoo=zoo)
-    if as_json:
-        _echo_json(res)
-    else:
-        for k, v in res.items():
-            click.echo(f"{k:24s} {v}")
+    _echo_result(res, as_json)
 
 
 if __name__ == "__main__":

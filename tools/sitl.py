@@ -232,7 +232,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
     import numpy as np
 
     from companion.runtime import OnnxModel
-    from companion.telemetry import TickTimer
+    from companion.telemetry import call_latency_ms
     from policies.export import INPUT_SHAPES, random_inputs
 
     out = {}
@@ -240,15 +240,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
     for name in names:
         model = OnnxModel(zoo / f"{name}.onnx")
         feed = random_inputs(INPUT_SHAPES[name], 1, rng)
-        for _ in range(50):
-            model(**feed)
-        timer = TickTimer()
-        for _ in range(n):
-            t = time.perf_counter()
-            model(**feed)
-            timer.add(time.perf_counter() - t)
-        s = timer.summary_ms(skip_first=0)
-        out[name] = {"p50": s["p50"], "p99": s["p99"]}
+        out[name] = call_latency_ms(lambda m=model, f=feed: m(**f), n, warmup=50)
     return out
 
 
