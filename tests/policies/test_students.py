@@ -94,3 +94,19 @@ def test_a_student_can_start_from_the_ddms_encoder_but_not_from_another_architec
     with pytest.raises(ValueError, match="not both"):
         train_history_model([data], tmp_path / "x.pt", st_cfg, progress=False, init=tmp_path / "st.pt",
                             init_encoder=tmp_path / "ddm.pt")
+
+
+def test_a_fine_tune_keeps_the_architecture_of_the_model_it_starts_from(tmp_path, teacher):
+    # DAgger fine-tunes a student with a default config: a TCN with the newest-step readout and a
+    # 6-step history must come out as one, not fail on the head's shape or silently change.
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    cfg = StudentTrainConfig(kind="student-tcn", history=6, readout="last+mean", epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "a.pt", cfg, progress=False)
+    default = StudentTrainConfig(kind="student-tcn", epochs=1, batch_size=32, lr=1e-12, weight_decay=0.0)
+    train_history_model([data], tmp_path / "b.pt", default, init=tmp_path / "a.pt", progress=False)
+    (a, blob_a), (b, blob_b) = load_history_model(tmp_path / "a.pt"), load_history_model(tmp_path / "b.pt")
+    assert blob_b["model"] == blob_a["model"]
+    assert b.readout == "last+mean" and b.history == 6
+    x = torch.randn(3, 6, 141)
+    with torch.no_grad():
+        torch.testing.assert_close(b(x), a(x), rtol=1e-5, atol=1e-5)  # lr ~0: the same weights
