@@ -59,15 +59,12 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 
 
 # Floors sit below what the shipped models measure on these 3 layouts (seed base 100, no
-# projectiles, onnx): DDMP 3.76 gates, student-transformer 4.57. The shipped TCN student
-# crashes on take-off (0.0 gates, like the paper's 0.2); its floor is a strict xfail, so a TCN that
-# starts flying turns this red until the floor is raised.
-FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 0.5}
-XFAIL = {"student-tcn": "shipped TCN student measures 0.0 gates (README, student-tcn.md)"}
+# projectiles, onnx): DDMP 3.76 gates, student-transformer 4.57, student-tcn 2.83 (the paper's TCN
+# passed 0.2 gates; the TCN shipped before its DAgger rounds, 0.0).
+FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 2.0}
 
 
-@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.xfail(reason=XFAIL[n], strict=True))
-                                  if n in XFAIL else n for n in FLOORS])
+@pytest.mark.parametrize("name", list(FLOORS))
 def test_shipped_vision_policy_clears_floor(name):
     from companion.runtime import make_policy
 
