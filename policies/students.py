@@ -75,9 +75,9 @@ def features(data: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([data["state"], data["embedding"]], axis=1).astype(np.float32)
 
 
-def _config_of_init(cfg: StudentTrainConfig, init: str | Path) -> StudentTrainConfig:
+def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, Any]) -> StudentTrainConfig:
     """A fine-tune keeps the architecture of the model it starts from (arch, history, readout)."""
-    m = load_checkpoint(init)["model"]
+    m = blob["model"]
     keep = {"arch": m["arch"], "history": m["history"], "readout": m.get("readout", "mean")}
     changed = {k: (getattr(cfg, k), v) for k, v in keep.items() if getattr(cfg, k) not in (None, v)}
     if changed:
@@ -99,8 +99,9 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     through the teacher's frozen head (what the DDMP flies): the head is steep in some directions of
     z, and an error there costs far more than the plain z-MSE says. That needs ``teacher``.
     """
-    if init is not None:
-        cfg = _config_of_init(cfg, init)
+    init_blob = load_checkpoint(init) if init is not None else None
+    if init_blob is not None:
+        cfg = _config_of_init(cfg, init, init_blob)
     use_head = cfg.kind == "ddm" and cfg.action_weight > 0
     if use_head and teacher is None:
         raise ValueError("a DDM with action_weight > 0 needs the teacher (its head scores ẑ in action space)")
@@ -118,8 +119,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout)
     if init is not None and init_encoder is not None:
         raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
-    if init is not None:
-        model.load_state_dict(load_checkpoint(init)["state_dict"])
+    if init_blob is not None:
+        model.load_state_dict(init_blob["state_dict"])
     if init_encoder is not None:
         load_encoder(model, init_encoder)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
