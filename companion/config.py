@@ -19,7 +19,7 @@ class CompanionConfig(BaseModel):
 
     connect: str = Field("tcp:127.0.0.1:4560", description="pymavlink connection string (tcp:, udpin:, serial ...)")
     policy: str = "teacher"
-    runtime: Literal["onnx", "torch"] = "onnx"
+    runtime: Literal["onnx", "onnx-int8", "torch"] = "onnx"
     zoo: str | None = Field(None, description="weights folder (default: the shipped zoo)")
     threads: int = Field(1, ge=1, le=64, description="inference threads")
     camera: str | None = Field(None, description="sim:tcp:HOST:PORT, an OpenCV device index, a file or a URL")

@@ -5,7 +5,8 @@ Every runtime implements the rollout interface the evaluator and the companion l
 ``act(state, privileged, frame) -> action`` once per control tick. Runtimes keep their own history.
 
 Backends: ``"onnx"`` imports only onnxruntime (no torch, no policies package) and is what a drone
-runs; ``"torch"`` loads the ``.pt`` state dicts into :mod:`policies.networks` modules.
+runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.models.INT8_ARTIFACTS`
+(the DDM: a shorter tick); ``"torch"`` loads the ``.pt`` state dicts into :mod:`policies.networks` modules.
 """
 
 from __future__ import annotations
@@ -17,12 +18,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from skywire.models import IO_NAMES, checkpoint_of
+from skywire.models import IO_NAMES, RUNTIMES, checkpoint_of, onnx_file
 
 log = logging.getLogger(__name__)
-
-RUNTIMES = ("torch", "onnx")
-
 
 def default_zoo() -> Path:
     """The shipped weights folder, found beside this package (no import of ``policies``)."""
@@ -92,8 +90,8 @@ def load_model(name: str, runtime: str = "onnx", zoo: Path | None = None, thread
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
     zoo = zoo or default_zoo()
-    if runtime == "onnx":
-        return OnnxModel(zoo / f"{name}.onnx", threads)
+    if runtime != "torch":
+        return OnnxModel(zoo / onnx_file(name, runtime), threads)
     return TorchModel(zoo / f"{checkpoint_of(name)}.pt", name, threads)
 
 

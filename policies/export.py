@@ -16,6 +16,14 @@ Adding a network is one line in :data:`INPUT_SHAPES` (per-sample shapes of its i
 ``build_exportable`` knows its name. The TorchScript exporter is used (the dynamo exporter needs
 onnxscript, which is not a dependency); PyTorch's fused multi-head-attention fast path is switched
 off during export and parity so a Transformer exports as the same maths it trains with.
+
+int8: :func:`quantize_int8` writes ``<name>.int8.onnx`` beside the float graph for the artifacts of
+:data:`skywire.models.INT8_ARTIFACTS` (``--runtime onnx-int8``): onnxruntime's dynamic
+quantisation, int8 weights per output channel, activations quantised per call. The input
+projection (the graph's first MatMul) stays float: its input mixes the state and the embedding,
+and one per-tensor activation scale for both raised the DDM's z error against the float graph
+from 7e-5 to 8e-3 (MSE on flown states). Its parity is against the float graph, to
+:data:`INT8_TOL`, and has its own card (``<name>.int8.card.json``).
 """
 
 from __future__ import annotations
@@ -34,11 +42,12 @@ import torch
 from torch import nn
 
 from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable
-from skywire.models import IO_NAMES, ONNX_OPSET, checkpoint_of
+from skywire.models import INT8_ARTIFACTS, IO_NAMES, ONNX_OPSET, checkpoint_of
 
 log = logging.getLogger(__name__)
 
 DEFAULT_TOL = 1e-5
+INT8_TOL = 0.05  # max abs, int8 graph vs float graph on random inputs (the DDM: z in units of the teacher's z)
 HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
 
 # Per-sample input shapes (no batch axis) of each artifact; a blob may override them with
@@ -183,11 +192,15 @@ def _card_md(card: Mapping[str, Any]) -> str:
         "",
         f"- file: `{card['file']}` (sha256 `{card['onnx_sha256'][:16]}…`), opset {card['opset']}, {card['exporter']}",
         f"- inputs: {io(card['inputs'])}; outputs: {io(card['outputs'])}; float32, dynamic batch axis",
-        f"- parity: torch vs onnxruntime max abs diff **{p['max_abs_diff']:.2e}** (tolerance {p['tolerance']:g}, "
-        f"batches {p['batches']}, {p['inputs']})",
+        f"- parity: {p.get('against', 'torch')} vs this graph in onnxruntime, max abs diff "
+        f"**{p['max_abs_diff']:.2e}** (tolerance {p['tolerance']:g}, batches {p['batches']}, {p['inputs']})",
         f"- clipping: {card['clipping']}",
         f"- checker: {card['checker']}",
     ]
+    if "quantisation" in card:
+        q = card["quantisation"]
+        lines.append(f"- int8: {q['int8_matmuls']} weight MatMuls with {q['weights']} weights and {q['activations']} "
+                     f"activations; kept float: {', '.join(q['float'])}")
     if "source" in card:
         lines.append(f"- source: `{card['source']['file']}` (sha256 `{card['source']['sha256'][:16]}…`)")
     return "\n".join(lines) + "\n"
@@ -218,6 +231,75 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
     return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_card=extra)
 
 
+class _DropMessage(logging.Filter):
+    def __init__(self, prefix: str) -> None:
+        super().__init__()
+        self.prefix = prefix
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith(self.prefix)
+
+
+def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
+                  tol: float = INT8_TOL, parity_batch: int = 256, seed: int = 0) -> dict[str, Any]:
+    """``out_dir/<name>.onnx`` -> ``out_dir/<name>.int8.onnx`` (module docstring); check it; write its card."""
+    import onnx
+    import onnxruntime as ort
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    out_dir = Path(out_dir)
+    src, dst = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx"
+    graph = onnx.load(str(src)).graph
+    matmuls = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm")]
+    if not matmuls:
+        raise ExportError(f"{name}: no MatMul or Gemm to quantise")
+    root, hint = logging.getLogger(), _DropMessage("Please consider to run pre-processing")
+    root.addFilter(hint)  # the quantiser's advice for image models, logged on the root logger
+    try:
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True,
+                         nodes_to_exclude=matmuls[:1])
+    finally:
+        root.removeFilter(hint)
+    quantised = onnx.load(str(dst))
+    n_int8 = sum(n.op_type == "MatMulInteger" for n in quantised.graph.node)
+    try:
+        onnx.checker.check_model(quantised, full_check=True)
+    except onnx.checker.ValidationError as exc:
+        raise ExportError(f"{name}: onnx.checker failed on the int8 graph: {exc}") from None
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+    ref, got = (ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"]) for p in (src, dst))
+    rng = np.random.default_rng(seed)
+    out_names = IO_NAMES[name][1]
+    diffs = {n: 0.0 for n in out_names}
+    for batch in (1, parity_batch):
+        feed = random_inputs(input_shapes, batch, rng)
+        for n, r, g in zip(out_names, ref.run(list(out_names), feed), got.run(list(out_names), feed)):
+            diffs[n] = max(diffs[n], float(np.max(np.abs(r.astype(np.float64) - g.astype(np.float64)))))
+    max_diff = max(diffs.values())
+    card = {
+        "name": f"{name}.int8",
+        "file": dst.name,
+        "onnx_sha256": _sha256(dst),
+        "opset": ONNX_OPSET,
+        "exporter": f"onnxruntime.quantization.quantize_dynamic {ort.__version__} of {src.name}",
+        "inputs": [{"name": i.name, "shape": ["batch"] + list(input_shapes[i.name]), "dtype": "float32"}
+                   for i in got.get_inputs()],
+        "outputs": [{"name": o.name, "shape": o.shape, "dtype": "float32"} for o in got.get_outputs()],
+        "quantisation": {"weights": "int8, symmetric, per output channel", "activations": "uint8, per call",
+                         "float": matmuls[:1], "int8_matmuls": n_int8},
+        "checker": "onnx.checker.check_model(full_check=True) passed",
+        "parity": {"max_abs_diff": max_diff, "per_output": diffs, "tolerance": tol, "batches": [1, parity_batch],
+                   "inputs": f"random, seed {seed}", "against": f"the float graph {src.name}",
+                   "reference": "onnxruntime CPU, 1 thread, both graphs", "passed": max_diff <= tol},
+        "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
+    }
+    (out_dir / f"{name}.int8.card.json").write_text(json.dumps(card, indent=1))
+    (out_dir / f"{name}.int8.card.md").write_text(_card_md(card))
+    log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", dst, n_int8, max_diff)
+    if max_diff > tol:
+        raise ExportError(f"{name}: int8 vs float graph max abs diff {max_diff:.3e} > {tol:g}")
+    return card
 
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
@@ -225,4 +307,9 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
     artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "ddm-head"],
                  "student-tcn": ["detector", "student-tcn"],
                  "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
-    return [export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol) for a in artifacts]
+    cards = []
+    for a in artifacts:
+        cards.append(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
+        if a in INT8_ARTIFACTS:
+            cards.append(quantize_int8(a, out_dir, {i["name"]: tuple(i["shape"][1:]) for i in cards[-1]["inputs"]}))
+    return cards

@@ -2,7 +2,8 @@
 
 Every network ships as ``policies/zoo/<name>.pt`` (torch state dict + metadata) and
 ``policies/zoo/<name>.onnx`` (opset :data:`ONNX_OPSET`); both take and return float32 arrays with
-these names and shapes (B = batch, k = history length).
+these names and shapes (B = batch, k = history length). The artifacts of :data:`INT8_ARTIFACTS`
+also ship as ``<name>.int8.onnx``: the same graph with int8 weights (``--runtime onnx-int8``).
 """
 
 from __future__ import annotations
@@ -31,3 +32,17 @@ CHECKPOINT_OF: dict[str, str] = {"teacher-head": "teacher", "ddm-head": "ddm"}
 
 def checkpoint_of(artifact: str) -> str:
     return CHECKPOINT_OF.get(artifact, artifact)
+
+
+# Runtimes: torch (the .pt), onnx (float32 graphs), onnx-int8 (float32 graphs except those below)
+RUNTIMES = ("torch", "onnx", "onnx-int8")
+# artifacts with an int8-weight graph ``<name>.int8.onnx`` (dynamic quantisation of their MatMuls,
+# :func:`policies.export.quantize_int8`); the other artifacts run their float32 graph on every onnx runtime
+INT8_ARTIFACTS: tuple[str, ...] = ("ddm",)
+
+
+def onnx_file(artifact: str, runtime: str = "onnx") -> str:
+    """The file a runtime loads for an artifact: ``<name>.int8.onnx`` or ``<name>.onnx``."""
+    if runtime not in RUNTIMES[1:]:
+        raise ValueError(f"not an onnx runtime: {runtime!r} (choose from {RUNTIMES[1:]})")
+    return f"{artifact}.int8.onnx" if runtime == "onnx-int8" and artifact in INT8_ARTIFACTS else f"{artifact}.onnx"

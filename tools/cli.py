@@ -8,6 +8,8 @@ import sys
 
 import click
 
+from skywire.models import RUNTIMES
+
 
 def _echo_json(data: dict) -> None:
     click.echo(json.dumps(data, indent=None, sort_keys=False))
@@ -77,7 +79,7 @@ def _world_options(f):  # noqa: ANN001, ANN201 - click decorator
 
 @main.command("eval")
 @click.option("--policy", "policy_name", type=click.Choice(POLICY_CHOICES), default="teacher", show_default=True)
-@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default="torch", show_default=True)
+@click.option("--runtime", type=click.Choice(RUNTIMES), default="torch", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--projectiles/--no-projectiles", default=True, show_default=True)
 @click.option("--layouts", default=20, show_default=True, help="Number of fixed layout seeds.")
@@ -426,7 +428,7 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
 @main.command("companion")
 @click.option("--connect", default=None, help="pymavlink connection string [default: tcp:127.0.0.1:4560].")
 @click.option("--policy", "policy_name", default=None, help="Policy to fly [default: teacher].")
-@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default=None, help="[default: onnx]")
+@click.option("--runtime", type=click.Choice(RUNTIMES), default=None, help="[default: onnx]")
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--camera", default=None, help="sim:tcp:HOST:PORT, an OpenCV device index, a file or an RTSP URL.")
 @click.option("--failsafe", type=click.Choice(["cut", "hover"]), default=None, help="Safe action [default: cut].")
@@ -461,7 +463,7 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 @main.command("fly")
 @click.option("--policy", "policy_name", default="teacher", show_default=True,
               help="Policy the companion flies (see `skydodge companion`).")
-@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default="onnx", show_default=True)
+@click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @_protocol_options
 @click.option("--camera/--no-camera", default=False, show_default=True, help="Stream the camera to the companion.")
@@ -507,7 +509,7 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
 @main.command("replay")
 @click.argument("log_path", metavar="LOG", type=click.Path(exists=True, dir_okay=False))
 @click.option("--policy", "policy_name", default=None, help="Recompute every tick with this policy and compare.")
-@click.option("--runtime", type=click.Choice(["torch", "onnx"]), default="onnx", show_default=True)
+@click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def replay_cmd(log_path: str, policy_name: str | None, runtime: str, zoo: str | None, as_json: bool) -> None:
@@ -552,8 +554,9 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
         _echo_json({c["name"]: c for c in cards})
     else:
         for c in cards:
+            against = c["parity"].get("against", "torch")
             click.echo(f"{c['name']:14s} -> {out_dir}/{c['file']}  opset {c['opset']}  "
-                       f"max abs diff {c['parity']['max_abs_diff']:.2e}")
+                       f"max abs diff {c['parity']['max_abs_diff']:.2e} (vs {against})")
 
 
 @bench.command("detector")

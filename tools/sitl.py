@@ -23,6 +23,7 @@ from typing import Any
 from companion.runtime import VISION_POLICIES
 from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
+from skywire.models import RUNTIMES, onnx_file
 
 log = logging.getLogger(__name__)
 
@@ -254,7 +255,8 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
     teacher head), else on the teacher; ``tick_policy`` says which. A tick is compute only: the wait
     for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``tick_stages_ms``
     splits a vision tick into its stages (frame to tensor, detector, DDM, head); ``graph_ms_onnx``
-    times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`).
+    times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`). When the
+    zoo has the DDM's int8 graph, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
@@ -269,6 +271,10 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
             "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx"),
             "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch"),
         }
+        if vision and (z / onnx_file("ddm", "onnx-int8")).is_file():
+            runs["onnx-int8"] = fly(tick_policy, "onnx-int8", cfg, zoo=z, camera=True, workdir=Path(tmp) / "int8")
+
+    tick_runtimes = [rt for rt in RUNTIMES if rt in runs]
 
     def comp(name: str) -> dict[str, Any]:
         return runs[name]["wire"]["companion"] or {}
@@ -281,14 +287,14 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
         "realtime_factor_no_spin": rf("teacher_onnx_no_spin"),
         "realtime_factor_camera": rf("teacher_onnx_camera"),
         "realtime_factor_vision": rf("onnx") if vision else None,
-        "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in ("torch", "onnx")},
+        "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in tick_runtimes},
         "frame_wait_ms": {rt: {k: comp(rt).get("frame_wait_ms", {}).get(k) for k in ("p50", "p99")}
-                          for rt in ("torch", "onnx")},
+                          for rt in tick_runtimes},
         "tick_policy": tick_policy,
         "tick_stages_ms": {rt: {k: {q: v.get(q) for q in ("p50", "p99")}
-                                for k, v in comp(rt).get("stage_ms", {}).items()} for rt in ("torch", "onnx")},
+                                for k, v in comp(rt).get("stage_ms", {}).items()} for rt in tick_runtimes},
         "graph_ms_onnx": graphs,
-        "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in ("torch", "onnx")},
+        "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in tick_runtimes},
         "sim_seconds": seconds,
         "spin_s": runs["teacher_onnx"]["wire"]["bridge"].get("spin_s"),
         "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},

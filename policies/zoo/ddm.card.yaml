@@ -66,6 +66,8 @@ eval_command: |
 evals:
   with projectiles: ddmp.eval.projectiles.json
   without projectiles: ddmp.eval.no_projectiles.json
+  int8 DDM (--runtime onnx-int8), with projectiles: ddmp.int8.eval.projectiles.json
+  int8 DDM (--runtime onnx-int8), without projectiles: ddmp.int8.eval.no_projectiles.json
 reports:
   The soup and its ingredients (ddm.report.json): ddm.report.json
 notes: |
@@ -86,8 +88,8 @@ notes: |
   own flights went 2.75 → 1.67 gates per episode at lr 2.5e-4 (3 epochs per round) and 2.73 → 2.44
   at lr 6.25e-5 (2 epochs), runs/dagger*/policy_*.json; their data are in the soup's fine-tunes.
   Also tried: a low-pass filter on ẑ (α = 0.6): 1.00 / 0.50 gates, the head needs ẑ without lag;
-  int8 dynamic quantisation of ddm.onnx (faster tick; tried by hand with onnxruntime.quantization):
-  z error against the teacher 0.022 → 0.041 on training states; flown by hand later (not a shipped command): within the eval noise of the float graph, and no nearer the tick target on its own. Crashes of the first soup (with projectiles, 111 episodes): tilt 33, gate frames 10,
+  an int8 graph of the whole DDM (input projection included: z error against the teacher 0.022 →
+  0.041 on training states). Crashes of the first soup (with projectiles, 111 episodes): tilt 33, gate frames 10,
   missed gates 5, projectile 1; success 62. Of the second soup (101 / 104 episodes with / without
   projectiles): missed gates 21 / 25, tilt 8 / 12, gate frames 6 / 3, projectile 2 / 0; success 64 / 64.
   A fourth ingredient, not kept: 3 epochs from the soup on the 710,000 steps plus the student
@@ -97,3 +99,11 @@ notes: |
   --out runs/vision/ddm_ft5.pt`, 1,586 s). Held-out seeds 1000-1019 | 2000-2019, with / without
   projectiles: alone 3.52 / 3.69 | 3.29 / 3.17, in a soup of four 3.83 / 3.39 | 3.48 / 3.47, against
   the shipped soup's 3.70 / 3.40 | 3.71 / 3.33: the same within the noise.
+  The int8 graph `ddm.int8.onnx` (`--runtime onnx-int8`; written by `skydodge export --policy ddmp`,
+  its card `ddm.int8.card.md`) has int8 weights per output channel in every MatMul but the input
+  projection, which stays float (quantised with one activation scale for the state and the embedding
+  together, it doubled the z error). Its z differs from the float graph's by MSE 7e-5 on 2,764
+  states the DDMP flew (the DDM's own error against the teacher's z there: 0.044). Flown: 4.02 /
+  3.87 gates on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
+  projectiles; 3000, 4000 with, by hand with `eval --seed-base B`) a mean of 3.90 against 4.01 for
+  the float graph, per set −0.59 to +0.24: within the noise. About 0.12 ms off a tick (README, Benchmarks).

@@ -64,12 +64,12 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 2.0}
 
 
-@pytest.mark.parametrize("name", list(FLOORS))
-def test_shipped_vision_policy_clears_floor(name):
+@pytest.mark.parametrize(("name", "runtime"), [(n, "onnx") for n in FLOORS] + [("ddmp", "onnx-int8")])
+def test_shipped_vision_policy_clears_floor(name, runtime):
     from companion.runtime import make_policy
 
     _require("detector.onnx")
-    policy = make_policy(name, "onnx")
+    policy = make_policy(name, runtime)
     res = evaluate(policy, WorldConfig(), EvalConfig(layouts=3, seconds=30.0, projectiles=False, seed_base=100))
     assert res["gates_passed_mean"] >= FLOORS[name], res
 

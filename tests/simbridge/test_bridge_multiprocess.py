@@ -291,6 +291,20 @@ def test_onnx_companion_imports_no_torch_or_simbridge(teacher_zoo):
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
+def test_int8_ddmp_runs_on_onnxruntime_alone():
+    from companion.runtime import default_zoo
+
+    if not (default_zoo() / "ddm.int8.onnx").is_file():
+        pytest.skip("no shipped int8 DDM")
+    code = ("import sys; import numpy as np; from companion.runtime import make_policy; "
+            "p = make_policy('ddmp', 'onnx-int8'); "
+            "a = p.act(np.zeros(13, np.float32), None, np.zeros((120, 160, 3), np.uint8)); "
+            "assert a.shape == (4,) and np.all(np.abs(a) <= 1.0); "
+            "bad = [m for m in ('torch', 'simbridge', 'pybullet', 'policies', 'onnx') if m in sys.modules]; "
+            "assert not bad, bad")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
 def test_realtime_mode_paces_to_the_wall_clock(tmp_path, teacher_zoo):
     sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "1", "--realtime")
     comp = start_companion(tmp_path, info["port"], teacher_zoo, "--set", "lockstep=false")
