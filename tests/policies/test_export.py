@@ -122,7 +122,7 @@ def test_int8_graph_is_the_quantised_shipped_ddm_and_keeps_its_input_projection_
     import shutil
 
     from companion.runtime import default_zoo
-    from policies.export import INT8_TOL, INPUT_SHAPES, quantize_int8, random_inputs
+    from policies.export import INPUT_SHAPES, INT8_TOL, quantize_int8, random_inputs
 
     zoo = default_zoo()
     if not (zoo / "ddm.int8.onnx").is_file():
