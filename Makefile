@@ -94,8 +94,10 @@ zoo-eval: setup
 	  $(BIN)/skydodge eval --policy $$p --runtime $$r --projectiles --json > policies/zoo/$$p.eval.projectiles.json && \
 	  $(BIN)/skydodge eval --policy $$p --runtime $$r --no-projectiles --json > policies/zoo/$$p.eval.no_projectiles.json; \
 	done
-	$(BIN)/skydodge eval --policy ddmp --runtime onnx-int8 --projectiles --json > policies/zoo/ddmp.int8.eval.projectiles.json
-	$(BIN)/skydodge eval --policy ddmp --runtime onnx-int8 --no-projectiles --json > policies/zoo/ddmp.int8.eval.no_projectiles.json
+	for p in ddmp student-transformer; do \
+	  $(BIN)/skydodge eval --policy $$p --runtime onnx-int8 --projectiles --json > policies/zoo/$$p.int8.eval.projectiles.json && \
+	  $(BIN)/skydodge eval --policy $$p --runtime onnx-int8 --no-projectiles --json > policies/zoo/$$p.int8.eval.no_projectiles.json; \
+	done
 
 cards: setup
 	$(BIN)/python -m tools.cards policies/zoo

@@ -38,7 +38,7 @@ def checkpoint_of(artifact: str) -> str:
 RUNTIMES = ("torch", "onnx", "onnx-int8")
 # artifacts with an int8-weight graph ``<name>.int8.onnx`` (dynamic quantisation of their MatMuls,
 # :func:`policies.export.quantize_int8`); the other artifacts run their float32 graph on every onnx runtime
-INT8_ARTIFACTS: tuple[str, ...] = ("ddm",)
+INT8_ARTIFACTS: tuple[str, ...] = ("ddm", "student-transformer")
 
 
 def onnx_file(artifact: str, runtime: str = "onnx") -> str:

@@ -29,6 +29,8 @@ eval_command: |
 evals:
   "with projectiles": student-transformer.eval.projectiles.json
   "without projectiles": student-transformer.eval.no_projectiles.json
+  "int8 (--runtime onnx-int8), with projectiles": student-transformer.int8.eval.projectiles.json
+  "int8 (--runtime onnx-int8), without projectiles": student-transformer.int8.eval.no_projectiles.json
 reports:
   "Training report (student-transformer.report.json)": student-transformer.report.json
 notes: |
@@ -53,3 +55,8 @@ notes: |
   student (`--init runs/vision/student-transformer.pt <rounds 0-7> --epochs 6 --set lr=5e-4`): validation
   MSE 0.080 → 0.056 but 0.90 / 0.59 gates. What made the difference is the DDM's encoder as the start:
   it was trained (through the teacher's head) to extract the teacher's latent from the history.
+  The int8 graph `student-transformer.int8.onnx` (`--runtime onnx-int8`, written by `skydodge export
+  --policy student-transformer`, card `student-transformer.int8.card.md`; the DDM's recipe: int8
+  weights per output channel, input projection kept float): action MSE 1.6e-4 against the float
+  graph on 2,762 states it flew (runs/student3), 0.26 ms alone against 0.36–0.39 ms, and 4.26 / 4.61
+  gates on the protocol (float 4.20 / 4.47).

@@ -118,27 +118,28 @@ def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
     assert len(dynamic(**random_inputs(INPUT_SHAPES[name], 2, np.random.default_rng(3)))[next(iter(a))]) == 2
 
 
-def test_int8_graph_is_the_quantised_shipped_ddm_and_keeps_its_input_projection_float(tmp_path):
+@pytest.mark.parametrize("name", ["ddm", "student-transformer"])
+def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projection_float(name, tmp_path):
     import shutil
 
     from companion.runtime import default_zoo
     from policies.export import INPUT_SHAPES, INT8_TOL, quantize_int8, random_inputs
 
     zoo = default_zoo()
-    if not (zoo / "ddm.int8.onnx").is_file():
-        pytest.skip("no shipped int8 DDM")
-    shutil.copy(zoo / "ddm.onnx", tmp_path / "ddm.onnx")
-    card = quantize_int8("ddm", tmp_path, INPUT_SHAPES["ddm"])
+    if not (zoo / f"{name}.int8.onnx").is_file():
+        pytest.skip(f"no shipped int8 {name}")
+    shutil.copy(zoo / f"{name}.onnx", tmp_path / f"{name}.onnx")
+    card = quantize_int8(name, tmp_path, INPUT_SHAPES[name])
     assert card["parity"]["passed"] and 0.0 < card["parity"]["max_abs_diff"] <= INT8_TOL  # quantised, and close
-    graph = onnx.load(str(tmp_path / "ddm.int8.onnx")).graph
+    graph = onnx.load(str(tmp_path / f"{name}.int8.onnx")).graph
     first = next(n for n in graph.node if n.op_type in ("MatMul", "MatMulInteger", "Gemm"))
     assert first.op_type == "MatMul" and card["quantisation"]["float"] == [first.name]
     assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 24
-    assert "int8" in (tmp_path / "ddm.int8.card.md").read_text()
+    assert "int8" in (tmp_path / f"{name}.int8.card.md").read_text()
     # The shipped int8 graph is this quantisation of the shipped float graph (not a stale file).
-    feed = random_inputs(INPUT_SHAPES["ddm"], 8, np.random.default_rng(1))
-    shipped = ort.InferenceSession(str(zoo / "ddm.int8.onnx"), providers=["CPUExecutionProvider"])
-    fresh = ort.InferenceSession(str(tmp_path / "ddm.int8.onnx"), providers=["CPUExecutionProvider"])
+    feed = random_inputs(INPUT_SHAPES[name], 8, np.random.default_rng(1))
+    shipped = ort.InferenceSession(str(zoo / f"{name}.int8.onnx"), providers=["CPUExecutionProvider"])
+    fresh = ort.InferenceSession(str(tmp_path / f"{name}.int8.onnx"), providers=["CPUExecutionProvider"])
     np.testing.assert_allclose(shipped.run(None, feed)[0], fresh.run(None, feed)[0], atol=1e-6)
 
 

@@ -64,7 +64,10 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 2.0}
 
 
-@pytest.mark.parametrize(("name", "runtime"), [(n, "onnx") for n in FLOORS] + [("ddmp", "onnx-int8")])
+INT8_FLOORS = ("ddmp", "student-transformer")  # policies with an int8 graph: the same floors on onnx-int8
+
+
+@pytest.mark.parametrize(("name", "runtime"), [(n, "onnx") for n in FLOORS] + [(n, "onnx-int8") for n in INT8_FLOORS])
 def test_shipped_vision_policy_clears_floor(name, runtime):
     from companion.runtime import make_policy
 
