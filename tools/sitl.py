@@ -227,9 +227,11 @@ def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:
     return out, "random-init (no trained teacher found)"
 
 
-def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[str, dict[str, float]]:
-    """Each onboard onnx graph on its own, back to back in this process (1 thread, batch 1, random
-    inputs): p50/p99 ms. Set beside the in-flight tick, it shows what the loop around the graphs costs."""
+def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500,
+                     runtime: str = "onnx") -> dict[str, dict[str, float]]:
+    """Each onboard onnx graph on its own (the file ``runtime`` loads), back to back in this process
+    (1 thread, batch 1, random inputs): p50/p99 ms. Set beside the in-flight tick, it shows what the
+    loop around the graphs costs."""
     import numpy as np
 
     from companion.runtime import OnnxModel
@@ -239,7 +241,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500) -> dict[st
     out = {}
     rng = np.random.default_rng(0)
     for name in names:
-        model = OnnxModel(zoo / f"{name}.onnx")
+        model = OnnxModel(zoo / onnx_file(name, runtime))
         feed = random_inputs(INPUT_SHAPES[name], 1, rng)
         out[name] = call_latency_ms(lambda m=model, f=feed: m(**f), n, warmup=50)
     return out
@@ -256,7 +258,8 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
     for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``tick_stages_ms``
     splits a vision tick into its stages (frame to tensor, detector, DDM, head); ``graph_ms_onnx``
     times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`). When the
-    zoo has the DDM's int8 graph, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS).
+    zoo has the DDM's int8 graph, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS)
+    and ``graph_ms_onnx_int8`` times that graph alone.
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
@@ -271,8 +274,10 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
             "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx"),
             "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch"),
         }
-        if vision and (z / onnx_file("ddm", "onnx-int8")).is_file():
+        int8 = vision and (z / onnx_file("ddm", "onnx-int8")).is_file()
+        if int8:
             runs["onnx-int8"] = fly(tick_policy, "onnx-int8", cfg, zoo=z, camera=True, workdir=Path(tmp) / "int8")
+            graphs_int8 = graph_latency_ms(z, ("ddm",), runtime="onnx-int8")
 
     tick_runtimes = [rt for rt in RUNTIMES if rt in runs]
 
@@ -294,6 +299,7 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
         "tick_stages_ms": {rt: {k: {q: v.get(q) for q in ("p50", "p99")}
                                 for k, v in comp(rt).get("stage_ms", {}).items()} for rt in tick_runtimes},
         "graph_ms_onnx": graphs,
+        "graph_ms_onnx_int8": graphs_int8 if int8 else None,
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in tick_runtimes},
         "sim_seconds": seconds,
         "spin_s": runs["teacher_onnx"]["wire"]["bridge"].get("spin_s"),

@@ -106,4 +106,4 @@ notes: |
   states the DDMP flew (the DDM's own error against the teacher's z there: 0.044). Flown: 4.02 /
   3.87 gates on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
   projectiles; 3000, 4000 with, by hand with `eval --seed-base B`) a mean of 3.90 against 4.01 for
-  the float graph, per set −0.59 to +0.24: within the noise. About 0.12 ms off a tick (README, Benchmarks).
+  the float graph, per set −0.59 to +0.24: within the noise. Up to ≈ 0.12 ms off the median tick (README, Benchmarks).

@@ -58,5 +58,5 @@ notes: |
   The int8 graph `student-transformer.int8.onnx` (`--runtime onnx-int8`, written by `skydodge export
   --policy student-transformer`, card `student-transformer.int8.card.md`; the DDM's recipe: int8
   weights per output channel, input projection kept float): action MSE 1.6e-4 against the float
-  graph on 2,762 states it flew (runs/student3), 0.26 ms alone against 0.36–0.39 ms, and 4.26 / 4.61
+  graph on 2,762 states it flew (runs/student3; by hand), 0.26 ms alone against 0.36–0.39 ms (by hand), and 4.26 / 4.61
   gates on the protocol (float 4.20 / 4.47).
