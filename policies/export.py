@@ -110,7 +110,6 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                   extra_card: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """Export ``module`` as ``out_dir/<name>.onnx`` with the names of ``IO_NAMES[name]``; check it; write its card."""
     import onnx
-    import onnxruntime as ort
 
     if name not in IO_NAMES:
         raise ValueError(f"no I/O names for {name!r} in skywire.models.IO_NAMES")
@@ -140,24 +139,13 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
     if opsets.get("ai.onnx") != ONNX_OPSET:
         raise ExportError(f"{name}: exported opset {opsets} != {ONNX_OPSET}")
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = 1
-    opts.inter_op_num_threads = 1
-    sess = ort.InferenceSession(str(onnx_path), opts, providers=["CPUExecutionProvider"])
+    sess = _session(onnx_path)
     if tuple(i.name for i in sess.get_inputs()) != in_names or tuple(o.name for o in sess.get_outputs()) != out_names:
         raise ExportError(f"{name}: graph I/O names differ from {IO_NAMES[name]}")
-    diffs = {n: 0.0 for n in out_names}
-    out_shapes: dict[str, list[int | str]] = {}
     with _no_fused_attention():
-        for batch in (1, parity_batch):
-            feed = random_inputs(input_shapes, batch, rng)
-            ref = _torch_outputs(module, feed, in_names)
-            got = sess.run(list(out_names), feed)
-            for n, r, g in zip(out_names, ref, got):
-                if r.shape != g.shape:
-                    raise ExportError(f"{name}: output {n} has shape {g.shape} in onnxruntime, {r.shape} in torch")
-                diffs[n] = max(diffs[n], float(np.max(np.abs(r.astype(np.float64) - g.astype(np.float64)))))
-                out_shapes[n] = ["batch"] + list(r.shape[1:])
+        diffs, out_shapes = _parity(name, lambda feed: _torch_outputs(module, feed, in_names),
+                                    lambda feed: sess.run(list(out_names), feed), out_names, input_shapes,
+                                    (1, parity_batch), rng, "torch")
     max_diff = max(diffs.values())
     card = {
         "name": name,
@@ -174,11 +162,42 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                    "reference": "torch (eval, no_grad) vs onnxruntime CPU, 1 thread", "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     } | dict(extra_card or {})
-    (out_dir / f"{name}.card.json").write_text(json.dumps(card, indent=1))
-    (out_dir / f"{name}.card.md").write_text(_card_md(card))
     log.info("exported %s: opset %d, max abs diff %.2e", onnx_path, ONNX_OPSET, max_diff)
-    if max_diff > tol:
-        raise ExportError(f"{name}: torch vs onnxruntime max abs diff {max_diff:.3e} > {tol:g}")
+    return _write_card(card, out_dir / name, "torch vs onnxruntime")
+
+
+def _session(path: Path) -> Any:
+    """An onnxruntime CPU session on 1 thread, dynamic batch (for parity checks)."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
+def _parity(name: str, reference: Callable[[dict], list], candidate: Callable[[dict], list], out_names: tuple[str, ...],
+            input_shapes: Mapping[str, tuple[int, ...]], batches: tuple[int, ...], rng: np.random.Generator,
+            ref_label: str) -> tuple[dict[str, float], dict[str, list[int | str]]]:
+    """Max abs difference per output between two implementations on random inputs, and the output shapes."""
+    diffs = {n: 0.0 for n in out_names}
+    shapes: dict[str, list[int | str]] = {}
+    for batch in batches:
+        feed = random_inputs(input_shapes, batch, rng)
+        for n, r, g in zip(out_names, reference(feed), candidate(feed)):
+            if r.shape != g.shape:
+                raise ExportError(f"{name}: output {n} has shape {g.shape} in onnxruntime, {r.shape} in {ref_label}")
+            diffs[n] = max(diffs[n], float(np.max(np.abs(r.astype(np.float64) - g.astype(np.float64)))))
+            shapes[n] = ["batch"] + list(r.shape[1:])
+    return diffs, shapes
+
+
+def _write_card(card: dict[str, Any], stem: Path, what: str) -> dict[str, Any]:
+    """``<stem>.card.json`` and ``.card.md``; then fail if the card's parity is over its tolerance."""
+    stem.with_name(stem.name + ".card.json").write_text(json.dumps(card, indent=1))
+    stem.with_name(stem.name + ".card.md").write_text(_card_md(card))
+    p = card["parity"]
+    if not p["passed"]:
+        raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > {p['tolerance']:g}")
     return card
 
 
@@ -266,16 +285,10 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
         onnx.checker.check_model(quantised, full_check=True)
     except onnx.checker.ValidationError as exc:
         raise ExportError(f"{name}: onnx.checker failed on the int8 graph: {exc}") from None
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = opts.inter_op_num_threads = 1
-    ref, got = (ort.InferenceSession(str(p), opts, providers=["CPUExecutionProvider"]) for p in (src, dst))
-    rng = np.random.default_rng(seed)
+    ref, got = _session(src), _session(dst)
     out_names = IO_NAMES[name][1]
-    diffs = {n: 0.0 for n in out_names}
-    for batch in (1, parity_batch):
-        feed = random_inputs(input_shapes, batch, rng)
-        for n, r, g in zip(out_names, ref.run(list(out_names), feed), got.run(list(out_names), feed)):
-            diffs[n] = max(diffs[n], float(np.max(np.abs(r.astype(np.float64) - g.astype(np.float64)))))
+    diffs, _ = _parity(name, lambda feed: ref.run(list(out_names), feed), lambda feed: got.run(list(out_names), feed),
+                       out_names, input_shapes, (1, parity_batch), np.random.default_rng(seed), "the float graph")
     max_diff = max(diffs.values())
     card = {
         "name": f"{name}.int8",
@@ -294,12 +307,8 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
                    "reference": "onnxruntime CPU, 1 thread, both graphs", "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     }
-    (out_dir / f"{name}.int8.card.json").write_text(json.dumps(card, indent=1))
-    (out_dir / f"{name}.int8.card.md").write_text(_card_md(card))
     log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", dst, n_int8, max_diff)
-    if max_diff > tol:
-        raise ExportError(f"{name}: int8 vs float graph max abs diff {max_diff:.3e} > {tol:g}")
-    return card
+    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph")
 
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
