@@ -44,6 +44,7 @@ GEOMETRY_DIM = 20
 GATE_CANDIDATES = 3  # distinct gate detections considered for current / next
 MIN_CONF = 0.25  # below this a geometry slot reads as absent (zeros)
 SUPPRESS_IOU = 0.4
+PROJECTILE_SLOTS = 2  # projectiles in the geometry; at most GATE_CANDIDATES (one loop serves both)
 
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
@@ -93,46 +94,49 @@ def cell_grid(h: int, w: int, device: torch.device | None = None) -> tuple[torch
 
 
 def decode(outs: list[torch.Tensor], image_hw) -> torch.Tensor:  # noqa: ANN001 - torch.Size or tuple
-    """Per-cell boxes of all scales, (B, cells, classes, 5) with (conf, cx, cy, w, h) in image fractions."""
-    img_h, img_w = float(image_hw[0]), float(image_hw[1])
-    per_scale = []
-    for p, stride in zip(outs, STRIDES):
-        b, c, _, h, w = p.shape
-        xs, ys = cell_grid(h, w, p.device)
-        conf = torch.sigmoid(p[:, :, 0])
-        cx = (xs + torch.sigmoid(p[:, :, 1]) * 2.0 - 0.5) * stride / img_w
-        cy = (ys + torch.sigmoid(p[:, :, 2]) * 2.0 - 0.5) * stride / img_h
-        bw = torch.exp(p[:, :, 3].clamp(-6.0, LOG_SIZE_MAX)) * stride / img_w
-        bh = torch.exp(p[:, :, 4].clamp(-6.0, LOG_SIZE_MAX)) * stride / img_h
-        boxes = torch.stack([conf, cx, cy, bw, bh], dim=-1)  # (B, C, h, w, 5)
-        per_scale.append(boxes.permute(0, 2, 3, 1, 4).reshape(b, h * w, c, 5))
-    return torch.cat(per_scale, dim=1)
+    """Per-cell boxes of all scales, (B, cells, classes, 5) with (conf, cx, cy, w, h) in image fractions.
 
-
-def _iou_cxcywh(sel: torch.Tensor, cand: torch.Tensor) -> torch.Tensor:
-    """IoU of a selected box (B, 1, 5) with candidates (B, N, 5), boxes as (conf, cx, cy, w, h)."""
-    x0 = torch.maximum(sel[..., 1] - sel[..., 3] / 2, cand[..., 1] - cand[..., 3] / 2)
-    x1 = torch.minimum(sel[..., 1] + sel[..., 3] / 2, cand[..., 1] + cand[..., 3] / 2)
-    y0 = torch.maximum(sel[..., 2] - sel[..., 4] / 2, cand[..., 2] - cand[..., 4] / 2)
-    y1 = torch.minimum(sel[..., 2] + sel[..., 4] / 2, cand[..., 2] + cand[..., 4] / 2)
-    inter = (x1 - x0).clamp(min=0) * (y1 - y0).clamp(min=0)
-    union = sel[..., 3] * sel[..., 4] + cand[..., 3] * cand[..., 4] - inter
-    return inter / union.clamp(min=1e-9)
+    Cells run scale by scale (stride 8 first), row-major within a scale. All scales are decoded in one
+    pass over their concatenated cells, so the exported graph holds one set of ops, not one per scale.
+    """
+    dev = outs[0].device
+    grid, stride = [], []
+    for p, s in zip(outs, STRIDES):
+        xs, ys = cell_grid(p.shape[3], p.shape[4], dev)
+        grid.append(torch.stack([xs.flatten(), ys.flatten()]))
+        stride.append(torch.full((p.shape[3] * p.shape[4],), float(s), device=dev))
+    grid_xy, stride_c = torch.cat(grid, dim=1), torch.cat(stride)  # (2, cells), (cells,)
+    size_xy = torch.tensor([[float(image_hw[1])], [float(image_hw[0])]], device=dev)  # (2, 1): width, height
+    raw = torch.cat([p.flatten(3) for p in outs], dim=3)  # (B, C, 5, cells)
+    conf = torch.sigmoid(raw[:, :, 0:1])
+    xy = (grid_xy + torch.sigmoid(raw[:, :, 1:3]) * 2.0 - 0.5) * stride_c / size_xy
+    wh = torch.exp(raw[:, :, 3:5].clamp(-6.0, LOG_SIZE_MAX)) * stride_c / size_xy
+    return torch.cat([conf, xy, wh], dim=2).permute(0, 3, 1, 2)
 
 
 def distinct(cells: torch.Tensor, k: int) -> torch.Tensor:
-    """The ``k`` most confident distinct boxes (greedy IoU suppression), (B, k, 5); absent ones zeroed."""
+    """Per group, the ``k`` most confident distinct boxes (greedy IoU suppression): cells (B, G, N, 5)
+    -> (B, G, k, 5), absent ones zeroed. Groups (the classes) are suppressed independently, side by side.
+    """
     # A saturated sigmoid gives exact ties (conf == 1.0 in float32), and torch and onnxruntime break
     # argmax ties differently; a tiny per-cell offset makes the first cell win in both.
-    key = cells[..., 0] - torch.arange(cells.shape[1], dtype=cells.dtype, device=cells.device) * TIE_BREAK
+    key = cells[..., 0] - torch.arange(cells.shape[-2], dtype=cells.dtype, device=cells.device) * TIE_BREAK
+    half_w, half_h = cells[..., 3] / 2, cells[..., 4] / 2
+    corners = torch.stack([cells[..., 1] - half_w, cells[..., 2] - half_h, cells[..., 1] + half_w,
+                           cells[..., 2] + half_h, cells[..., 3] * cells[..., 4]], dim=-1)  # x0 y0 x1 y1 area
     found = []
     for _ in range(k):
-        idx = torch.argmax(key, dim=1, keepdim=True)  # (B, 1)
-        sel = torch.gather(cells, 1, idx.unsqueeze(-1).expand(-1, -1, 5))  # (B, 1, 5)
-        sel_key = torch.gather(key, 1, idx)  # (B, 1): -1 once suppressed
-        found.append(sel * (sel_key > MIN_CONF).float().unsqueeze(-1))
-        key = torch.where(_iou_cxcywh(sel, cells) > SUPPRESS_IOU, torch.full_like(key, -1.0), key)
-    return torch.cat(found, dim=1)
+        idx = torch.argmax(key, dim=-1, keepdim=True)  # (B, G, 1)
+        at = idx.unsqueeze(-1).expand(-1, -1, -1, 5)
+        sel_key = torch.gather(key, -1, idx)  # -1 once suppressed
+        found.append(torch.gather(cells, -2, at) * (sel_key > MIN_CONF).float().unsqueeze(-1))
+        sel = torch.gather(corners, -2, at)  # (B, G, 1, 5)
+        lo, hi = torch.maximum(sel[..., :2], corners[..., :2]), torch.minimum(sel[..., 2:4], corners[..., 2:4])
+        side = (hi - lo).clamp(min=0)
+        inter = side[..., 0] * side[..., 1]
+        iou = inter / (sel[..., 4] + corners[..., 4] - inter).clamp(min=1e-9)
+        key = torch.where(iou > SUPPRESS_IOU, torch.full_like(key, -1.0), key)
+    return torch.cat(found, dim=-2)
 
 
 def rank_gates(gates: torch.Tensor) -> torch.Tensor:
@@ -143,8 +147,13 @@ def rank_gates(gates: torch.Tensor) -> torch.Tensor:
 
 
 def geometry(boxes: torch.Tensor) -> torch.Tensor:
-    """(B, 20): current gate, next gate, two projectiles, each (conf, cx, cy, w, h)."""
+    """(B, 20): current gate, next gate, two projectiles, each (conf, cx, cy, w, h).
+
+    One suppression loop serves both classes (``GATE_CANDIDATES`` rounds; projectiles keep their first
+    two), which halves the ops in the exported graph.
+    """
     b = boxes.shape[0]
-    gates = rank_gates(distinct(boxes[:, :, GATE], GATE_CANDIDATES))[:, :2]
-    proj = distinct(boxes[:, :, PROJECTILE], 2)
+    both = distinct(boxes.transpose(1, 2), GATE_CANDIDATES)  # (B, classes, k, 5)
+    gates = rank_gates(both[:, GATE])[:, :2]
+    proj = both[:, PROJECTILE, :PROJECTILE_SLOTS]
     return torch.cat([gates.reshape(b, 10), proj.reshape(b, 10)], dim=1)

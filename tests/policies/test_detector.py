@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from policies.detector import GATE, PROJECTILE, Detector, geometry
-from policies.detector_train import average_precision, boxes_px, build_targets, detector_loss
+from policies.detector_train import (average_precision, boxes_px, build_targets, detector_loss, found_by_any_gate,
+                                     next_without_current)
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
 
@@ -98,6 +99,42 @@ def test_average_precision_perfect_and_empty():
     assert average_precision(perfect, gt, cls, 2) == pytest.approx(1.0)
     assert average_precision([[]], gt, cls, 0) == 0.0
     assert average_precision(perfect, gt, cls, 1) is None  # no ground truth of that class
+
+
+def test_found_by_any_gate_ignores_the_rank_but_not_the_confidence():
+    cur, nxt, oth = (CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other"))
+    gt = np.array([[[0, 0, 40, 40], [10, 10, 20, 20], [50, 50, 54, 54]]], np.float32)
+    cls = np.array([[cur, nxt, oth]], np.int8)
+    # The next gate's box is there but named "other"; the current gate's only box is not confident.
+    dets = [[(cur, 0.1, gt[0, 0]), (oth, 0.9, gt[0, 1] + 0.5)]]
+    found = found_by_any_gate(dets, gt, cls)
+    assert found == {"gate_current": 0.0, "gate_next": 1.0, "gate_other": 0.0}
+
+
+def test_next_without_current_counts_frames_where_the_current_gate_is_out_of_view():
+    cur, nxt, proj = (CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "projectile"))
+    classes = np.array([[cur, nxt, -1], [nxt, proj, -1], [proj, -1, -1], [nxt, -1, -1]], np.int8)
+    assert next_without_current(classes) == 2
+
+
+def test_decode_of_all_scales_in_one_pass_matches_the_per_scale_formula():
+    # decode() concatenates the scales' cells and decodes them at once; here each scale by itself.
+    from policies.detector import STRIDES, decode
+
+    torch.manual_seed(3)
+    outs = [torch.randn(2, 2, 5, h, w) * 2 for h, w in ((15, 20), (8, 10), (4, 5))]
+    boxes = decode(outs, (120, 160))
+    ref = []
+    for p, s in zip(outs, STRIDES):
+        h, w = p.shape[3:]
+        ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32),
+                                indexing="ij")
+        conf = torch.sigmoid(p[:, :, 0])
+        cx = (xs + torch.sigmoid(p[:, :, 1]) * 2 - 0.5) * s / 160
+        cy = (ys + torch.sigmoid(p[:, :, 2]) * 2 - 0.5) * s / 120
+        bw, bh = torch.exp(p[:, :, 3].clamp(-6, 2.5)) * s / 160, torch.exp(p[:, :, 4].clamp(-6, 2.5)) * s / 120
+        ref.append(torch.stack([conf, cx, cy, bw, bh], -1).permute(0, 2, 3, 1, 4).reshape(2, h * w, 2, 5))
+    torch.testing.assert_close(boxes, torch.cat(ref, 1), rtol=0, atol=1e-6)
 
 
 def test_detector_exports_with_parity(tmp_path):
