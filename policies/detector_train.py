@@ -306,11 +306,37 @@ def average_precision(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
     return float(np.sum((mrec[idx + 1] - mrec[idx]) * mpre[idx + 1]))
 
 
+def found_by_any_gate(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarray,
+                      iou_thr: float = 0.5) -> dict[str, float | None]:
+    """Per gate label class, the fraction of its ground-truth boxes that some confident (> ``MIN_CONF``)
+    gate detection covers at IoU >= ``iou_thr``, whatever rank it was given: where a class's AP is low
+    but this is high, the gates are found and misnamed (the height ranking), not missed."""
+    gate_ids = [CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]
+    hit = {c: [0, 0] for c in gate_ids}
+    for d, bx, cl in zip(dets, boxes, classes):
+        found = [b for c, s, b in d if c in gate_ids and s > MIN_CONF]
+        for b, c in zip(bx, cl):
+            if int(c) in hit:
+                hit[int(c)][1] += 1
+                hit[int(c)][0] += bool(found) and float(max(_iou(b, np.asarray(found)))) >= iou_thr
+    return {CLASS_NAMES[c]: (k / n if n else None) for c, (k, n) in hit.items()}
+
+
+def next_without_current(classes: np.ndarray) -> int:
+    """Frames that label a next gate but show no current gate (the drone is passing through it). A
+    frame can not tell them from the frames just after the pass, where the same view is labelled
+    current: a per-frame detector gets one of the two wrong."""
+    cur, nxt = CLASS_NAMES.index("gate_current"), CLASS_NAMES.index("gate_next")
+    return int(np.sum((classes == nxt).any(axis=1) & ~(classes == cur).any(axis=1)))
+
+
 def evaluate_map(model: Detector, images: np.ndarray, boxes: np.ndarray, classes: np.ndarray,
-                 candidates: int | None = None) -> dict[str, Any]:
+                 candidates: int | None = None, dets: list[list[tuple]] | None = None) -> dict[str, Any]:
     """AP@0.5 per label class, plus ``gate_any``: every gate box as one class (the network's own gate
-    class, before the height ranking names current and next). ``candidates``: see :func:`detections`."""
-    dets = detections(model, images, candidates=candidates)
+    class, before the height ranking names current and next). ``candidates``: see :func:`detections`;
+    ``dets``: its result when the caller has it already (then ``model`` and ``candidates`` are unused)."""
+    if dets is None:
+        dets = detections(model, images, candidates=candidates)
     out = {name: average_precision(dets, boxes, classes, c) for c, name in enumerate(CLASS_NAMES)}
     any_gate = GATE_LABELS[0]
     merged = [[(any_gate if c in GATE_LABELS else c, s, b) for c, s, b in d] for d in dets]

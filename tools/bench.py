@@ -71,8 +71,11 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     and ``seed``), or with ``all_frames`` every frame (for frames rendered with another seed, which the
     detector never saw). ``map50`` ranks every confident gate by height (current, next, other);
     ``map50_embedding_rule`` ranks only the three most confident, as the embedding's geometry does
-    (:func:`policies.detector.geometry`). Latency: one 160×120 frame, batch 1, 1 thread, ``n`` calls
-    after a warm-up: the torch module (decode and geometry included) and, when the zoo has it,
+    (:func:`policies.detector.geometry`). ``diagnostics``: the share of each gate class's boxes that
+    some confident gate box finds whatever its rank (found but misnamed vs missed), and the frames
+    whose labels the view can not tell (a next gate, no current one: see
+    :func:`policies.detector_train.next_without_current`). Latency: one 160×120 frame, batch 1, 1
+    thread, ``n`` calls after a warm-up: the torch module (decode and geometry included) and, when the zoo has it,
     ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
     """
     import torch
@@ -80,7 +83,16 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     from companion.runtime import default_zoo
     from companion.telemetry import call_latency_ms
     from policies.detector import GATE_CANDIDATES
-    from policies.detector_train import DetectorTrainConfig, evaluate_map, load_frames, split_frames, to_tensor
+    from policies.detector_train import (
+        DetectorTrainConfig,
+        detections,
+        evaluate_map,
+        found_by_any_gate,
+        load_frames,
+        next_without_current,
+        split_frames,
+        to_tensor,
+    )
     from policies.networks import build_exportable
 
     z = Path(zoo) if zoo else default_zoo()
@@ -99,7 +111,10 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     torch.set_num_threads(1)
     try:
         frames = data["images"][idx], data["boxes"][idx], data["classes"][idx]
-        map50 = evaluate_map(model, *frames)
+        dets = detections(model, frames[0])
+        map50 = evaluate_map(model, *frames, dets=dets)
+        diagnostics = {"found_by_any_gate_box": _rounded(found_by_any_gate(dets, *frames[1:])),
+                       "frames_next_without_current": next_without_current(frames[2])}
         as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
         image = to_tensor(data["images"][idx[:1]])
         with torch.inference_mode():
@@ -110,7 +125,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         from tools.sitl import graph_latency_ms
 
         latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
-    return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded),
+    return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded), "diagnostics": diagnostics,
             "frames": int(len(idx)), "split": "all" if all_frames else "held-out",
             "objects": {name: int((data["classes"][idx] == c).sum()) for c, name in enumerate(CLASS_NAMES)},
             "latency_ms": latency, "image_px": f"{data['images'].shape[2]}x{data['images'].shape[1]}",

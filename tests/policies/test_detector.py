@@ -5,8 +5,14 @@ import pytest
 import torch
 
 from policies.detector import GATE, PROJECTILE, Detector, geometry
-from policies.detector_train import (average_precision, boxes_px, build_targets, detector_loss, found_by_any_gate,
-                                     next_without_current)
+from policies.detector_train import (
+    average_precision,
+    boxes_px,
+    build_targets,
+    detector_loss,
+    found_by_any_gate,
+    next_without_current,
+)
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
 

@@ -61,6 +61,10 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     bench = json.loads(r.output)
     assert bench["frames"] == 6
     assert set(bench["map50"]) == set(bench["map50_embedding_rule"]) == {*CLASS_NAMES, "gate_any"}
+    found = bench["diagnostics"]["found_by_any_gate_box"]
+    assert set(found) == {"gate_current", "gate_next", "gate_other"}
+    assert all(v is None or 0.0 <= v <= 1.0 for v in found.values())
+    assert 0 <= bench["diagnostics"]["frames_next_without_current"] <= 6
     assert bench["latency_ms"]["torch"]["p50"] > 0 and "onnx" not in bench["latency_ms"]  # no detector.onnx there
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
