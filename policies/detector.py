@@ -4,18 +4,27 @@ Torch only (no simbridge import): the companion's torch runtime builds it from i
 
 Network: 5 stride-2 conv blocks (16, 32, 48, 64, 96 channels; the last with a second 3×3 conv)
 take a 120×160 RGB frame to feature maps at strides 8 (15×20), 16 (8×10) and 32 (4×5). Each scale
-has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to 2 classes × (objectness, cx, cy,
+has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to (2 or 4) classes × (objectness, cx, cy,
 log w, log h). Targets: each ground-truth box is assigned to the scale that fits its size (up to 24
 px: stride 8, up to 64 px: stride 16, larger: stride 32) and to the cell holding its centre (and the
 neighbouring cells its centre is near), YOLOv5-style. A gate is hollow: the centre of a close gate's
 box is sky or ground, so the coarsest scale needs a receptive field (~150 px) that spans the frame.
 
-Classes. The network sees two visual classes, *gate* and *projectile*. Which gate is the current
-one and which the next is not a property of a patch of pixels (a receptive field of ~30 px cannot
-see that a small gate sits inside a bigger one), so it is assigned after detection: gates are
-square and upright, their box height shrinks with distance, so the tallest detected gate is the
-current one and the second tallest the next (the others are "other"). That gives the detector's
-output classes gate_current, gate_next, projectile, gate_other (:data:`simbridge.camera.CLASS_NAMES`).
+Classes, two designs (``Detector(classes=...)``):
+
+- ``"visual"`` (the shipped detector): the network sees two visual classes, *gate* and *projectile*;
+  which gate is the current one and which the next is assigned after detection: gates are square
+  and upright, their box height shrinks with distance, so the tallest detected gate is the current
+  one and the second tallest the next (the others are "other"). Its weak spot (``skydodge bench
+  detector``'s diagnostics): partial boxes of the current gate outrank the next gate, which is found
+  but misnamed.
+- ``"ranked"``: the network names the gates itself, four classes (current, next, other gate,
+  projectile). With ``context=True`` every cell's head also sees the frame's mean stride-32 feature
+  (a linear map of it added before the hidden ReLU), so a cell can tell whether a bigger gate is
+  in view, which a receptive field of a few dozen pixels can not.
+
+Either way the output classes are gate_current, gate_next, projectile, gate_other
+(:data:`simbridge.camera.CLASS_NAMES`).
 
 Embedding (128 values, what a student or the DDM sees instead of the privileged vector):
 
@@ -32,8 +41,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-N_CLASSES = 2  # network classes: gate, projectile
 GATE, PROJECTILE = 0, 1
+# Network classes of each design; the "ranked" one names the gates (label names, simbridge.camera).
+NET_CLASSES = {"visual": ("gate", "projectile"),
+               "ranked": ("gate_current", "gate_next", "gate_other", "projectile")}
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)
@@ -52,10 +63,18 @@ def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
 
 
 class Detector(nn.Module):
-    """image (B, 3, 120, 160) in [0, 1] -> (per-cell boxes (B, cells, 2, 5), embedding (B, 128))."""
+    """image (B, 3, 120, 160) in [0, 1] -> (per-cell boxes (B, cells, classes, 5), embedding (B, 128)).
 
-    def __init__(self) -> None:
+    ``classes``: ``"visual"`` (gate, projectile; current and next by height) or ``"ranked"`` (the
+    network names current, next and other gates); ``context``: the heads see the frame's mean feature.
+    """
+
+    def __init__(self, classes: str = "visual", context: bool = False) -> None:
         super().__init__()
+        if classes not in NET_CLASSES:
+            raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
+        self.classes, self.context = classes, context
+        self.n_classes = len(NET_CLASSES[classes])
         self.c1 = _conv(3, 16, 2)
         self.c2 = _conv(16, 32, 2)
         self.c3 = _conv(32, 48, 2)  # stride 8
@@ -63,19 +82,25 @@ class Detector(nn.Module):
         self.c5 = nn.Sequential(_conv(64, 96, 2), _conv(96, 96, 1))  # stride 32
         self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
                                      for c in (48, 64, 96)])
-        self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, N_CLASSES * 5, 1) for _ in STRIDES])
+        self.ctx = nn.ModuleList([nn.Linear(96, HIDDEN) for _ in STRIDES]) if context else None
+        self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in STRIDES])
         self.pool = nn.AdaptiveAvgPool2d(EMBED_POOL)
 
     def heads(self, image: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Raw predictions per scale (B, 2, 5, h, w) and the stride-16 hidden maps."""
+        """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps."""
         f8 = self.c3(self.c2(self.c1(image)))
         f16 = self.c4(f8)
         f32 = self.c5(f16)
+        frame = f32.mean(dim=(2, 3)) if self.ctx is not None else None
         outs, hidden = [], []
         for i, f in enumerate((f8, f16, f32)):
-            h = self.hidden[i](f)
+            conv, relu = self.hidden[i]
+            pre = conv(f)
+            if frame is not None:
+                pre = pre + self.ctx[i](frame)[:, :, None, None]
+            h = relu(pre)
             p = self.pred[i](h)
-            outs.append(p.reshape(p.shape[0], N_CLASSES, 5, p.shape[2], p.shape[3]))
+            outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))
             hidden.append(h)
         return outs, hidden[1]
 
@@ -84,7 +109,7 @@ class Detector(nn.Module):
         boxes = decode(outs, image.shape[-2:])
         pooled = torch.flatten(self.pool(hid16), 1)
         pooled = pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6)
-        return boxes, torch.cat([pooled, geometry(boxes)], dim=1)
+        return boxes, torch.cat([pooled, geometry(boxes, self.classes)], dim=1)
 
 
 def cell_grid(h: int, w: int, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -146,14 +171,20 @@ def rank_gates(gates: torch.Tensor) -> torch.Tensor:
     return torch.gather(gates, 1, order.unsqueeze(-1).expand(-1, -1, 5))
 
 
-def geometry(boxes: torch.Tensor) -> torch.Tensor:
+def geometry(boxes: torch.Tensor, classes: str = "visual") -> torch.Tensor:
     """(B, 20): current gate, next gate, two projectiles, each (conf, cx, cy, w, h).
 
-    One suppression loop serves both classes (``GATE_CANDIDATES`` rounds; projectiles keep their first
-    two), which halves the ops in the exported graph.
+    ``"visual"``: the tallest and second tallest of the ``GATE_CANDIDATES`` most confident distinct
+    gates. One suppression loop serves both classes (projectiles keep their first two), which halves
+    the ops in the exported graph. ``"ranked"``: the most confident box of each gate class.
     """
     b = boxes.shape[0]
-    both = distinct(boxes.transpose(1, 2), GATE_CANDIDATES)  # (B, classes, k, 5)
-    gates = rank_gates(both[:, GATE])[:, :2]
-    proj = both[:, PROJECTILE, :PROJECTILE_SLOTS]
+    if classes == "ranked":
+        both = distinct(boxes.transpose(1, 2), PROJECTILE_SLOTS)  # (B, 4, 2, 5)
+        gates = both[:, :2, 0]  # current, next: the first two ranked classes
+        proj = both[:, NET_CLASSES["ranked"].index("projectile")]
+    else:
+        both = distinct(boxes.transpose(1, 2), GATE_CANDIDATES)  # (B, 2, k, 5)
+        gates = rank_gates(both[:, GATE])[:, :2]
+        proj = both[:, PROJECTILE, :PROJECTILE_SLOTS]
     return torch.cat([gates.reshape(b, 10), proj.reshape(b, 10)], dim=1)

@@ -10,19 +10,20 @@ import json
 import logging
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.detector import GATE, MIN_CONF, N_CLASSES, PROJECTILE, STRIDES, Detector, decode
+from policies.detector import GATE, MIN_CONF, NET_CLASSES, PROJECTILE, STRIDES, Detector, decode
 from simbridge.camera import CLASS_NAMES
 
-# Label classes (simbridge.camera.CLASS_NAMES) -> the network's visual classes.
-TO_NET_CLASS = {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate_next"): GATE,
-                CLASS_NAMES.index("gate_other"): GATE, CLASS_NAMES.index("projectile"): PROJECTILE}
-GATE_LABELS = tuple(c for c, net in TO_NET_CLASS.items() if net == GATE)
+# Label classes (simbridge.camera.CLASS_NAMES) -> the network's classes, per design (policies.detector).
+TO_NET_CLASS = {"visual": {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate_next"): GATE,
+                           CLASS_NAMES.index("gate_other"): GATE, CLASS_NAMES.index("projectile"): PROJECTILE},
+                "ranked": {CLASS_NAMES.index(n): i for i, n in enumerate(NET_CLASSES["ranked"])}}
+GATE_LABELS = tuple(CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other"))
 
 log = logging.getLogger(__name__)
 SIZE_SPLITS_PX = (24.0, 64.0)  # max box side up to these goes to the stride-8 / stride-16 head, larger: 32
@@ -41,6 +42,13 @@ class DetectorTrainConfig(BaseModel):
     augment: bool = True
     iou_objectness: bool = Field(False, description="objectness target at a positive cell = its box's GIoU "
                                                      "with the ground truth, clamped at 0 (YOLOv5), instead of 1")
+    classes: Literal["visual", "ranked"] = Field("visual", description="network classes: gate + projectile "
+                                                 "(current / next by height) or current, next, other gate + "
+                                                 "projectile (policies.detector)")
+    context: bool = Field(False, description="the heads see the frame's mean stride-32 feature")
+    labels: Literal["progress", "visible"] = Field(
+        "progress", description="which gates are current and next: by course progress, as rendered, or the "
+                                "first and second gates in view (see relabel_visible)")
 
 
 def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
@@ -51,6 +59,22 @@ def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
     return {k: np.concatenate([p[k] for p in parts]) for k in ("images", "boxes", "classes")}
 
 
+def relabel_visible(classes: np.ndarray) -> np.ndarray:
+    """Gate labels by what is in view: the first gate of the course still ahead that shows in the frame
+    is the current one, the second the next, the rest other (projectiles keep theirs).
+
+    Rendered frames label by course progress, so while the drone passes through a gate (it is out of
+    view) the gate after it is labelled next, and a frame later, once passed, the same view labels it
+    current (:func:`next_without_current`). Boxes of a frame are stored in course order (gates before
+    projectiles, :meth:`simbridge.world.PyBulletWorld.render_frame`), which is all this needs.
+    """
+    out = classes.copy()
+    for row in out:
+        for rank, j in enumerate(np.flatnonzero(np.isin(row, GATE_LABELS))):
+            row[j] = CLASS_NAMES.index(("gate_current", "gate_next")[rank] if rank < 2 else "gate_other")
+    return out
+
+
 def split_frames(n: int, val_fraction: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Held-out and training frame indices: the first ``val_fraction`` of a random permutation."""
     perm = rng.permutation(n)
@@ -58,18 +82,21 @@ def split_frames(n: int, val_fraction: float, rng: np.random.Generator) -> tuple
     return perm[:n_val], perm[n_val:]
 
 
-def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int]) -> list[np.ndarray]:
-    """Per scale (N, C, 5, h, w) targets: [objectness, tx, ty, log w, log h] (tx/ty in sigmoid space)."""
+def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int],
+                  design: str = "visual") -> list[np.ndarray]:
+    """Per scale (N, C, 5, h, w) targets: [objectness, tx, ty, log w, log h] (tx/ty in sigmoid space);
+    C: the network classes of ``design`` (:data:`policies.detector.NET_CLASSES`)."""
+    to_net = TO_NET_CLASS[design]
     n = boxes.shape[0]
     out = []
     for stride in STRIDES:
         gh, gw = -(-hw[0] // stride), -(-hw[1] // stride)
-        out.append(np.zeros((n, N_CLASSES, 5, gh, gw), np.float32))
+        out.append(np.zeros((n, len(NET_CLASSES[design]), 5, gh, gw), np.float32))
     for i in range(n):
         for b, label in zip(boxes[i], classes[i]):
             if label < 0:
                 continue
-            c = TO_NET_CLASS[int(label)]
+            c = to_net[int(label)]
             x0, y0, x1, y1 = b
             w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
@@ -158,8 +185,10 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     rng = np.random.default_rng(cfg.seed)
     val, tr = split_frames(n, cfg.val_fraction, rng)
     hw = data["images"].shape[1:3]
-    targets = build_targets(data["boxes"], data["classes"], hw)
-    model = Detector()
+    if cfg.labels == "visible":
+        data["classes"] = relabel_visible(data["classes"])
+    targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes)
+    model = Detector(cfg.classes, cfg.context)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(tr) // cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
@@ -199,7 +228,9 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
-    torch.save({"kind": "detector", "state_dict": model.state_dict(), "train_config": cfg.model_dump(mode="json"),
+    torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": {"classes": cfg.classes,
+                                                                                "context": cfg.context},
+                "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
@@ -243,13 +274,16 @@ def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.nda
 
 def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128,
                candidates: int | None = None) -> list[list[tuple]]:
-    """Per image, (label class, score, box_px) after NMS; gates labelled by height rank (detector.py).
+    """Per image, (label class, score, box_px) after NMS per network class.
 
-    ``candidates``: rank only that many of the most confident gates, as the embedding's geometry does
-    (``GATE_CANDIDATES``; it suppresses duplicates at IoU 0.4, this NMS at 0.5); None ranks every
-    confident gate.
+    The ``"ranked"`` design names its gates itself. The ``"visual"`` one's gates are labelled by height
+    rank (detector.py); ``candidates``: rank only that many of the most confident gates, as the
+    embedding's geometry does (``GATE_CANDIDATES``; it suppresses duplicates at IoU 0.4, this NMS at
+    0.5); None ranks every confident gate.
     """
     hw = images.shape[1:3]
+    ranked = model.classes == "ranked"
+    net_classes = range(model.n_classes) if ranked else (GATE, PROJECTILE)
     out: list[list[tuple]] = []
     with torch.inference_mode():
         for s in range(0, len(images), batch):
@@ -257,15 +291,16 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
             cells = decode(outs, hw).numpy()  # (B, cells, C, 5)
             for per in cells:
                 dets = []
-                for c in (GATE, PROJECTILE):
+                for c in net_classes:
                     sc = per[:, c, 0]
                     m = sc > conf
                     if not m.any():
                         continue
                     bx, height = boxes_px(per[m, c], hw)
                     keep = nms(bx, sc[m])
-                    if c == PROJECTILE:
-                        dets += [(CLASS_NAMES.index("projectile"), float(sc[m][k]), bx[k]) for k in keep]
+                    if ranked or c == PROJECTILE:
+                        label = CLASS_NAMES.index(NET_CLASSES["ranked"][c] if ranked else "projectile")
+                        dets += [(label, float(sc[m][k]), bx[k]) for k in keep]
                         continue
                     # The confident gates (above MIN_CONF; only the `candidates` most confident of them
                     # if given) ranked by height are current and next; all the others are "other".

@@ -227,7 +227,7 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
     if name == "detector":
         from policies.detector import Detector
 
-        det = Detector()
+        det = Detector(**blob.get("model", {}))  # no "model": the first design (visual classes, no context)
         det.load_state_dict(blob["state_dict"])
         return det
     raise ValueError(f"no exportable network named {name!r}")

@@ -67,16 +67,19 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
                    n: int = 300) -> dict:
     """The shipped (or ``zoo``'s) detector on auto-labelled frames: AP@0.5 per class and CPU latency.
 
-    Frames: the held-out split of ``data_dir`` that its training used (the checkpoint's ``val_fraction``
-    and ``seed``), or with ``all_frames`` every frame (for frames rendered with another seed, which the
-    detector never saw). ``map50`` ranks every confident gate by height (current, next, other);
-    ``map50_embedding_rule`` ranks only the three most confident, as the embedding's geometry does
-    (:func:`policies.detector.geometry`). ``diagnostics``: the share of each gate class's boxes that
-    some confident gate box finds whatever its rank (found but misnamed vs missed), and the frames
-    whose labels the view can not tell (a next gate, no current one: see
+    Frames: the held-out split of ``data_dir`` that its training used (the checkpoint's
+    ``val_fraction`` and ``seed``), or with ``all_frames`` every frame (for frames rendered with
+    another seed, which the detector never saw), labelled as the detector was trained (``labels``:
+    by course progress, or in view order, :func:`policies.detector_train.relabel_visible`).
+    ``map50``: the gates as the detector names them; for the "visual" design every confident gate
+    ranked by height (current, next, other), and ``map50_embedding_rule`` ranks only the three most
+    confident, as the embedding's geometry does (:func:`policies.detector.geometry`); a "ranked"
+    detector names its gates itself, so the two agree. ``diagnostics``: the share of each gate
+    class's boxes that some confident gate box finds whatever its name (found but misnamed vs
+    missed), and the frames whose labels the view can not tell (a next gate, no current one:
     :func:`policies.detector_train.next_without_current`). Latency: one 160×120 frame, batch 1, 1
-    thread, ``n`` calls after a warm-up: the torch module (decode and geometry included) and, when the zoo has it,
-    ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
+    thread, ``n`` calls after a warm-up: the torch module (decode and geometry included) and, when
+    the zoo has it, ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
     """
     import torch
 
@@ -90,6 +93,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         found_by_any_gate,
         load_frames,
         next_without_current,
+        relabel_visible,
         split_frames,
         to_tensor,
     )
@@ -102,10 +106,12 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     blob = torch.load(path, map_location="cpu", weights_only=True)
     model = build_exportable("detector", blob).eval()
     data = load_frames(data_dir)
+    cfg = DetectorTrainConfig(**blob.get("train_config", {}))
+    if cfg.labels == "visible":
+        data["classes"] = relabel_visible(data["classes"])
     if all_frames:
         idx = np.arange(len(data["images"]))
     else:
-        cfg = DetectorTrainConfig(**blob.get("train_config", {}))
         idx, _ = split_frames(len(data["images"]), cfg.val_fraction, np.random.default_rng(cfg.seed))
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -126,7 +132,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
 
         latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
     return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded), "diagnostics": diagnostics,
-            "frames": int(len(idx)), "split": "all" if all_frames else "held-out",
+            "frames": int(len(idx)), "split": "all" if all_frames else "held-out", "labels": cfg.labels,
             "objects": {name: int((data["classes"][idx] == c).sum()) for c, name in enumerate(CLASS_NAMES)},
             "latency_ms": latency, "image_px": f"{data['images'].shape[2]}x{data['images'].shape[1]}",
             "weights": "shipped" if zoo is None else str(path)}

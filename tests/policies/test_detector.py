@@ -4,14 +4,16 @@ import numpy as np
 import pytest
 import torch
 
-from policies.detector import GATE, PROJECTILE, Detector, geometry
+from policies.detector import GATE, NET_CLASSES, PROJECTILE, Detector, geometry
 from policies.detector_train import (
     average_precision,
     boxes_px,
     build_targets,
+    detections,
     detector_loss,
     found_by_any_gate,
     next_without_current,
+    relabel_visible,
 )
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
@@ -143,8 +145,61 @@ def test_decode_of_all_scales_in_one_pass_matches_the_per_scale_formula():
     torch.testing.assert_close(boxes, torch.cat(ref, 1), rtol=0, atol=1e-6)
 
 
-def test_detector_exports_with_parity(tmp_path):
+def test_relabel_visible_names_gates_in_view_order():
+    cur, nxt, proj, oth = (CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "projectile", "gate_other"))
+    classes = np.array([[cur, nxt, oth, proj], [nxt, oth, oth, proj], [nxt, proj, -1, -1]], np.int8)
+    out = relabel_visible(classes)
+    np.testing.assert_array_equal(out, [[cur, nxt, oth, proj], [cur, nxt, oth, proj], [cur, proj, -1, -1]])
+    assert classes[1, 0] == nxt  # the input is left as it was
+
+
+def test_ranked_geometry_takes_each_gate_class_own_best_box():
+    ranked = NET_CLASSES["ranked"]
+    cur, nxt, proj = ranked.index("gate_current"), ranked.index("gate_next"), ranked.index("projectile")
+    t = torch.zeros(1, 10, len(ranked), 5)
+    small_current = (0.9, 0.3, 0.5, 0.1, 0.1)  # not the tallest box, but the network calls it current
+    t[0, 0, cur] = torch.tensor(small_current)
+    t[0, 1, nxt] = torch.tensor((0.7, 0.6, 0.5, 0.4, 0.4))
+    t[0, 2, nxt] = torch.tensor((0.5, 0.2, 0.2, 0.05, 0.05))
+    t[0, 3, proj] = torch.tensor((0.8, 0.8, 0.2, 0.02, 0.02))
+    g = geometry(t, "ranked")[0].numpy()
+    np.testing.assert_allclose(g[0:5], small_current, atol=1e-6)
+    np.testing.assert_allclose(g[5:10], (0.7, 0.6, 0.5, 0.4, 0.4), atol=1e-6)
+    np.testing.assert_allclose(g[10:15], (0.8, 0.8, 0.2, 0.02, 0.02), atol=1e-6)
+    assert np.all(g[15:] == 0.0)
+
+
+def test_ranked_targets_keep_the_gate_names():
+    boxes = np.array([[[40.0, 40.0, 100.0, 100.0], [60.0, 60.0, 76.0, 76.0]]], np.float32)
+    classes = np.array([[CLASS_NAMES.index("gate_current"), CLASS_NAMES.index("gate_next")]], np.int8)
+    t8, t16, _ = build_targets(boxes, classes, (120, 160), design="ranked")
+    ranked = NET_CLASSES["ranked"]
+    assert t16.shape[1] == 4 and t16[0, ranked.index("gate_current"), 0].sum() == 3
+    assert t8[0, ranked.index("gate_next"), 0].sum() >= 2 and t8[0, ranked.index("gate_current"), 0].sum() == 0
+
+
+def test_ranked_detector_names_its_gates_and_sees_the_frame():
     torch.manual_seed(0)
-    card = export_module(Detector().eval(), "detector", tmp_path, {"image": (3, 120, 160)}, parity_batch=4)
+    det = Detector("ranked", context=True).eval()
+    img = torch.rand(2, 3, 120, 160)
+    boxes, emb = det(img)
+    assert boxes.shape == (2, 400, 4, 5) and emb.shape == (2, 128)
+    with torch.no_grad():  # the context: a change in one corner moves every cell's prediction
+        img2 = img.clone()
+        img2[:, :, :20, :20] = 0.0
+        far = det.heads(img)[0][0][:, :, :, -1, -1] - det.heads(img2)[0][0][:, :, :, -1, -1]
+    assert far.abs().max() > 0
+    labels = {c for d in detections(det, (img.permute(0, 2, 3, 1).numpy() * 255).astype(np.uint8), conf=0.0)
+              for c, _, _ in d}
+    assert labels <= set(range(len(CLASS_NAMES)))
+    with pytest.raises(ValueError, match="classes must be one of"):
+        Detector("colour")
+
+
+@pytest.mark.parametrize("classes,context", [("visual", False), ("ranked", True)])
+def test_detector_exports_with_parity(tmp_path, classes, context):
+    torch.manual_seed(0)
+    card = export_module(Detector(classes, context).eval(), "detector", tmp_path, {"image": (3, 120, 160)},
+                         parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]

@@ -65,6 +65,18 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert set(found) == {"gate_current", "gate_next", "gate_other"}
     assert all(v is None or 0.0 <= v <= 1.0 for v in found.values())
     assert 0 <= bench["diagnostics"]["frames_next_without_current"] <= 6
+    assert bench["labels"] == "progress"
+    # The other design: the network names the gates, sees the whole frame, learns in-view labels.
+    r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out",
+                                  str(tmp_path / "z" / "detector.pt"), "--epochs", "1", "--set", "batch_size=4",
+                                  "--set", "classes=ranked", "--set", "context=true", "--set", "labels=visible",
+                                  "--no-progress"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
+                                  "--all-frames", "--json"])
+    assert r.exit_code == 0, r.output
+    bench = json.loads(r.output)
+    assert bench["labels"] == "visible" and bench["map50"] == bench["map50_embedding_rule"]
     assert bench["latency_ms"]["torch"]["p50"] > 0 and "onnx" not in bench["latency_ms"]  # no detector.onnx there
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
