@@ -21,7 +21,9 @@ Classes, two designs (``Detector(classes=...)``):
 - ``"ranked"``: the network names the gates itself, four classes (current, next, other gate,
   projectile). With ``context=True`` every cell's head also sees the frame's mean stride-32 feature
   (a linear map of it added before the hidden ReLU), so a cell can tell whether a bigger gate is
-  in view, which a receptive field of a few dozen pixels can not.
+  in view, which a receptive field of a few dozen pixels can not. With ``fpn=True`` the stride-16 and
+  stride-8 maps also get the coarser map above them (a 1×1 conv, nearest upsampling, added: a
+  feature pyramid's top-down path), so the small, far gates' cells see what surrounds them.
 
 Either way the output classes are gate_current, gate_next, projectile, gate_other
 (:data:`simbridge.camera.CLASS_NAMES`).
@@ -48,6 +50,7 @@ NET_CLASSES = {"visual": ("gate", "projectile"),
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)
+FEATURE_HW = tuple((-(-IMAGE_HW[0] // s), -(-IMAGE_HW[1] // s)) for s in STRIDES)  # (15, 20), (8, 10), (4, 5)
 LOG_SIZE_MAX = 2.5  # box side <= e^2.5 strides: 2.4 frame widths at stride 32; keeps outputs O(1)
 TIE_BREAK = 1e-6
 EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
@@ -66,14 +69,15 @@ class Detector(nn.Module):
     """image (B, 3, 120, 160) in [0, 1] -> (per-cell boxes (B, cells, classes, 5), embedding (B, 128)).
 
     ``classes``: ``"visual"`` (gate, projectile; current and next by height) or ``"ranked"`` (the
-    network names current, next and other gates); ``context``: the heads see the frame's mean feature.
+    network names current, next and other gates); ``context``: the heads see the frame's mean feature;
+    ``fpn``: a top-down path brings each coarser map to the finer one below it.
     """
 
-    def __init__(self, classes: str = "visual", context: bool = False) -> None:
+    def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False) -> None:
         super().__init__()
         if classes not in NET_CLASSES:
             raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
-        self.classes, self.context = classes, context
+        self.classes, self.context, self.fpn = classes, context, fpn
         self.n_classes = len(NET_CLASSES[classes])
         self.c1 = _conv(3, 16, 2)
         self.c2 = _conv(16, 32, 2)
@@ -83,14 +87,20 @@ class Detector(nn.Module):
         self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
                                      for c in (48, 64, 96)])
         self.ctx = nn.ModuleList([nn.Linear(96, HIDDEN) for _ in STRIDES]) if context else None
+        self.top_down = nn.ModuleList([nn.Conv2d(96, 64, 1), nn.Conv2d(64, 48, 1)]) if fpn else None
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in STRIDES])
-        self.pool = nn.AdaptiveAvgPool2d(EMBED_POOL)
+        # A fixed pooling window (the stride-16 map is 8 x 10): the same sums as an adaptive pool, and
+        # its export does not need the map's size (which a top-down path's resize leaves unknown).
+        self.pool = nn.AvgPool2d(tuple(n // p for n, p in zip(FEATURE_HW[1], EMBED_POOL)))
 
     def heads(self, image: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
         """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps."""
         f8 = self.c3(self.c2(self.c1(image)))
         f16 = self.c4(f8)
         f32 = self.c5(f16)
+        if self.top_down is not None:
+            f16 = f16 + nn.functional.interpolate(self.top_down[0](f32), size=FEATURE_HW[1], mode="nearest")
+            f8 = f8 + nn.functional.interpolate(self.top_down[1](f16), size=FEATURE_HW[0], mode="nearest")
         frame = f32.mean(dim=(2, 3)) if self.ctx is not None else None
         outs, hidden = [], []
         for i, f in enumerate((f8, f16, f32)):

@@ -46,6 +46,7 @@ class DetectorTrainConfig(BaseModel):
                                                  "(current / next by height) or current, next, other gate + "
                                                  "projectile (policies.detector)")
     context: bool = Field(False, description="the heads see the frame's mean stride-32 feature")
+    fpn: bool = Field(False, description="a top-down path adds each coarser feature map to the finer one")
     labels: Literal["progress", "visible"] = Field(
         "progress", description="which gates are current and next: by course progress, as rendered, or the "
                                 "first and second gates in view (see relabel_visible)")
@@ -188,7 +189,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
     targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes)
-    model = Detector(cfg.classes, cfg.context)
+    model = Detector(cfg.classes, cfg.context, cfg.fpn)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(tr) // cfg.batch_size)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
@@ -228,8 +229,8 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
-    torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": {"classes": cfg.classes,
-                                                                                "context": cfg.context},
+    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn}
+    torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
                 "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))

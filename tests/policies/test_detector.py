@@ -178,9 +178,10 @@ def test_ranked_targets_keep_the_gate_names():
     assert t8[0, ranked.index("gate_next"), 0].sum() >= 2 and t8[0, ranked.index("gate_current"), 0].sum() == 0
 
 
-def test_ranked_detector_names_its_gates_and_sees_the_frame():
+@pytest.mark.parametrize("fpn", [False, True])
+def test_ranked_detector_names_its_gates_and_sees_the_frame(fpn):
     torch.manual_seed(0)
-    det = Detector("ranked", context=True).eval()
+    det = Detector("ranked", context=True, fpn=fpn).eval()
     img = torch.rand(2, 3, 120, 160)
     boxes, emb = det(img)
     assert boxes.shape == (2, 400, 4, 5) and emb.shape == (2, 128)
@@ -196,10 +197,10 @@ def test_ranked_detector_names_its_gates_and_sees_the_frame():
         Detector("colour")
 
 
-@pytest.mark.parametrize("classes,context", [("visual", False), ("ranked", True)])
-def test_detector_exports_with_parity(tmp_path, classes, context):
+@pytest.mark.parametrize("classes,context,fpn", [("visual", False, False), ("ranked", True, True)])
+def test_detector_exports_with_parity(tmp_path, classes, context, fpn):
     torch.manual_seed(0)
-    card = export_module(Detector(classes, context).eval(), "detector", tmp_path, {"image": (3, 120, 160)},
+    card = export_module(Detector(classes, context, fpn).eval(), "detector", tmp_path, {"image": (3, 120, 160)},
                          parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
