@@ -6,8 +6,11 @@ gates, so the views match what a policy will see (approach, passage, turns, near
 
 Policy data: per control step of an unroll, the drone state s_t (13), the frozen detector's
 embedding of the camera frame (128), and the teacher's labels: z_t (8) and action (4). Raw images
-are not stored. The flyer may be the teacher (round 0) or a vision policy (DAgger rounds, the
-teacher still labels every step); with ``beta`` the teacher's action is executed instead with that
+are not in the dataset; with ``store_frames`` each step's camera frame goes, PNG-compressed
+(lossless, ≈ 6 kB), into a file beside it (``<name>.frames.npz``, :func:`frames_path`), so that
+the data can be re-embedded by another detector (:func:`reembed_policy_data`) without flying it
+again. The flyer may be the teacher (round 0) or a vision policy (DAgger rounds, the teacher
+still labels every step); with ``beta`` the teacher's action is executed instead with that
 probability per step.
 """
 
@@ -114,6 +117,90 @@ def collect_detector_frames(world: WorldConfig, teacher: TeacherPolicy, n_frames
     return {"frames": count, "shards": shard, "objects": dict(zip(CLASS_NAMES, counts.tolist()))}
 
 
+def frames_path(data_path: str | Path) -> Path:
+    """Where a policy dataset's camera frames live: ``x.npz`` -> ``x.frames.npz``."""
+    p = Path(data_path)
+    return p.with_name(f"{p.stem}.frames.npz")
+
+
+def write_frames(path: str | Path, pngs: list[bytes]) -> None:
+    """PNG-encoded frames as one byte buffer (``png``) and the start of each (``offset``, one more
+    than frames: frame i is ``png[offset[i]:offset[i + 1]]``); no pickled objects."""
+    offset = np.zeros(len(pngs) + 1, np.int64)
+    offset[1:] = np.cumsum([len(b) for b in pngs])
+    np.savez(path, png=np.frombuffer(b"".join(pngs), np.uint8), offset=offset)
+
+
+def read_frames(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """(png buffer, offsets) of a frames file (:func:`write_frames`)."""
+    with np.load(path) as f:
+        return f["png"], f["offset"]
+
+
+def concat_frames(paths: list[Path], out: str | Path) -> None:
+    """One frames file holding ``paths``' frames in that order."""
+    parts = [read_frames(p) for p in paths]
+    starts = np.cumsum([0] + [len(b) for b, _ in parts[:-1]])
+    offset = np.concatenate([[0]] + [o[1:] + s for (_, o), s in zip(parts, starts)]).astype(np.int64)
+    np.savez(out, png=np.concatenate([b for b, _ in parts]), offset=offset)
+
+
+def decode_frame(png: np.ndarray, offset: np.ndarray, i: int) -> np.ndarray:
+    """Frame ``i`` as (H, W, 3) uint8 RGB."""
+    import cv2
+
+    bgr = cv2.imdecode(png[offset[i]:offset[i + 1]], cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"frame {i} does not decode")
+    return bgr[:, :, ::-1]
+
+
+def encode_frame_png(rgb: np.ndarray) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[:, :, ::-1]))
+    if not ok:
+        raise ValueError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def reembed_policy_data(data_path: str | Path, detector: Detector, out_path: str | Path, batch: int = 256,
+                        progress: bool = True) -> dict:
+    """A policy dataset with each step's embedding recomputed by ``detector`` from its stored frame.
+
+    Everything else (states, labels, episodes) is copied; the frames file is copied beside the output
+    too, so the result can be re-embedded again. Needs the dataset's frames (``store_frames``).
+    """
+    src = frames_path(data_path)
+    if not src.is_file():
+        raise FileNotFoundError(f"{data_path} has no stored frames ({src.name}); collect it with store_frames")
+    with np.load(data_path) as f:
+        data = {k: f[k] for k in f.files}
+    png, offset = read_frames(src)
+    n = len(data["embedding"])
+    if len(offset) != n + 1:
+        raise ValueError(f"{src.name} holds {len(offset) - 1} frames for {n} steps")
+    emb = np.empty_like(data["embedding"])
+    bar = _bar(n, "re-embed", progress)
+    with torch.inference_mode():
+        for s in range(0, n, batch):
+            rgb = np.stack([decode_frame(png, offset, i) for i in range(s, min(n, s + batch))])
+            img = torch.from_numpy(rgb).permute(0, 3, 1, 2).float().div_(255.0)
+            emb[s:s + len(rgb)] = detector(img)[1].numpy()
+            if bar is not None:
+                bar.update(len(rgb))
+    if bar is not None:
+        bar.close()
+    data["embedding"] = emb
+    np.savez_compressed(out_path, **data)
+    dst = frames_path(out_path)
+    if dst.resolve() != src.resolve():
+        import shutil
+
+        shutil.copyfile(src, dst)
+    return {"steps": n, "frames": str(dst)}
+
+
 def embed_frame(detector: Detector, rgb: np.ndarray) -> np.ndarray:
     with torch.inference_mode():
         img = torch.from_numpy(rgb).permute(2, 0, 1)[None].float().div_(255.0)
@@ -123,17 +210,19 @@ def embed_frame(detector: Detector, rgb: np.ndarray) -> np.ndarray:
 def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: Detector, n_steps: int,
                         out_path: str | Path, seed: int = 0, projectiles_prob: float = 0.5,
                         flyer: Callable[[np.ndarray, np.ndarray, bool], np.ndarray] | None = None,
-                        beta: float = 0.0, progress: bool = True) -> dict:
+                        beta: float = 0.0, progress: bool = True, store_frames: bool = False) -> dict:
     """Unroll in the PyBullet world with the camera; write one ``.npz`` with per-step records.
 
     ``flyer(state, embedding, episode_start) -> action`` flies instead of the teacher when given
-    (DAgger); every step is still labelled with the teacher's z and action.
+    (DAgger); every step is still labelled with the teacher's z and action. ``store_frames``: also
+    write each step's camera frame (:func:`frames_path`).
     """
     from simbridge.world import PyBulletWorld
 
     sims = {p: PyBulletWorld(world.with_projectiles(p), RewardConfig.for_phase(3 if p else 2)) for p in (False, True)}
     rng = np.random.default_rng(seed)
     rec: dict[str, list] = {k: [] for k in ("state", "embedding", "z", "action", "episode", "step", "privileged")}
+    pngs: list[bytes] = []
     ep, count = 0, 0
     stats = {"episodes": 0, "gates": [], "projectiles": 0}
     bar = _bar(n_steps, "steps", progress)
@@ -144,7 +233,10 @@ def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: De
             obs = sim.observe()[0]
             k = 0
             while count < n_steps:
-                emb = embed_frame(detector, sim.render_frame().rgb)
+                rgb = sim.render_frame().rgb
+                emb = embed_frame(detector, rgb)
+                if store_frames:
+                    pngs.append(encode_frame_png(rgb))
                 a_t, z_t = teacher_act(teacher, obs)
                 rec["state"].append(obs[STATE_SLICE])
                 rec["privileged"].append(obs[PRIV_SLICE])
@@ -175,5 +267,7 @@ def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: De
             bar.close()
     arrays = {k: np.asarray(v, dtype=np.int32 if k in ("episode", "step") else np.float32) for k, v in rec.items()}
     np.savez_compressed(out_path, **arrays)
+    if store_frames:
+        write_frames(frames_path(out_path), pngs)
     return {"steps": count, "episodes": stats["episodes"], "gates_mean": float(np.mean(stats["gates"])),
             "projectiles": stats["projectiles"]}

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.datasets import collect_detector_frames, collect_policy_data
+from policies.datasets import collect_detector_frames, collect_policy_data, concat_frames, frames_path
 from policies.detector_train import DetectorTrainConfig, train_detector
 from policies.students import (
     StudentTrainConfig,
@@ -57,6 +57,8 @@ class VisionConfig(BaseModel):
     student_epochs: int = Field(4, ge=1)
     students: tuple[str, ...] = ("student-tcn", "student-transformer")
     workers: int = Field(2, ge=1, le=64, description="processes rendering policy data in parallel")
+    store_frames: bool = Field(False, description="keep each policy step's camera frame (PNG, beside the data) "
+                                                  "so another detector can re-embed it: skydodge dataset reembed")
     seed: int = 0
     world: WorldConfig = WorldConfig()
 
@@ -77,7 +79,8 @@ def die_with_parent(parent_pid: int | None = None) -> None:
 
 
 def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm_path: str | None,
-                    n_steps: int, out_path: str, seed: int, beta: float, progress: bool) -> dict:
+                    n_steps: int, out_path: str, seed: int, beta: float, progress: bool,
+                    store_frames: bool = False) -> dict:
     """One process's share of a policy dataset (module level so it pickles for spawn)."""
     import torch
 
@@ -94,13 +97,14 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
             head = build_exportable("ddm-head", blob).eval() if "head_state_dict" in blob else teacher.head
         flyer = TorchVisionFlyer(model, blob["kind"], head)
     return collect_policy_data(WorldConfig.model_validate(world_json), teacher, detector, n_steps, out_path,
-                               seed=seed, flyer=flyer, beta=beta, progress=progress)
+                               seed=seed, flyer=flyer, beta=beta, progress=progress, store_frames=store_frames)
 
 
 def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path, detector_path: Path, n_steps: int,
                      out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
-                     progress: bool = True) -> dict:
-    """Render a policy dataset with ``workers`` processes (one seed each); merge into ``out_path``.
+                     progress: bool = True, store_frames: bool = False) -> dict:
+    """Render a policy dataset with ``workers`` processes (one seed each); merge into ``out_path``
+    (and, with ``store_frames``, the camera frames into :func:`policies.datasets.frames_path`).
 
     Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
     """
@@ -115,7 +119,7 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
     parts = [out_path.with_name(f"{out_path.stem}.part{i}.npz") for i in range(n)]
     args = [(world.model_dump(mode="json"), str(teacher_path), str(detector_path),
              None if ddm_path is None else str(ddm_path), shares[i], str(parts[i]), seed * 1000 + i, beta,
-             progress and i == 0) for i in range(n)]
+             progress and i == 0, store_frames) for i in range(n)]
     if n == 1:
         infos = [_collect_worker(*args[0])]
     else:
@@ -123,6 +127,10 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
                                  initargs=(os.getpid(),)) as pool:
             infos = list(pool.map(_collect_worker, *zip(*args)))
     np.savez_compressed(out_path, **load_policy_data(parts))
+    if store_frames:  # in the order load_policy_data concatenates the parts
+        concat_frames([frames_path(p) for p in parts], frames_path(out_path))
+        for p in parts:
+            frames_path(p).unlink()
     for p in parts:
         p.unlink()
     gates = [i["gates_mean"] * i["episodes"] for i in infos]
@@ -164,7 +172,7 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
     data = [out / "policy_round0.npz"]
     if _step(data[0], "policy data round 0 (teacher flies)"):
         collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.round0_steps, data[0], seed=cfg.seed + 100,
-                         progress=progress)
+                         progress=progress, store_frames=cfg.store_frames)
 
     def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
         arch = "tcn" if kind == "student-tcn" else "transformer"
@@ -179,7 +187,8 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
             beta = cfg.dagger_beta[min(r - 1, len(cfg.dagger_beta) - 1)]
             collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.dagger_steps, d,
-                             seed=cfg.seed + 100 + r, ddm_path=ddm_path, beta=beta, progress=progress)
+                             seed=cfg.seed + 100 + r, ddm_path=ddm_path, beta=beta, progress=progress,
+                             store_frames=cfg.store_frames)
         data.append(d)
         nxt = out / f"ddm_round{r}.pt"
         if _step(nxt, f"DDM round {r}"):
@@ -209,6 +218,7 @@ class DaggerConfig(BaseModel):
     beta: float = Field(0.0, ge=0.0, le=1.0, description="probability that the teacher's action is flown")
     workers: int = Field(2, ge=1, le=64)
     history: int = Field(12, ge=1)
+    store_frames: bool = Field(False, description="keep each step's camera frame beside the data (VisionConfig)")
     seed: int = 200
     world: WorldConfig = WorldConfig()
 
@@ -233,7 +243,7 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
         d = out / f"policy_{r}.npz"
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
             collect_parallel(cfg.world, cfg.workers, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
-                             ddm_path=current, beta=cfg.beta, progress=progress)
+                             ddm_path=current, beta=cfg.beta, progress=progress, store_frames=cfg.store_frames)
         all_data.append(d)
         nxt = out / f"ddm_{r}.pt"
         if _step(nxt, f"DDM round {r}"):

@@ -178,10 +178,12 @@ def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, se
 @click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None)
 @click.option("--detector", "detector_path", type=click.Path(exists=True, dir_okay=False), default=None)
 @click.option("--seed", default=0, show_default=True)
+@click.option("--store-frames", is_flag=True, help="Also keep each step's camera frame (PNG, in OUT.frames.npz), "
+              "so another detector can re-embed the data (`skydodge dataset reembed`).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 @_world_options
 def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, detector_path: str | None, seed: int,
-                       progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+                       store_frames: bool, progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action."""
     import torch
 
@@ -195,7 +197,30 @@ def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, dete
     blob = torch.load(detector_path or _zoo_file("detector.pt"), map_location="cpu", weights_only=True)
     detector = build_exportable("detector", blob).eval()
     world = load_config(WorldConfig, config_path, overrides)
-    _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress))
+    _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress,
+                                   store_frames=store_frames))
+
+
+@dataset.command("reembed")
+@click.option("--data", "data_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="Policy dataset (.npz) collected with --store-frames.")
+@click.option("--detector", "detector_path", type=click.Path(exists=True, dir_okay=False), required=True)
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .npz.")
+@click.option("--progress/--no-progress", default=True, show_default=True)
+def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progress: bool) -> None:
+    """Recompute a policy dataset's embeddings with another detector, from its stored camera frames."""
+    from pathlib import Path
+
+    import torch
+
+    from policies.datasets import reembed_policy_data
+    from policies.networks import build_exportable
+
+    if Path(out_path).resolve() == Path(data_path).resolve():
+        raise click.BadParameter("must differ from --data (the source is kept)", param_hint="--out")
+    blob = torch.load(detector_path, map_location="cpu", weights_only=True)
+    detector = build_exportable("detector", blob).eval()
+    _echo_json(reembed_policy_data(data_path, detector, out_path, progress=progress))
 
 
 @train.command("detector")

@@ -12,7 +12,7 @@ from tools.cli import main
 TINY_VISION = ["--set", "detector_frames=24", "--set", "detector.epochs=1", "--set", "detector.batch_size=8",
                "--set", "round0_steps=60", "--set", "dagger_rounds=1", "--set", "dagger_steps=30",
                "--set", "ddm_epochs=1", "--set", "ddm_finetune_epochs=1", "--set", "student_epochs=1",
-               "--no-progress"]
+               "--set", "store_frames=true", "--no-progress"]
 
 
 @pytest.fixture(scope="module")
@@ -32,6 +32,15 @@ def test_pipeline_writes_every_stage(vision_run):
     assert report["ddm"].endswith("ddm.pt") and (out / "ddm.pt").read_bytes() == (out / "ddm_round1.pt").read_bytes()
     data = np.load(out / "policy_round0.npz")
     assert data["state"].shape == (60, 13) and data["embedding"].shape == (60, 128) and data["z"].shape == (60, 8)
+    # The frames of both rendering workers, merged in the data's order: the same detector re-embeds
+    # them to the embeddings recorded in flight.
+    r = CliRunner().invoke(main, ["dataset", "reembed", "--data", str(out / "policy_round0.npz"), "--detector",
+                                  str(out / "detector.pt"), "--out", str(out / "again.npz"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    again = np.load(out / "again.npz")
+    np.testing.assert_allclose(again["embedding"], data["embedding"], atol=1e-5)
+    np.testing.assert_array_equal(again["z"], data["z"])
+    assert (out / "again.frames.npz").is_file()
 
 
 def test_pipeline_resumes_without_redoing(vision_run, teacher_zoo):
@@ -80,8 +89,21 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert bench["latency_ms"]["torch"]["p50"] > 0 and "onnx" not in bench["latency_ms"]  # no detector.onnx there
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "p.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "d.pt"),
-                                  "--no-progress"])
+                                  "--store-frames", "--no-progress"])
     assert r.exit_code == 0, r.output
+    ranked = str(tmp_path / "z" / "detector.pt")
+    reembed = ["dataset", "reembed", "--data", str(tmp_path / "p.npz"), "--detector", ranked]
+    r = CliRunner().invoke(main, [*reembed, "--out", str(tmp_path / "p.npz")])
+    assert r.exit_code != 0 and "must differ from --data" in r.output
+    r = CliRunner().invoke(main, [*reembed, "--out", str(tmp_path / "p2.npz"), "--no-progress"])
+    assert r.exit_code == 0, r.output
+    old, new = np.load(tmp_path / "p.npz"), np.load(tmp_path / "p2.npz")
+    assert new["embedding"].shape == (20, 128) and not np.allclose(new["embedding"], old["embedding"])
+    np.testing.assert_array_equal(new["action"], old["action"])
+    (tmp_path / "p2.frames.npz").unlink()
+    r = CliRunner().invoke(main, ["dataset", "reembed", "--data", str(tmp_path / "p2.npz"), "--detector", ranked,
+                                  "--out", str(tmp_path / "p3.npz")])
+    assert r.exit_code != 0 and "has no stored frames" in r.output
     for cmd in (["student", "--arch", "tcn"], ["ddm"]):
         r = CliRunner().invoke(main, ["train", *cmd, "--data", str(tmp_path / "p.npz"), "--data",
                                       str(out / "policy_round0.npz"), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
