@@ -26,6 +26,7 @@ facts:
   - "the training report's 0.85 / 0.93 / 0.05 were scored before the predicted boxes were clipped to the image: boxes of gates cut by the frame edge hung over it and missed IoU 0.5 against the clipped labels"
   - "CPU latency at 160×120, batch 1, 1 thread (`latency_ms` in the benchmark): onnxruntime ≈ 0.5 ms p50, torch ≈ 2.3 ms (decode and geometry included)"
   - "box sides clamped to e^2.5 strides and argmax ties broken towards the first cell, so torch and onnxruntime agree (parity 3.8e-6)"
+  - "diagnostics (`diagnostics` in the benchmark): a confident gate box (any rank) covers the current gate in 96.9 % and the next gate in 90.6 % of their held-out boxes (seed 7: 96.3 % / 88.3 %): the next gate is found, then misnamed by the height rule; 99 of the 1,600 held-out frames (163 of 2,000 on seed 7) label a next gate with no current gate in view, a view that a moment later is labelled current"
 notes: |
   The gate target is missed: the current gate reaches 0.88 (0.82 as the embedding ranks the gates),
   the next gate 0.07 (0.18). Where the current gate is lost (held-out frames, looked at by hand): in
@@ -49,4 +50,36 @@ notes: |
   one, so the 3 most confident gates hold the right ones. With the mirroring as well and 40 epochs:
   0.891, as embedded 0.901 / 0.365 on the held-out split, but 0.853, as embedded 0.865 / 0.301 on
   the seed-7 frames: the held-out split (frames of the training episodes) flatters it; not better.
-  The GIoU-objectness detector is the candidate for the next retraining of the vision chain.
+  The GIoU-objectness detector was the candidate for the next retraining of the vision chain.
+
+  Why the next gate is lost (`skydodge bench detector`'s diagnostics, and by hand on the held-out
+  split): the gate is found (a confident box covers 91 % of the next gates at IoU 0.5), but boxes
+  of the current gate that cover part of it (IoU 0.15-0.6 with it, 0.4-0.9 of its height) are
+  taller than the next gate and take its rank: of the 829 next gates, the rank-2 box is the next
+  gate in 153; suppressing gate boxes harder (IoU 0.2 instead of 0.5) raises that to 293 but leaves
+  261 next gates without a box (78 at 0.5), and the next-gate AP rises only to 0.13 (IoU 0.3) and
+  0.20 (IoU 0.2). And 99 held-out frames show a
+  next gate with the current one out of view (the drone is passing through it): one control step
+  later, the same view labels that gate current, so under these labels no per-frame detector can
+  name both right (≈ 12 % of the next-gate boxes).
+
+  Two answers, options of `skydodge train detector` (not shipped: the vision policies fly only the
+  embedding they were trained on): `labels=visible` names the gates in view order (the first gate
+  of the course still ahead that shows is current, the second next), which a view can tell; scored
+  on those labels the shipped detector reaches 0.890 on the current gate, 0.065 next (by hand).
+  `classes=ranked` lets the network name the gates itself (four classes), `context=true` adds the
+  frame's mean feature to every head, `fpn=true` a top-down path. Trained on the same frames
+  (`skydodge train detector --data runs/vision/detector_frames --out runs/det_ranked/detector.pt
+  --epochs 60 --set iou_objectness=true --set classes=ranked --set context=true --set fpn=true --set
+  labels=visible`, 1,800 s) and scored with `skydodge bench detector --zoo runs/det_ranked` (labels in
+  view order): current gate 0.974, next 0.800, projectile 0.961 on the held-out split; 0.969 / 0.760
+  / 0.959 on the seed-7 frames; onnxruntime 0.48-0.66 ms at the median on a busy machine (this
+  detector 0.41-0.49). The current-gate target is met, the next-gate one not yet. Steps to it, by hand
+  with throwaway scripts at 30 epochs (held-out / seed 7, current and next): ranked + context
+  0.968 / 0.734, 0.948 / 0.660; + fpn 0.978 / 0.790, 0.968 / 0.746. A confident box covers 93 % of
+  the next gates (diagnostics), and the wrong next-gate boxes mostly sit on the right gate but
+  misplaced (the 30-epoch ranked + context detector on seed 7: 1,033 of its 1,459 wrong ones
+  overlap the next gate at IoU 0.1-0.5): the localisation of 8-24 px boxes, not the naming, is
+  what is left. It is the detector of the vision chain being
+  retrained (runs/vision_r, which stores every policy step's frame so a later detector can re-embed
+  the data: `skydodge dataset reembed`).
