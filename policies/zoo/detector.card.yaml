@@ -80,6 +80,6 @@ notes: |
   the next gates (diagnostics), and the wrong next-gate boxes mostly sit on the right gate but
   misplaced (the 30-epoch ranked + context detector on seed 7: 1,033 of its 1,459 wrong ones
   overlap the next gate at IoU 0.1-0.5): the localisation of 8-24 px boxes, not the naming, is
-  what is left. It is the detector of the vision chain being
-  retrained (runs/vision_r, which stores every policy step's frame so a later detector can re-embed
-  the data: `skydodge dataset reembed`).
+  what is left. It is the detector for the next retraining of the vision chain, whose policy data
+  keep every step's frame (`store_frames`) so a later detector can re-embed them (`skydodge dataset
+  reembed`) instead of flying them again.
