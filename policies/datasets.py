@@ -7,7 +7,7 @@ gates, so the views match what a policy will see (approach, passage, turns, near
 Policy data: per control step of an unroll, the drone state s_t (13), the frozen detector's
 embedding of the camera frame (128), and the teacher's labels: z_t (8) and action (4). Raw images
 are not in the dataset; with ``store_frames`` each step's camera frame goes, PNG-compressed
-(lossless, ≈ 6 kB), into a file beside it (``<name>.frames.npz``, :func:`frames_path`), so that
+(lossless, ≈ 4 kB), into a file beside it (``<name>.frames.npz``, :func:`frames_path`), so that
 the data can be re-embedded by another detector (:func:`reembed_policy_data`) without flying it
 again. The flyer may be the teacher (round 0) or a vision policy (DAgger rounds, the teacher
 still labels every step); with ``beta`` the teacher's action is executed instead with that

@@ -4,8 +4,8 @@ Torch only (no simbridge import): the companion's torch runtime builds it from i
 
 Network: 5 stride-2 conv blocks (16, 32, 48, 64, 96 channels; the last with a second 3×3 conv)
 take a 120×160 RGB frame to feature maps at strides 8 (15×20), 16 (8×10) and 32 (4×5). Each scale
-has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to (2 or 4) classes × (objectness, cx, cy,
-log w, log h). Targets: each ground-truth box is assigned to the scale that fits its size (up to 24
+has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to 2 (or 4, below) classes ×
+(objectness, cx, cy, log w, log h). Targets: each ground-truth box is assigned to the scale that fits its size (up to 24
 px: stride 8, up to 64 px: stride 16, larger: stride 32) and to the cell holding its centre (and the
 neighbouring cells its centre is near), YOLOv5-style. A gate is hollow: the centre of a close gate's
 box is sky or ground, so the coarsest scale needs a receptive field (~150 px) that spans the frame.
