@@ -9,9 +9,11 @@ embedding of the camera frame (128), and the teacher's labels: z_t (8) and actio
 are not in the dataset; with ``store_frames`` each step's camera frame goes, PNG-compressed
 (lossless, ≈ 4 kB), into a file beside it (``<name>.frames.npz``, :func:`frames_path`), so that
 the data can be re-embedded by another detector (:func:`reembed_policy_data`) without flying it
-again. The flyer may be the teacher (round 0) or a vision policy (DAgger rounds, the teacher
-still labels every step); with ``beta`` the teacher's action is executed instead with that
-probability per step.
+again. Each dataset records which detector embedded it (``detector``, a fingerprint of its
+weights, :func:`policies.detector.fingerprint`); training refuses to mix embeddings of two
+detectors, and a model keeps the fingerprint of its data. The flyer may be the teacher (round 0)
+or a vision policy (DAgger rounds, the teacher still labels every step); with ``beta`` the
+teacher's action is executed instead with that probability per step.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from policies.detector import Detector
+from policies.detector import Detector, fingerprint
 from policies.networks import TeacherPolicy
 from simbridge.camera import CLASS_NAMES
 from simbridge.config import WorldConfig
@@ -192,6 +194,7 @@ def reembed_policy_data(data_path: str | Path, detector: Detector, out_path: str
     if bar is not None:
         bar.close()
     data["embedding"] = emb
+    data["detector"] = np.array(fingerprint(detector))
     np.savez_compressed(out_path, **data)
     dst = frames_path(out_path)
     if dst.resolve() != src.resolve():
@@ -266,6 +269,7 @@ def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: De
         if bar is not None:
             bar.close()
     arrays = {k: np.asarray(v, dtype=np.int32 if k in ("episode", "step") else np.float32) for k, v in rec.items()}
+    arrays["detector"] = np.array(fingerprint(detector))  # which detector embedded the frames
     np.savez_compressed(out_path, **arrays)
     if store_frames:
         write_frames(frames_path(out_path), pngs)

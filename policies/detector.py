@@ -122,6 +122,18 @@ class Detector(nn.Module):
         return boxes, torch.cat([pooled, geometry(boxes, self.classes)], dim=1)
 
 
+def fingerprint(det: nn.Module) -> str:
+    """A short hash of a detector's weights: which embedding a policy dataset or a model was made with
+    (a vision policy flies only the embedding it was trained on)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, v in det.state_dict().items():
+        h.update(k.encode())
+        h.update(v.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:16]
+
+
 def cell_grid(h: int, w: int, device: torch.device | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     ys = torch.arange(h, device=device, dtype=torch.float32).view(h, 1).expand(h, w)
     xs = torch.arange(w, device=device, dtype=torch.float32).view(1, w).expand(h, w)

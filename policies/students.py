@@ -58,17 +58,38 @@ class StudentTrainConfig(BaseModel):
         return 8 if self.kind == "ddm" else 4
 
 
+def dataset_detector(path: str | Path) -> str | None:
+    """The fingerprint of the detector that embedded a policy dataset (None: recorded before that was kept)."""
+    with np.load(path) as f:
+        return str(f["detector"]) if "detector" in f.files else None
+
+
+def same_detector(named: dict[str, str | None]) -> str | None:
+    """The one detector fingerprint of ``{what: fingerprint}`` (unknown ones skipped), or a ValueError
+    naming who used which: embeddings of two detectors do not mix."""
+    known = {k: v for k, v in named.items() if v is not None}
+    if len(set(known.values())) > 1:
+        raise ValueError("embeddings of different detectors: " + ", ".join(f"{k}: {v}" for k, v in known.items()))
+    return next(iter(known.values()), None)
+
+
 def load_policy_data(paths: list[str | Path]) -> dict[str, np.ndarray]:
-    """Concatenate policy datasets, renumbering episodes so they stay distinct."""
-    parts, offset = [], 0
+    """Concatenate policy datasets, renumbering episodes so they stay distinct. They must come from one
+    detector; its fingerprint is ``detector`` in the result when the datasets record it."""
+    parts, offset, detectors = [], 0, {}
     for p in paths:
         d = dict(np.load(p))
+        detectors[str(p)] = str(d.pop("detector")) if "detector" in d else None
         d["episode"] = d["episode"] + offset
         offset = int(d["episode"].max()) + 1
         parts.append(d)
     if not parts:
         raise FileNotFoundError("no policy datasets given")
-    return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    det = same_detector(detectors)
+    if det is not None:
+        out["detector"] = np.array(det)
+    return out
 
 
 def features(data: dict[str, np.ndarray]) -> np.ndarray:
@@ -193,6 +214,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
             "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
                       "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
             "train_config": cfg.model_dump(mode="json"), "meta": meta}
+    if "detector" in data:
+        blob["detector"] = result["detector"] = str(data["detector"])  # the embedding it was trained on
     if cfg.kind == "ddm" and teacher is not None:
         # The DDMP flies this head; it ships with the DDM so that a retrained teacher cannot change it.
         blob["head_state_dict"] = teacher.head.state_dict()

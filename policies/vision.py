@@ -31,8 +31,10 @@ from policies.detector_train import DetectorTrainConfig, train_detector
 from policies.students import (
     StudentTrainConfig,
     TorchVisionFlyer,
+    dataset_detector,
     load_checkpoint,
     load_history_model,
+    same_detector,
     train_history_model,
 )
 from policies.teacher import load_teacher
@@ -237,7 +239,17 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     teacher, _ = load_teacher(teacher_path)
     all_data = [Path(d) for d in data]
     current = Path(ddm_path)
-    kind = load_checkpoint(current)["kind"]  # ddm or a student: what flies is what is fine-tuned
+    start = load_checkpoint(current)
+    kind = start["kind"]  # ddm or a student: what flies is what is fine-tuned
+    # Before flying: the model, the data and the detector given must share one embedding.
+    import torch
+
+    from policies.detector import fingerprint
+    from policies.networks import build_exportable
+
+    det = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True))
+    same_detector({str(detector_path): fingerprint(det), str(current): start.get("detector"),
+                   **{str(d): dataset_detector(d) for d in all_data}})
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"

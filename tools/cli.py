@@ -344,7 +344,8 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
 @click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Teacher that labels (default: shipped zoo).")
 @click.option("--detector", "detector_path", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Detector for the embeddings (default: shipped zoo).")
+              help="Detector for the embeddings (default: shipped zoo); it must be the one the model and "
+              "the data were made with (checked before flying).")
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="DaggerConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
@@ -361,8 +362,12 @@ def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple
         raise click.UsageError("give the model that flies: --ddm or --student (one of them)")
 
     cfg = load_config(DaggerConfig, config_path, overrides)
-    _echo_json(dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
-                      ddm_path or student_path, list(data), out_dir, progress=progress))
+    try:
+        report = dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
+                        ddm_path or student_path, list(data), out_dir, progress=progress)
+    except ValueError as exc:  # e.g. a model, data and detector of different embeddings
+        raise click.UsageError(str(exc)) from None
+    _echo_json(report)
 
 
 @main.group()

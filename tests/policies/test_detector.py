@@ -204,3 +204,16 @@ def test_detector_exports_with_parity(tmp_path, classes, context, fpn):
                          parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
+
+
+def test_fingerprint_names_the_weights_and_same_detector_refuses_a_mix():
+    from policies.detector import fingerprint
+    from policies.students import same_detector
+
+    torch.manual_seed(0)
+    a, b = Detector(), Detector()
+    assert fingerprint(a) == fingerprint(a) and fingerprint(a) != fingerprint(b)
+    assert same_detector({"x.npz": fingerprint(a), "old.npz": None, "m.pt": fingerprint(a)}) == fingerprint(a)
+    assert same_detector({"old.npz": None}) is None
+    with pytest.raises(ValueError, match="embeddings of different detectors: x.npz"):
+        same_detector({"x.npz": fingerprint(a), "y.npz": fingerprint(b)})

@@ -4,8 +4,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
+from policies.detector import fingerprint
+from policies.networks import build_exportable
 from simbridge.camera import CLASS_NAMES
 from tools.cli import main
 
@@ -104,12 +107,21 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     r = CliRunner().invoke(main, ["dataset", "reembed", "--data", str(tmp_path / "p2.npz"), "--detector", ranked,
                                   "--out", str(tmp_path / "p3.npz")])
     assert r.exit_code != 0 and "has no stored frames" in r.output
+    # p.npz was embedded by d.pt, the pipeline's data by its own detector: they do not mix.
+    r = CliRunner().invoke(main, ["train", "ddm", "--data", str(tmp_path / "p.npz"), "--data",
+                                  str(out / "policy_round0.npz"), "--out", str(tmp_path / "m.pt"), "--epochs", "1"])
+    assert r.exit_code != 0 and "embeddings of different detectors" in r.output
     for cmd in (["student", "--arch", "tcn"], ["ddm"]):
-        r = CliRunner().invoke(main, ["train", *cmd, "--data", str(tmp_path / "p.npz"), "--data",
-                                      str(out / "policy_round0.npz"), "--out", str(tmp_path / "m.pt"), "--epochs", "1",
-                                      "--no-progress"])
+        r = CliRunner().invoke(main, ["train", *cmd, "--data", str(tmp_path / "p.npz"), "--out", str(tmp_path / "m.pt"),
+                                      "--epochs", "1", "--no-progress"])
         assert r.exit_code == 0, r.output
         assert json.loads(r.output)["samples"] > 0
+    assert torch.load(tmp_path / "m.pt", weights_only=True)["detector"] == fingerprint(
+        build_exportable("detector", torch.load(tmp_path / "d.pt", weights_only=True)))
+    # train dagger checks before it flies: this DDM and --detector disagree.
+    r = CliRunner().invoke(main, ["train", "dagger", "--ddm", str(tmp_path / "m.pt"), "--out", str(tmp_path / "dg"),
+                                  "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", ranked, "--no-progress"])
+    assert r.exit_code != 0 and "embeddings of different detectors" in r.output
 
 
 def _dagger_args(flag: str, model, run, out_dir, teacher_zoo, rounds: int) -> list[str]:  # noqa: ANN001
