@@ -11,6 +11,7 @@ runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -51,6 +52,9 @@ class OnnxModel:
             opts.add_free_dimension_override_by_name("batch", batch)
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
+        # The detector whose embedding this graph makes or reads, from the float graph's export card.
+        card = path.with_name(path.name.split(".")[0] + ".card.json")
+        self.detector_fingerprint = json.loads(card.read_text()).get("detector_fingerprint") if card.is_file() else None
         shape = self.session.get_inputs()[0].shape
         self.history_len = shape[1] if len(shape) == 3 and isinstance(shape[1], int) else None
 
@@ -76,6 +80,12 @@ class TorchModel:
         self.module.eval()
         self.inputs, self.outputs = IO_NAMES[name]
         self.history_len = getattr(self.module, "history", None)
+        if name == "detector":
+            from policies.detector import fingerprint
+
+            self.detector_fingerprint = fingerprint(self.module)
+        else:
+            self.detector_fingerprint = blob.get("detector")
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         torch = self._torch
@@ -145,6 +155,11 @@ class VisionRuntime:
         # The DDMP flies the head its DDM was trained through (shipped with the DDM), so a retrained
         # teacher does not silently change it.
         self.head = load_model("ddm-head", runtime, zoo, threads) if kind == "ddmp" else None
+        made, read = self.detector.detector_fingerprint, self.model.detector_fingerprint
+        if made is not None and read is not None and made != read:
+            # A vision policy flies only the embedding it was trained on: another detector's is noise to it.
+            raise ValueError(f"{kind} was trained on the embedding of detector {read}, but this zoo's detector "
+                             f"is {made}: ship the detector it was trained with")
         from companion.telemetry import TickTimer
         from skywire.history import HistoryBuffer
 

@@ -247,6 +247,14 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
     module = build_exportable(name, blob)
     extra = {"source": {"file": pt_path.name, "sha256": _sha256(pt_path), "kind": blob.get("kind")},
              "meta": blob.get("meta", {})}
+    # Which detector's embedding the graph makes (the detector) or was trained on (a vision policy,
+    # when its checkpoint records it): the runtimes refuse a zoo whose two disagree.
+    if name == "detector":
+        from policies.detector import fingerprint
+
+        extra["detector_fingerprint"] = fingerprint(module)
+    elif blob.get("detector"):
+        extra["detector_fingerprint"] = blob["detector"]
     return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_card=extra)
 
 

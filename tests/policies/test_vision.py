@@ -99,3 +99,33 @@ def test_vision_runtime_times_each_stage_of_its_tick():
     stages = policy.stage_ms()
     assert set(stages) == {"image", "detector", "model", "head"}
     assert all(s["n"] == 4 and 0.0 < s["p50"] <= s["max"] for s in stages.values())  # first act is warm-up
+
+
+def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refused(tmp_path):
+    import json
+    import shutil
+
+    import torch
+
+    from companion.runtime import make_policy
+    from policies.detector import fingerprint
+    from policies.networks import build_exportable
+
+    for f in ("detector", "ddm", "ddm-head"):
+        for ext in (".onnx", ".card.json", ".pt"):
+            if (default_zoo() / f"{f}{ext}").exists():  # the head's weights ship inside ddm.pt
+                shutil.copy(default_zoo() / f"{f}{ext}", tmp_path)
+    make_policy("ddmp", "onnx", tmp_path)  # the shipped DDM records no detector: nothing to compare
+    card = json.loads((tmp_path / "ddm.card.json").read_text())
+    shipped = json.loads((tmp_path / "detector.card.json").read_text())["detector_fingerprint"]
+    det = build_exportable("detector", torch.load(tmp_path / "detector.pt", weights_only=True))
+    assert shipped == fingerprint(det)
+    (tmp_path / "ddm.card.json").write_text(json.dumps(card | {"detector_fingerprint": shipped}))
+    make_policy("ddmp", "onnx", tmp_path)
+    (tmp_path / "ddm.card.json").write_text(json.dumps(card | {"detector_fingerprint": "0123456789abcdef"}))
+    with pytest.raises(ValueError, match="trained on the embedding of detector 0123456789abcdef"):
+        make_policy("ddmp", "onnx", tmp_path)
+    blob = torch.load(tmp_path / "ddm.pt", weights_only=True)
+    torch.save(blob | {"detector": "0123456789abcdef"}, tmp_path / "ddm.pt")
+    with pytest.raises(ValueError, match="but this zoo's detector is " + shipped):
+        make_policy("ddmp", "torch", tmp_path)
