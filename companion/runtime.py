@@ -23,6 +23,7 @@ from skywire.models import IO_NAMES, RUNTIMES, checkpoint_of, onnx_file
 
 log = logging.getLogger(__name__)
 
+
 def default_zoo() -> Path:
     """The shipped weights folder, found beside this package (no import of ``policies``)."""
     return Path(__file__).resolve().parent.parent / "policies" / "zoo"

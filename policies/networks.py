@@ -16,6 +16,7 @@ the same weights work wherever the observation is built (sim, SITL, a real drone
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import torch
 from torch import nn
@@ -231,3 +232,8 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         det.load_state_dict(blob["state_dict"])
         return det
     raise ValueError(f"no exportable network named {name!r}")
+
+
+def load_detector(path: str | Path) -> nn.Module:
+    """A detector checkpoint (``detector.pt``) as an eval-mode module, whichever design it is."""
+    return build_exportable("detector", torch.load(path, map_location="cpu", weights_only=True)).eval()

@@ -129,6 +129,9 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
+    # A fine-tune reads the embedding its start was trained on: data and model must share the detector.
+    detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
+                              **({str(init): init_blob.get("detector")} if init_blob is not None else {})})
     feats = torch.from_numpy(features(data))
     target = torch.from_numpy(data[cfg.target].astype(np.float32))
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
@@ -214,8 +217,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
             "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
                       "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
             "train_config": cfg.model_dump(mode="json"), "meta": meta}
-    if "detector" in data:
-        blob["detector"] = result["detector"] = str(data["detector"])  # the embedding it was trained on
+    if detector is not None:
+        blob["detector"] = result["detector"] = detector  # the embedding it was trained on
     if cfg.kind == "ddm" and teacher is not None:
         # The DDMP flies this head; it ships with the DDM so that a retrained teacher cannot change it.
         blob["head_state_dict"] = teacher.head.state_dict()
@@ -269,10 +272,13 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
         if heads[0] != heads[1] or heads[0] and any(
                 not torch.equal(b["head_state_dict"][k], v) for k, v in first["head_state_dict"].items()):
             raise ValueError(f"{p} was trained through another policy head than {paths[0]}")
+    detector = same_detector({str(p): b.get("detector") for p, b in zip(paths, blobs)})
     state = {k: (sum(b["state_dict"][k].double() for b in blobs) / len(blobs)).to(v.dtype)
              for k, v in first["state_dict"].items()}
     meta = {"soup_of": [str(p) for p in paths], "ingredients": [b.get("meta", {}) for b in blobs]}
     blob = dict(first, state_dict=state, meta=meta)
+    if detector is not None:
+        blob["detector"] = detector
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)
     torch.save(blob, out_path)
     result = {"kind": first["kind"], "soup_of": meta["soup_of"]}

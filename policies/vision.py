@@ -86,11 +86,11 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
     """One process's share of a policy dataset (module level so it pickles for spawn)."""
     import torch
 
-    from policies.networks import build_exportable
+    from policies.networks import build_exportable, load_detector
 
     torch.set_num_threads(1)
     teacher, _ = load_teacher(teacher_path)
-    detector = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True)).eval()
+    detector = load_detector(detector_path)
     flyer = None
     if ddm_path is not None:  # a DDM (its DDMP flies) or a student
         model, blob = load_history_model(ddm_path)
@@ -242,13 +242,10 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     start = load_checkpoint(current)
     kind = start["kind"]  # ddm or a student: what flies is what is fine-tuned
     # Before flying: the model, the data and the detector given must share one embedding.
-    import torch
-
     from policies.detector import fingerprint
-    from policies.networks import build_exportable
+    from policies.networks import load_detector
 
-    det = build_exportable("detector", torch.load(detector_path, map_location="cpu", weights_only=True))
-    same_detector({str(detector_path): fingerprint(det), str(current): start.get("detector"),
+    same_detector({str(detector_path): fingerprint(load_detector(detector_path)), str(current): start.get("detector"),
                    **{str(d): dataset_detector(d) for d in all_data}})
     rounds = []
     for r in range(1, cfg.rounds + 1):

@@ -185,17 +185,14 @@ def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, se
 def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, detector_path: str | None, seed: int,
                        store_frames: bool, progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action."""
-    import torch
-
     from policies.datasets import collect_policy_data
-    from policies.networks import build_exportable
+    from policies.networks import load_detector
     from policies.teacher import load_teacher
     from simbridge.config import WorldConfig
     from skywire.config import load_config
 
     teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
-    blob = torch.load(detector_path or _zoo_file("detector.pt"), map_location="cpu", weights_only=True)
-    detector = build_exportable("detector", blob).eval()
+    detector = load_detector(detector_path or _zoo_file("detector.pt"))
     world = load_config(WorldConfig, config_path, overrides)
     _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress,
                                    store_frames=store_frames))
@@ -211,16 +208,12 @@ def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progr
     """Recompute a policy dataset's embeddings with another detector, from its stored camera frames."""
     from pathlib import Path
 
-    import torch
-
     from policies.datasets import reembed_policy_data
-    from policies.networks import build_exportable
+    from policies.networks import load_detector
 
     if Path(out_path).resolve() == Path(data_path).resolve():
         raise click.BadParameter("must differ from --data (the source is kept)", param_hint="--out")
-    blob = torch.load(detector_path, map_location="cpu", weights_only=True)
-    detector = build_exportable("detector", blob).eval()
-    _echo_json(reembed_policy_data(data_path, detector, out_path, progress=progress))
+    _echo_json(reembed_policy_data(data_path, load_detector(detector_path), out_path, progress=progress))
 
 
 @train.command("detector")
