@@ -48,6 +48,7 @@ class Companion:
         self.key = mv.parse_signing_key(cfg.signing_key)
         self.link = link
         self.camera = None
+        self.cpus: tuple[int, ...] | None = None  # the cores open() pinned the process to
         self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz)
         self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
         self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
@@ -80,6 +81,11 @@ class Companion:
     # --- lifecycle ------------------------------------------------------------------------------------------
     def open(self) -> Companion:
         cfg = self.cfg
+        if cfg.cpus is not None:  # first: the inference runtimes' threads inherit the pinning
+            from skywire.affinity import pin_cpus
+
+            self.cpus = pin_cpus(cfg.cpus)
+            log.info("companion pinned to CPU cores %s", list(self.cpus))
         if self.policy is None:  # load before connecting: the bridge's timeout starts at the first sample
             from companion.runtime import make_policy
 
@@ -261,7 +267,7 @@ class Companion:
             "messages_in": link.messages_in if link else 0,
             "signing": link.signing_stats() if link else {},
             "camera_frames": getattr(self.camera, "frames", 0),
-            "messages_by_type": dict(self.decoder.counts),
+            "messages_by_type": dict(self.decoder.counts), "cpus": list(self.cpus) if self.cpus else None,
         } | rss_mb()
 
 
@@ -270,7 +276,7 @@ def run_companion(cfg: CompanionConfig) -> tuple[int, dict[str, Any]]:
     comp = Companion(cfg)
     try:
         comp.open()
-    except (ConnectionError, FileNotFoundError, ValueError) as exc:
+    except (OSError, ValueError) as exc:  # OSError: connection refused, file not found, no CPU pinning here
         log.error("companion setup failed: %s", exc)
         comp.close()
         return EXIT_SETUP, {"exit_reason": f"setup failed: {exc}"}

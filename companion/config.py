@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, model_validator
 
 
 class CompanionConfig(BaseModel):
@@ -22,6 +22,9 @@ class CompanionConfig(BaseModel):
     runtime: Literal["onnx", "onnx-int8", "torch"] = "onnx"
     zoo: str | None = Field(None, description="weights folder (default: the shipped zoo)")
     threads: int = Field(1, ge=1, le=64, description="inference threads")
+    cpus: tuple[NonNegativeInt, ...] | None = Field(None, min_length=1, description="pin the process to these "
+                                                    "CPU cores (Linux): a control loop on a core of its own keeps "
+                                                    "its caches warm between ticks; unset: the OS schedules it")
     camera: str | None = Field(None, description="sim:tcp:HOST:PORT, an OpenCV device index, a file or a URL")
     physics_hz: int = Field(240, ge=1, le=10_000, description="IMU sample rate (the bridge's SKYDODGE_EPISODE wins)")
     ctrl_hz: int = Field(24, ge=1, le=1000, description="policy rate; must divide physics_hz")

@@ -29,7 +29,6 @@ class TickTimer:
                 "p99": round(float(np.percentile(d, 99)), 4), "max": round(float(d.max()), 4)}
 
 
-
 def call_latency_ms(fn: Callable[[], object], n: int, warmup: int) -> dict[str, float]:
     """p50/p99 ms of ``n`` back-to-back calls of ``fn`` after ``warmup`` untimed ones."""
     for _ in range(warmup):
@@ -41,6 +40,7 @@ def call_latency_ms(fn: Callable[[], object], n: int, warmup: int) -> dict[str, 
         timer.add(time.perf_counter() - t)
     s = timer.summary_ms(skip_first=0)
     return {"p50": s["p50"], "p99": s["p99"]}
+
 
 def rss_mb() -> dict[str, float]:
     """Resident memory now and at its peak (MiB), from /proc when available."""

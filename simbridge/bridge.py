@@ -58,7 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt
 
 from simbridge.config import WorldConfig
 from simbridge.course import generate_courses
@@ -93,6 +93,8 @@ class BridgeConfig(BaseModel):
     spin_s: float = Field(0.001, ge=0.0, le=1.0, description="lockstep: poll (busy) this long for the answer before "
                           "blocking on the socket; a core kept awake for a shorter round trip. 0 blocks at once")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
+    cpus: tuple[NonNegativeInt, ...] | None = Field(None, min_length=1, description="pin the bridge to these CPU "
+                                                    "cores (Linux); unset: the OS schedules it")
     linger_s: float = Field(2.0, ge=0.0, description="after the run, wait this long for the companion to hang up")
     layouts: int = Field(1, ge=1, le=10_000)
     seconds: float = Field(30.0, gt=0.0, description="simulated time per layout")
@@ -207,6 +209,7 @@ class SitlBridge:
         self.error: str | None = None
         self.port: int | None = None
         self.camera_port: int | None = None
+        self.cpus: tuple[int, ...] | None = None  # the cores open() pinned the process to
         self._listen: socket.socket | None = None
         self._listen_cam: socket.socket | None = None
         self._sock: socket.socket | None = None
@@ -232,6 +235,11 @@ class SitlBridge:
         from simbridge.world import PyBulletWorld
 
         cfg = self.cfg
+        if cfg.cpus is not None:
+            from skywire.affinity import pin_cpus
+
+            self.cpus = pin_cpus(cfg.cpus)
+            log.info("SITL bridge pinned to CPU cores %s", list(self.cpus))
         self._listen = self._bind(cfg.host, cfg.port)
         self.port = self._listen.getsockname()[1]
         if cfg.camera:
@@ -594,7 +602,8 @@ class SitlBridge:
             "layouts": self.cfg.layouts, "seconds_per_layout": self.cfg.seconds, "seed_base": self.cfg.seed_base,
             "projectiles": self.cfg.projectiles, "n_gates": self.world.course.n_gates,
             "error": self.error,
-            "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3), "spin_s": self.cfg.spin_s},
+            "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3), "spin_s": self.cfg.spin_s,
+                                   "cpus": list(self.cpus) if self.cpus else None},
         }
 
 

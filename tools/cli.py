@@ -389,6 +389,20 @@ def _protocol_options(f):  # noqa: ANN001, ANN201 - click decorator: the evaluat
     return f
 
 
+def _cpus(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[int, ...] | None:
+    from skywire.affinity import parse_cpus
+
+    try:
+        return None if value is None else parse_cpus(value)
+    except ValueError as exc:
+        raise click.BadParameter(str(exc)) from None
+
+
+_CPUS_HELP = "Pin the process to these CPU cores (Linux; 1, 0,2 or 0-3) [default: the OS schedules it]."
+_PIN_HELP = ("Pin the bridge and the companion to separate cores (the companion alone on the last allowed "
+             "core) when at least two are allowed, as a companion computer gives its control loop a core of its own.")
+
+
 def _fly_policy_choices() -> list[str]:
     from companion.runtime import POLICIES
 
@@ -409,6 +423,7 @@ def _fly_policy_choices() -> list[str]:
               help="Lockstep: poll (busy) this many seconds for each answer before blocking on the socket "
                    "(0: block at once).")
 @click.option("--connect-timeout", default=60.0, show_default=True, help="Wait this long for the companion (s).")
+@click.option("--cpus", default=None, callback=_cpus, metavar="LIST", help=_CPUS_HELP)
 @click.option("--signing-key", default=None, help="MAVLink 2 signing key: 64 hex characters or a file.")
 @click.option("--record", type=click.Path(dir_okay=False), default=None, help="Write onboard + chase video (.mp4).")
 @click.option("--results-json", type=click.Path(dir_okay=False), default=None, help="Write per-episode results here.")
@@ -418,9 +433,9 @@ def _fly_policy_choices() -> list[str]:
 @_world_options
 def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int, host: str, port: int,
              camera: bool, camera_port: int, jpeg_quality: int | None, realtime: bool, companion_timeout: float,
-             spin_s: float, connect_timeout: float, signing_key: str | None, record: str | None,
-             results_json: str | None, ready_file: str | None, as_json: bool, config_path: str | None,
-             overrides: tuple[str, ...]) -> None:
+             spin_s: float, connect_timeout: float, cpus: tuple[int, ...] | None, signing_key: str | None,
+             record: str | None, results_json: str | None, ready_file: str | None, as_json: bool,
+             config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
     from simbridge.bridge import BridgeConfig, serve
     from simbridge.config import WorldConfig
@@ -432,12 +447,12 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
     cfg = build_config(BridgeConfig, {
         "host": host, "port": port, "camera": camera, "camera_port": camera_port, "camera_jpeg_quality": jpeg_quality,
         "realtime": realtime, "companion_timeout_s": companion_timeout, "spin_s": spin_s,
-        "connect_timeout_s": connect_timeout,
+        "connect_timeout_s": connect_timeout, "cpus": cpus,
         "layouts": layouts, "seconds": seconds, "seed_base": seed_base, "projectiles": projectiles,
         "signing_key": signing_key, "record": record})
     try:
         code, res = serve(world, cfg, results_json=results_json, ready_file=ready_file)
-    except OSError as exc:
+    except (OSError, ValueError) as exc:  # a port in use, cores this process may not use
         raise click.UsageError(str(exc)) from None
     if as_json:
         _echo_json(res)
@@ -455,6 +470,7 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--camera", default=None, help="sim:tcp:HOST:PORT, an OpenCV device index, a file or an RTSP URL.")
 @click.option("--failsafe", type=click.Choice(["cut", "hover"]), default=None, help="Safe action [default: cut].")
+@click.option("--cpus", default=None, callback=_cpus, metavar="LIST", help=_CPUS_HELP)
 @click.option("--signing-key", default=None, help="MAVLink 2 signing key: 64 hex characters or a file.")
 @click.option("--tlog", type=click.Path(dir_okay=False), default=None, help="Write a .tlog of the link.")
 @click.option("--stats-json", type=click.Path(dir_okay=False), default=None, help="Write statistics here at exit.")
@@ -463,8 +479,9 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
               help="CompanionConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a CompanionConfig field.")
 def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | None, zoo: str | None,
-                  camera: str | None, failsafe: str | None, signing_key: str | None, tlog: str | None,
-                  stats_json: str | None, as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+                  camera: str | None, failsafe: str | None, cpus: tuple[int, ...] | None, signing_key: str | None,
+                  tlog: str | None, stats_json: str | None, as_json: bool, config_path: str | None,
+                  overrides: tuple[str, ...]) -> None:
     """Onboard companion: decode the link, run the policy at the control rate, command the rotors."""
     from companion.app import run_companion
     from companion.config import CompanionConfig
@@ -472,7 +489,7 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 
     data = read_mapping(config_path) if config_path else {}
     given = {"connect": connect, "policy": policy_name, "runtime": runtime, "zoo": zoo, "camera": camera,
-             "failsafe": failsafe, "signing_key": signing_key, "tlog": tlog, "stats_json": stats_json}
+             "failsafe": failsafe, "cpus": cpus, "signing_key": signing_key, "tlog": tlog, "stats_json": stats_json}
     data.update({k: v for k, v in given.items() if v is not None})
     from skywire.config import apply_overrides
 
@@ -498,12 +515,13 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 @click.option("--spin", "spin_s", default=0.001, show_default=True, type=click.FloatRange(0.0, 1.0),
               help="Both processes poll (busy) this many seconds for the other's message before blocking: "
                    "a shorter lockstep round trip for two cores kept awake; 0 blocks at once.")
+@click.option("--pin/--no-pin", default=False, show_default=True, help=_PIN_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 @_world_options
 @click.pass_context
 def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int,
             seconds: float, seed_base: int, camera: bool, record: str | None, port: int, signing_key: str | None,
-            tlog: str | None, spin_s: float, as_json: bool, config_path: str | None,
+            tlog: str | None, spin_s: float, pin: bool, as_json: bool, config_path: str | None,
             overrides: tuple[str, ...]) -> None:
     """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
     from policies.evaluate import EvalConfig, format_table
@@ -514,7 +532,7 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
                                     "projectiles": projectiles})
     try:
         res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides, camera=camera,
-                  record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s,
+                  record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s, pin=pin,
                   verbose=ctx.find_root().params.get("verbose", 0))
     except SitlError as exc:
         click.echo(f"fly failed: {exc}", err=True)
@@ -602,12 +620,13 @@ def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json
               help="Simulated seconds per measured flight (30 s: 720 control ticks for the p99).")
 @click.option("--zoo", type=click.Path(file_okay=False), default=None,
               help="Weights folder (default: shipped zoo; a random teacher when it has none).")
+@click.option("--pin/--no-pin", default=False, show_default=True, help=_PIN_HELP)
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_sitl_cmd(seconds: float, zoo: str | None, as_json: bool) -> None:
+def bench_sitl_cmd(seconds: float, zoo: str | None, pin: bool, as_json: bool) -> None:
     """SITL over MAVLink: lockstep real-time factor, companion tick latency and memory per runtime."""
     from tools.sitl import bench_sitl
 
-    res = bench_sitl(seconds=seconds, zoo=zoo)
+    res = bench_sitl(seconds=seconds, zoo=zoo, pin=pin)
     _echo_result(res, as_json)
 
 

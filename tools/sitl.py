@@ -23,6 +23,7 @@ from typing import Any
 from companion.runtime import VISION_POLICIES
 from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
+from skywire.affinity import sitl_split
 from skywire.models import RUNTIMES, onnx_file
 
 log = logging.getLogger(__name__)
@@ -102,12 +103,15 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         config_path: str | None = None, overrides: tuple[str, ...] = (), camera: bool = False,
         record: str | None = None, signing_key: str | None = None, port: int = 0, tlog: str | None = None,
         companion_timeout_s: float = 5.0, timeout_s: float | None = None, workdir: str | Path | None = None,
-        verbose: int = 0, companion_overrides: tuple[str, ...] = (), spin_s: float = 0.001) -> dict[str, Any]:
+        verbose: int = 0, companion_overrides: tuple[str, ...] = (), spin_s: float = 0.001,
+        pin: bool = False) -> dict[str, Any]:
     """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
 
     ``spin_s`` > 0 makes both processes poll that long for the other's message before blocking
-    (bridge ``--spin``, companion ``spin_s``). Returns :func:`policies.evaluate.evaluate`'s dict
-    (plus ``wire``); raises :class:`SitlError` when either side fails (with both processes' log tails).
+    (bridge ``--spin``, companion ``spin_s``). ``pin`` puts the companion alone on the last allowed
+    core and the bridge on the others (:func:`skywire.affinity.sitl_split`; no pinning with one core).
+    Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError` when
+    either side fails (with both processes' log tails).
     """
     from simbridge.config import WorldConfig
     from skywire.config import load_config
@@ -133,12 +137,15 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         key_file.chmod(0o600)
         key_args = ["--signing-key", str(key_file)]
     vflags = ["-" + "v" * verbose] if verbose else []
+    split = sitl_split() if pin else None
     sitl_cmd = _cli() + vflags + [
         "sitl", "--port", str(port), "--camera-port", "0", "--layouts", str(cfg.layouts),
         "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
         "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(results),
         "--ready-file", str(ready), "--companion-timeout", str(companion_timeout_s),
         "--camera" if camera else "--no-camera", "--spin", str(spin_s)] + key_args
+    if split:
+        sitl_cmd += ["--cpus", ",".join(map(str, split[0]))]
     if record:
         sitl_cmd += ["--record", str(record)]
     if config_path:
@@ -166,6 +173,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         comp_cmd = _cli() + vflags + [
             "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
             "--runtime", runtime, "--stats-json", str(stats)] + key_args
+        if split:
+            comp_cmd += ["--cpus", ",".join(map(str, split[1]))]
         if zoo:
             comp_cmd += ["--zoo", str(zoo)]
         if camera:
@@ -247,7 +256,7 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500,
     return out
 
 
-def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str, Any]:
+def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool = False) -> dict[str, Any]:
     """Lockstep throughput with and without the camera, companion tick latency and memory per runtime.
 
     The real-time factors fly the teacher (no perception), both processes polling 1 ms for each
@@ -259,7 +268,8 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
     splits a vision tick into its stages (frame to tensor, detector, DDM, head); ``graph_ms_onnx``
     times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`). When the
     zoo has the DDM's int8 graph, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS)
-    and ``graph_ms_onnx_int8`` times that graph alone.
+    and ``graph_ms_onnx_int8`` times that graph alone. ``pin`` flies every run with the bridge and
+    the companion on separate cores (:func:`fly`); ``cpus`` says which the kernel gave each (null: unpinned).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
@@ -268,15 +278,18 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
         tick_policy = "ddmp" if vision else "teacher"
         graphs = graph_latency_ms(z, ("detector", "ddm", "ddm-head") if vision else ("teacher",))
         runs = {
-            "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx"),
-            "teacher_onnx_no_spin": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_block", spin_s=0.0),
-            "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam"),
-            "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx"),
-            "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch"),
+            "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx", pin=pin),
+            "teacher_onnx_no_spin": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_block", spin_s=0.0,
+                                        pin=pin),
+            "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam",
+                                       pin=pin),
+            "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx", pin=pin),
+            "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch", pin=pin),
         }
         int8 = vision and (z / onnx_file("ddm", "onnx-int8")).is_file()
         if int8:
-            runs["onnx-int8"] = fly(tick_policy, "onnx-int8", cfg, zoo=z, camera=True, workdir=Path(tmp) / "int8")
+            runs["onnx-int8"] = fly(tick_policy, "onnx-int8", cfg, zoo=z, camera=True, workdir=Path(tmp) / "int8",
+                                    pin=pin)
             graphs_int8 = graph_latency_ms(z, ("ddm",), runtime="onnx-int8")
 
     tick_runtimes = [rt for rt in RUNTIMES if rt in runs]
@@ -303,6 +316,7 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None) -> dict[str
         "companion_rss_mb": {rt: comp(rt).get("peak_rss_mb") for rt in tick_runtimes},
         "sim_seconds": seconds,
         "spin_s": runs["teacher_onnx"]["wire"]["bridge"].get("spin_s"),
+        "cpus": {"bridge": runs["onnx"]["wire"]["bridge"].get("cpus"), "companion": comp("onnx").get("cpus")},
         "ticks": {name: comp(name)["tick_ms"].get("n") for name in runs},
         "episodes": {name: runs[name]["episodes"] for name in runs},
         "gates_passed_mean": {name: runs[name]["gates_passed_mean"] for name in runs},

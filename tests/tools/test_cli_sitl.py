@@ -1,11 +1,13 @@
 """Smoke tests (tiny budgets) of the SITL entry points: sitl, companion, fly, replay, export, bench sitl."""
 
 import json
+import os
 import socket
 
 import pytest
 from click.testing import CliRunner
 
+from skywire.affinity import sitl_split
 from tools.cli import main
 
 pytestmark = pytest.mark.multiprocess
@@ -49,6 +51,16 @@ def test_companion_without_a_bridge_fails_cleanly(teacher_zoo):
 def test_companion_rejects_bad_config():
     res = CliRunner().invoke(main, ["companion", "--set", "ctrl_hz=7"])
     assert res.exit_code == 2 and "ctrl_hz" in res.output
+    res = CliRunner().invoke(main, ["companion", "--cpus", "1-x"])
+    assert res.exit_code == 2 and "bad CPU list" in res.output
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
+def test_companion_refuses_cores_it_may_not_use(teacher_zoo):
+    res = CliRunner().invoke(main, ["companion", "--cpus", str(max(os.sched_getaffinity(0)) + 1), "--zoo",
+                                    str(teacher_zoo), "--connect", f"tcp:127.0.0.1:{_free_port()}", "--json"])
+    assert res.exit_code == 4
+    assert "cannot pin" in json.loads(res.output.strip().splitlines()[-1])["exit_reason"]
 
 
 def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
@@ -60,6 +72,14 @@ def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
     for key in ("gates_passed_mean", "time_to_gate_mean_s", "projectiles_encountered_mean", "per_layout", "wire"):
         assert key in data
     assert data["projectiles"] is False and data["per_layout"][0]["seed"] == 4
+    assert data["wire"]["bridge"]["cpus"] is None and data["wire"]["companion"]["cpus"] is None  # not pinned
+    res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2", "--pin",
+                                    "--json"])
+    assert res.exit_code == 0, res.output
+    split = sitl_split()  # the kernel's own answer, read back in each process
+    wire = json.loads(res.output)["wire"]
+    assert wire["bridge"]["cpus"] == (list(split[0]) if split else None)
+    assert wire["companion"]["cpus"] == (list(split[1]) if split else None)
     res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2"])
     assert res.exit_code == 0 and "gates passed" in res.output and "over MAVLink" in res.output
     res = CliRunner().invoke(main, ["replay", str(tlog), "--policy", "teacher", "--zoo", str(teacher_zoo), "--json"])
@@ -82,7 +102,7 @@ def test_export_command(tmp_path, teacher_zoo):
 
 
 def test_bench_sitl_json(teacher_zoo):
-    res = CliRunner().invoke(main, ["bench", "sitl", "--seconds", "0.5", "--zoo", str(teacher_zoo), "--json"])
+    res = CliRunner().invoke(main, ["bench", "sitl", "--seconds", "0.5", "--zoo", str(teacher_zoo), "--pin", "--json"])
     assert res.exit_code == 0, res.output
     data = json.loads(res.output)
     assert data["realtime_factor"] > 0 and data["realtime_factor_camera"] > 0 and data["realtime_factor_no_spin"] > 0
@@ -91,6 +111,9 @@ def test_bench_sitl_json(teacher_zoo):
         assert data["tick_ms"][rt]["p50"] > 0 and data["tick_ms"][rt]["p99"] >= data["tick_ms"][rt]["p50"]
         assert data["companion_rss_mb"][rt] > 0
     assert data["tick_policy"] == "teacher" and 0 < data["graph_ms_onnx"]["teacher"]["p50"] < 100
+    split = sitl_split()
+    assert data["cpus"] == ({"bridge": list(split[0]), "companion": list(split[1])} if split else
+                            {"bridge": None, "companion": None})
 
 
 def _children(pid):
