@@ -159,6 +159,11 @@ class _Block(nn.Module):
         return x + self.ff(self.n2(x))
 
 
+def history_spec(spec: dict) -> dict:
+    """A checkpoint's ``model`` entry with the keys added since the first ones at their old defaults."""
+    return {"embed_dim": EMBED_DIM, "readout": "mean", "layers": 6} | dict(spec)
+
+
 class HistoryModel(nn.Module):
     """Student or DDM: history (B, k, 13 + 128) of [s_t ⊕ embedding] -> (B, out_dim).
 
@@ -171,18 +176,30 @@ class HistoryModel(nn.Module):
     READOUTS = ("mean", "last+mean")
 
     def __init__(self, arch: str, out_dim: int, history: int = 12, embed_dim: int = EMBED_DIM,
-                 readout: str = "mean") -> None:
+                 readout: str = "mean", layers: int = 6) -> None:
         super().__init__()
         if arch not in ("tcn", "transformer"):
             raise ValueError(f"arch must be 'tcn' or 'transformer', got {arch!r}")
         if readout not in self.READOUTS:
             raise ValueError(f"readout must be one of {self.READOUTS}, got {readout!r}")
+        if arch == "tcn" and layers != 6:
+            raise ValueError("layers sets the Transformer's depth; the TCN has its three dilated convolutions")
         self.arch, self.history, self.out_dim, self.readout = arch, history, out_dim, readout
-        self.embed_dim = embed_dim
+        self.embed_dim, self.layers = embed_dim, layers
         in_dim = STATE_DIM + embed_dim
         self.scale = Scale(STATE_SCALE + [1.0] * embed_dim)
-        self.encoder = TCNEncoder(in_dim) if arch == "tcn" else TransformerEncoder(in_dim, history)
+        self.encoder = TCNEncoder(in_dim) if arch == "tcn" else TransformerEncoder(in_dim, history, layers=layers)
         self.head = mlp([128 if readout == "mean" else 256, 64, out_dim])
+
+    @classmethod
+    def from_spec(cls, spec: dict) -> HistoryModel:
+        """The model a checkpoint's ``model`` entry describes."""
+        return cls(**history_spec(spec))
+
+    def spec(self) -> dict:
+        """What :meth:`from_spec` needs to rebuild this model (a checkpoint's ``model`` entry)."""
+        return {"arch": self.arch, "out_dim": self.out_dim, "history": self.history, "embed_dim": self.embed_dim,
+                "readout": self.readout, "layers": self.layers}
 
     def forward(self, history: torch.Tensor) -> torch.Tensor:
         enc = self.encoder(self.scale(history))
@@ -220,9 +237,7 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         head.load_state_dict(blob["head_state_dict"])
         return head
     if name in ("student-tcn", "student-transformer", "ddm"):
-        cfg = blob["model"]
-        net = HistoryModel(cfg["arch"], cfg["out_dim"], cfg["history"], cfg.get("embed_dim", EMBED_DIM),
-                           cfg.get("readout", "mean"))
+        net = HistoryModel.from_spec(blob["model"])
         net.load_state_dict(blob["state_dict"])
         return net
     if name == "detector":

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.networks import HistoryModel, TeacherPolicy
+from policies.networks import HistoryModel, TeacherPolicy, build_exportable, history_spec
 from skywire.history import HistoryBuffer, history_indices
 
 log = logging.getLogger(__name__)
@@ -34,6 +34,9 @@ class StudentTrainConfig(BaseModel):
     arch: str | None = Field(None, pattern="^(tcn|transformer)$", description="default: from kind (ddm: transformer)")
     history: int = Field(12, ge=1, le=256)
     readout: str = Field("mean", pattern="^(mean|last\\+mean)$", description="mean (paper) or newest step ⊕ mean")
+    layers: int = Field(6, ge=1, le=12, description="Transformer encoder layers (the paper's 6); not for the TCN")
+    distill_init: str = Field("fresh", pattern="^(fresh|blocks)$", description="distillation only: start fresh, or "
+                              "from the source's weights with evenly spaced blocks of its encoder (first, last kept)")
     epochs: int = Field(12, ge=1)
     batch_size: int = Field(512, ge=1)
     lr: float = Field(1e-4, gt=0.0)
@@ -97,9 +100,9 @@ def features(data: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, Any]) -> StudentTrainConfig:
-    """A fine-tune keeps the architecture of the model it starts from (arch, history, readout)."""
-    m = blob["model"]
-    keep = {"arch": m["arch"], "history": m["history"], "readout": m.get("readout", "mean")}
+    """A fine-tune keeps the architecture of the model it starts from (arch, history, readout, layers)."""
+    m = history_spec(blob["model"])
+    keep = {"arch": m["arch"], "history": m["history"], "readout": m["readout"], "layers": m["layers"]}
     changed = {k: (getattr(cfg, k), v) for k, v in keep.items() if getattr(cfg, k) not in (None, v)}
     if changed:
         log.info("fine-tuning %s: architecture from the checkpoint, not the config: %s", init, changed)
@@ -109,7 +112,8 @@ def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, A
 def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg: StudentTrainConfig,
                         init: str | Path | None = None, progress: bool = True,
                         teacher: TeacherPolicy | None = None,
-                        init_encoder: str | Path | None = None) -> dict[str, Any]:
+                        init_encoder: str | Path | None = None,
+                        distill_from: str | Path | None = None) -> dict[str, Any]:
     """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report.
 
     ``init_encoder`` starts the input scaling and the TCN/Transformer encoder from another history
@@ -119,34 +123,60 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     A DDM's loss is the paper's MSE to z plus, with ``cfg.action_weight`` > 0, the same error seen
     through the teacher's frozen head (what the DDMP flies): the head is steep in some directions of
     z, and an error there costs far more than the plain z-MSE says. That needs ``teacher``.
+
+    ``distill_from`` (knowledge distillation): the targets are that trained model's outputs on the
+    same histories instead of the teacher's labels, so that a smaller model (``cfg.layers``) learns to
+    fly as a proven one does. It must be of the same kind and read the same detector's embedding; a
+    DDM is distilled through the head its source flies (a ``teacher`` given too must have that head).
     """
     init_blob = load_checkpoint(init) if init is not None else None
     if init_blob is not None:
         cfg = _config_of_init(cfg, init, init_blob)
+    source = load_checkpoint(distill_from) if distill_from is not None else None
+    head_net = teacher.head if teacher is not None else None
+    if source is not None:
+        if source["kind"] != cfg.kind:
+            raise ValueError(f"cannot distil a {cfg.kind} from {distill_from}, a {source['kind']}")
+        if cfg.kind == "ddm":
+            src_head = build_exportable("ddm-head", source)
+            if head_net is not None and any(not torch.equal(a, b) for a, b in
+                                            zip(head_net.state_dict().values(), src_head.state_dict().values())):
+                raise ValueError(f"the teacher's head is not the one {distill_from} flies: distil through its own "
+                                 "(leave the teacher out)")
+            head_net = src_head
     use_head = cfg.kind == "ddm" and cfg.action_weight > 0
-    if use_head and teacher is None:
+    if use_head and head_net is None:
         raise ValueError("a DDM with action_weight > 0 needs the teacher (its head scores ẑ in action space)")
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
     # A fine-tune reads the embedding its start was trained on: data and model must share the detector.
     detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
-                              **({str(init): init_blob.get("detector")} if init_blob is not None else {})})
+                              **({str(init): init_blob.get("detector")} if init_blob is not None else {}),
+                              **({str(distill_from): source.get("detector")} if source is not None else {})})
     feats = torch.from_numpy(features(data))
-    target = torch.from_numpy(data[cfg.target].astype(np.float32))
+    if source is None:
+        target = torch.from_numpy(data[cfg.target].astype(np.float32))
+    else:
+        target = distilled_targets(source, feats, data["episode"])
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
     rng = np.random.default_rng(cfg.seed)
     episodes = np.unique(data["episode"])
     val_eps = rng.choice(episodes, int(len(episodes) * cfg.val_fraction), replace=False) if cfg.val_fraction else []
     is_val = np.isin(data["episode"], val_eps)
     tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
-    model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout)
+    model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout, cfg.layers)
     if init is not None and init_encoder is not None:
         raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
     if init_blob is not None:
         model.load_state_dict(init_blob["state_dict"])
     if init_encoder is not None:
         load_encoder(model, init_encoder)
+    init_blocks = None
+    if source is not None and cfg.distill_init == "blocks":
+        if init_blob is not None or init_encoder is not None:
+            raise ValueError("distill_init=blocks starts from the source: give no init or init_encoder")
+        init_blocks = start_from_blocks(model, source)
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     step = max(1, round(cfg.epochs * cfg.lr_step_fraction))
     sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.5)
@@ -161,7 +191,7 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     states = feats[:, :13]
     head = None
     if use_head:
-        head = teacher.head.eval()
+        head = head_net.eval()
         for p in head.parameters():
             p.requires_grad_(False)
 
@@ -212,19 +242,54 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
               "data": [str(p) for p in data_paths]}
     if init_encoder is not None:
         result["init_encoder"] = str(init_encoder)
+    if distill_from is not None:
+        result["distilled_from"] = str(distill_from)
+        if init_blocks is not None:
+            result["init_blocks"] = init_blocks
     meta = {k: v for k, v in result.items() if k != "history"}
     blob = {"kind": cfg.kind, "state_dict": model.state_dict(),
-            "model": {"arch": cfg.model_arch, "out_dim": cfg.out_dim, "history": cfg.history,
-                      "embed_dim": feats.shape[1] - 13, "readout": cfg.readout},
+            "model": model.spec(),
             "train_config": cfg.model_dump(mode="json"), "meta": meta}
     if detector is not None:
         blob["detector"] = result["detector"] = detector  # the embedding it was trained on
-    if cfg.kind == "ddm" and teacher is not None:
+    if cfg.kind == "ddm" and head_net is not None:
         # The DDMP flies this head; it ships with the DDM so that a retrained teacher cannot change it.
-        blob["head_state_dict"] = teacher.head.state_dict()
+        blob["head_state_dict"] = head_net.state_dict()
     torch.save(blob, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def start_from_blocks(model: HistoryModel, source: dict[str, Any]) -> list[int]:
+    """Copy a deeper Transformer history model's weights into ``model``: everything outside the encoder's
+    blocks as it is, and of its blocks an evenly spaced subset, the first and the last always among them
+    (DistilBERT's way to start a shallower student). Returns the source blocks taken."""
+    spec, want = history_spec(source["model"]), model.spec()
+    if model.arch != "transformer" or any(spec[k] != want[k] for k in want if k != "layers") or \
+            spec["layers"] < model.layers:
+        raise ValueError(f"cannot start a {want} from the blocks of a {spec}")
+    n_src, n = spec["layers"], model.layers
+    taken = [round(i * (n_src - 1) / (n - 1)) for i in range(n)] if n > 1 else [n_src - 1]
+    state = {}
+    for k, v in source["state_dict"].items():
+        if k.startswith("encoder.blocks."):
+            i, rest = k[len("encoder.blocks."):].split(".", 1)
+            if int(i) in taken:
+                state[f"encoder.blocks.{taken.index(int(i))}.{rest}"] = v
+        else:
+            state[k] = v
+    model.load_state_dict(state)
+    return taken
+
+
+def distilled_targets(source: dict[str, Any], feats: torch.Tensor, episode: np.ndarray) -> torch.Tensor:
+    """A trained history model's outputs (``source``: its checkpoint blob) on every step's history."""
+    net = HistoryModel.from_spec(source["model"])
+    net.load_state_dict(source["state_dict"])
+    net.eval()
+    idx = torch.from_numpy(history_indices(episode, net.history))
+    with torch.inference_mode():
+        return torch.cat([net(feats[idx[s:s + 4096]]) for s in range(0, len(idx), 4096)])
 
 
 def load_checkpoint(path: str | Path) -> dict[str, Any]:
@@ -242,8 +307,9 @@ def load_encoder(model: HistoryModel, path: str | Path) -> None:
     architecture, history length and embedding size (then its encoder has the same tensors).
     """
     m = (blob := load_checkpoint(path))["model"]
-    want = {"arch": model.arch, "history": model.history, "embed_dim": model.embed_dim}
-    have = {"arch": m["arch"], "history": m["history"], "embed_dim": m.get("embed_dim", 128)}
+    m = history_spec(m)
+    want = {"arch": model.arch, "history": model.history, "embed_dim": model.embed_dim, "layers": model.layers}
+    have = {k: m[k] for k in want}
     if have != want:
         raise ValueError(f"{path}: encoder {have} does not fit this model's {want}")
     model.load_state_dict({k: v for k, v in blob["state_dict"].items() if k.startswith(("encoder.", "scale."))},
@@ -262,7 +328,7 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
     blobs = [load_checkpoint(p) for p in paths]
     first = blobs[0]
     for p, b in zip(paths, blobs):
-        if b["kind"] != first["kind"] or b["model"] != first["model"]:
+        if b["kind"] != first["kind"] or history_spec(b["model"]) != history_spec(first["model"]):
             raise ValueError(f"{p} ({b['kind']}, {b['model']}) does not match {paths[0]} "
                              f"({first['kind']}, {first['model']})")
         if b["state_dict"].keys() != first["state_dict"].keys() or any(
@@ -289,8 +355,7 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
 
 def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
     blob = load_checkpoint(path)
-    m = blob["model"]
-    net = HistoryModel(m["arch"], m["out_dim"], m["history"], m.get("embed_dim", 128), m.get("readout", "mean"))
+    net = HistoryModel.from_spec(blob["model"])
     net.load_state_dict(blob["state_dict"])
     net.eval()
     return net, blob

@@ -221,6 +221,9 @@ class DaggerConfig(BaseModel):
     workers: int = Field(2, ge=1, le=64)
     history: int = Field(12, ge=1)
     store_frames: bool = Field(False, description="keep each step's camera frame beside the data (VisionConfig)")
+    action_weight: float = Field(1.0, ge=0.0, description="DDM fine-tunes: weight of the action-space loss")
+    distill_from: str | None = Field(None, description="fine-tune on this trained model's outputs instead of the "
+                                     "teacher's labels: DAgger for a model distilled from it (same kind)")
     seed: int = 200
     world: WorldConfig = WorldConfig()
 
@@ -232,6 +235,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     Each round the current DDMP flies ``cfg.steps`` steps, the teacher labels them, and the DDM is
     fine-tuned from its current weights on ``data`` plus every round so far. ``ddm_path`` may also be
     a student checkpoint: then the student flies and is fine-tuned (the files keep the ``ddm`` names).
+    With ``cfg.distill_from`` the fine-tunes learn that model's outputs on all the data instead of the
+    teacher's labels (the teacher still labels the rounds' data, which keeps them usable either way).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -245,8 +250,9 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     from policies.detector import fingerprint
     from policies.networks import load_detector
 
+    source = {cfg.distill_from: load_checkpoint(cfg.distill_from).get("detector")} if cfg.distill_from else {}
     same_detector({str(detector_path): fingerprint(load_detector(detector_path)), str(current): start.get("detector"),
-                   **{str(d): dataset_detector(d) for d in all_data}})
+                   **{str(d): dataset_detector(d) for d in all_data}, **source})
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"
@@ -256,8 +262,11 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
         all_data.append(d)
         nxt = out / f"ddm_{r}.pt"
         if _step(nxt, f"DDM round {r}"):
-            sc = StudentTrainConfig(kind=kind, history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r)
-            train_history_model(all_data, nxt, sc, init=current, progress=progress, teacher=teacher)
+            sc = StudentTrainConfig(kind=kind, history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r,
+                                    action_weight=cfg.action_weight)
+            # A distilled DDM trains through its source's head, not the teacher's.
+            train_history_model(all_data, nxt, sc, init=current, progress=progress,
+                                teacher=None if cfg.distill_from else teacher, distill_from=cfg.distill_from)
         rounds.append({"round": r, "flown_by": str(current),
                        "gates_mean": json.loads(d.with_suffix(".json").read_text())["gates_mean"],
                        "ddm": str(nxt), "val": json.loads(nxt.with_suffix(".json").read_text())["final"]})

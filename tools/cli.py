@@ -235,20 +235,21 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
 
 def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
                    overrides: tuple[str, ...], progress: bool, arch: str | None = None,
-                   teacher_path: str | None = None, init_encoder: str | None = None) -> None:
+                   teacher_path: str | None = None, init_encoder: str | None = None,
+                   distill_from: str | None = None) -> None:
     from policies.students import StudentTrainConfig, train_history_model
     from skywire.config import load_config
 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
     teacher = None
-    if kind == "ddm":  # its head scores ẑ in training and ships with the DDM (the DDMP flies it)
+    if kind == "ddm" and not (distill_from and not teacher_path):  # a distilled DDM flies its source's head
         from policies.teacher import load_teacher
 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
     try:
         res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher,
-                                  init_encoder=init_encoder)
+                                  init_encoder=init_encoder, distill_from=distill_from)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _echo_json({k: v for k, v in res.items() if k != "history"})
@@ -263,6 +264,9 @@ _history_options = [
     click.option("--init-encoder", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="Start the encoder (not the head) from this student/DDM of the same architecture, "
                       "e.g. a student from the DDM."),
+    click.option("--distill-from", type=click.Path(exists=True, dir_okay=False), default=None,
+                 help="Learn this trained model's outputs instead of the teacher's labels (a smaller model, "
+                      "`--set layers=N`, that flies as a proven one does); a DDM keeps its source's head."),
     click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a StudentTrainConfig field."),
     click.option("--progress/--no-progress", default=True, show_default=True),
 ]
@@ -278,10 +282,11 @@ def _apply(options, f):  # noqa: ANN001, ANN202
 @click.option("--arch", type=click.Choice(["tcn", "transformer"]), required=True)
 @lambda f: _apply(_history_options, f)
 def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
-                      init_encoder: str | None, overrides: tuple[str, ...], progress: bool) -> None:
+                      init_encoder: str | None, distill_from: str | None, overrides: tuple[str, ...],
+                      progress: bool) -> None:
     """Vision student: k-step history of [state ⊕ embedding] -> action, MSE to the teacher."""
     _train_history(f"student-{arch}", data, out_path, epochs, init, overrides, progress, arch=arch,
-                   init_encoder=init_encoder)
+                   init_encoder=init_encoder, distill_from=distill_from)
 
 
 @train.command("ddm")
@@ -290,10 +295,11 @@ def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: i
                    "DDMP's head (default: shipped zoo).")
 @lambda f: _apply(_history_options, f)
 def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str, epochs: int | None,
-                  init: str | None, init_encoder: str | None, overrides: tuple[str, ...], progress: bool) -> None:
+                  init: str | None, init_encoder: str | None, distill_from: str | None, overrides: tuple[str, ...],
+                  progress: bool) -> None:
     """Drone Dynamics Module: history -> the teacher's extrinsics z (DDMP = teacher head on it)."""
     _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path,
-                   init_encoder=init_encoder)
+                   init_encoder=init_encoder, distill_from=distill_from)
 
 
 @train.command("soup")

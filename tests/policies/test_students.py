@@ -110,3 +110,66 @@ def test_a_fine_tune_keeps_the_architecture_of_the_model_it_starts_from(tmp_path
     x = torch.randn(3, 6, 141)
     with torch.no_grad():
         torch.testing.assert_close(b(x), a(x), rtol=1e-5, atol=1e-5)  # lr ~0: the same weights
+
+
+def test_a_smaller_ddm_distilled_from_a_trained_one_learns_its_outputs_and_flies_its_head(tmp_path, teacher):
+    from policies.networks import build_exportable
+    from policies.students import distilled_targets, features, load_policy_data
+    from skywire.history import history_indices
+
+    data = _dataset(tmp_path / "d.npz", teacher)
+    src_cfg = StudentTrainConfig(kind="ddm", history=4, epochs=2, batch_size=32, lr=2e-3)
+    train_history_model([data], tmp_path / "src.pt", src_cfg, progress=False, teacher=teacher)
+    source, src_blob = load_history_model(tmp_path / "src.pt")
+    # The targets are the source's own outputs on each step's history.
+    d = load_policy_data([data])
+    feats = torch.from_numpy(features(d))
+    with torch.no_grad():
+        want = source(feats[torch.from_numpy(history_indices(d["episode"], 4))])
+    torch.testing.assert_close(distilled_targets(src_blob, feats, d["episode"]), want, rtol=0, atol=0)
+
+    cfg = StudentTrainConfig(kind="ddm", history=4, layers=2, epochs=12, batch_size=32, lr=2e-3, val_fraction=0.2)
+    res = train_history_model([data], tmp_path / "small.pt", cfg, progress=False, distill_from=tmp_path / "src.pt")
+    assert res["distilled_from"] == str(tmp_path / "src.pt")
+    assert res["history"][-1]["val_mse"] < 0.5 * res["history"][0]["val_mse"]
+    small, blob = load_history_model(tmp_path / "small.pt")
+    assert blob["model"]["layers"] == 2 and len(small.encoder.blocks) == 2 and len(source.encoder.blocks) == 6
+    # No teacher given: the distilled DDM ships (and was trained through) the head its source flies.
+    s, z = torch.randn(5, 13), torch.randn(5, 8)
+    with torch.no_grad():
+        torch.testing.assert_close(build_exportable("ddm-head", blob)(s, z),
+                                   build_exportable("ddm-head", src_blob)(s, z), rtol=0, atol=0)
+    other = TeacherPolicy().eval()  # another head: refused
+    with pytest.raises(ValueError, match="not the one"):
+        train_history_model([data], tmp_path / "x.pt", cfg, progress=False, teacher=other,
+                            distill_from=tmp_path / "src.pt")
+    with pytest.raises(ValueError, match="cannot distil"):
+        train_history_model([data], tmp_path / "x.pt", cfg.model_copy(update={"kind": "student-transformer"}),
+                            progress=False, distill_from=tmp_path / "src.pt")
+    with pytest.raises(ValueError, match="layers"):
+        train_history_model([data], tmp_path / "x.pt", cfg.model_copy(update={"kind": "student-tcn"}),
+                            progress=False)
+
+
+def test_a_shallower_model_starts_from_evenly_spaced_blocks_of_its_source():
+    from policies.networks import HistoryModel
+    from policies.students import start_from_blocks
+
+    torch.manual_seed(0)
+    src = HistoryModel("transformer", 8, 4, layers=6)
+    blob = {"model": src.spec(), "state_dict": src.state_dict()}
+    same = HistoryModel("transformer", 8, 4, layers=6)
+    assert start_from_blocks(same, blob) == [0, 1, 2, 3, 4, 5]
+    x = torch.randn(3, 4, 141)
+    with torch.no_grad():
+        torch.testing.assert_close(same(x), src(x), rtol=0, atol=0)
+    small = HistoryModel("transformer", 8, 4, layers=3)
+    assert start_from_blocks(small, blob) == [0, 2, 5]  # first and last kept
+    for mine, theirs in zip(small.encoder.blocks, (src.encoder.blocks[i] for i in (0, 2, 5))):
+        for a, b in zip(mine.state_dict().values(), theirs.state_dict().values()):
+            assert torch.equal(a, b)
+    assert torch.equal(small.head[0].weight, src.head[0].weight) and torch.equal(small.encoder.pos, src.encoder.pos)
+    with pytest.raises(ValueError, match="cannot start"):
+        start_from_blocks(HistoryModel("transformer", 8, 6, layers=3), blob)  # another history length
+    with pytest.raises(ValueError, match="cannot start"):
+        start_from_blocks(HistoryModel("transformer", 8, 4, layers=8), blob)  # deeper than the source

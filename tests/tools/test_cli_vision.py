@@ -151,6 +151,26 @@ def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
     assert r.exit_code != 0 and "bogus" in r.output
 
 
+def test_a_smaller_ddm_distilled_from_the_pipelines_flies_dagger_rounds_labelled_by_it(vision_run, tmp_path,
+                                                                                        teacher_zoo):
+    import torch
+
+    out, _ = vision_run
+    small = tmp_path / "small.pt"
+    r = CliRunner().invoke(main, ["train", "ddm", "--distill-from", str(out / "ddm.pt"), "--set", "layers=2",
+                                  "--data", str(out / "policy_round0.npz"), "--out", str(small), "--epochs", "1",
+                                  "--no-progress"])  # no --teacher: the source's head
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["distilled_from"] == str(out / "ddm.pt")
+    args = _dagger_args("--ddm", small, out, tmp_path / "dg", teacher_zoo, rounds=1)
+    r = CliRunner().invoke(main, args[:-1] + ["--set", f"distill_from={out / 'ddm.pt'}", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    blob = torch.load(tmp_path / "dg" / "ddm.pt", weights_only=True)
+    assert blob["model"]["layers"] == 2 and blob["meta"]["distilled_from"] == str(out / "ddm.pt")
+    src = torch.load(out / "ddm.pt", weights_only=True)
+    assert all(torch.equal(v, src["head_state_dict"][k]) for k, v in blob["head_state_dict"].items())
+
+
 def test_a_student_from_the_ddms_encoder_flies_its_own_dagger_round(vision_run, tmp_path, teacher_zoo):
     import torch
 
