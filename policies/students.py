@@ -284,9 +284,7 @@ def start_from_blocks(model: HistoryModel, source: dict[str, Any]) -> list[int]:
 
 def distilled_targets(source: dict[str, Any], feats: torch.Tensor, episode: np.ndarray) -> torch.Tensor:
     """A trained history model's outputs (``source``: its checkpoint blob) on every step's history."""
-    net = HistoryModel.from_spec(source["model"])
-    net.load_state_dict(source["state_dict"])
-    net.eval()
+    net = history_model_of(source)
     idx = torch.from_numpy(history_indices(episode, net.history))
     with torch.inference_mode():
         return torch.cat([net(feats[idx[s:s + 4096]]) for s in range(0, len(idx), 4096)])
@@ -306,8 +304,7 @@ def load_encoder(model: HistoryModel, path: str | Path) -> None:
     The source may be of another kind (a DDM into a student) but must share the encoder's
     architecture, history length and embedding size (then its encoder has the same tensors).
     """
-    m = (blob := load_checkpoint(path))["model"]
-    m = history_spec(m)
+    m = history_spec((blob := load_checkpoint(path))["model"])
     want = {"arch": model.arch, "history": model.history, "embed_dim": model.embed_dim, "layers": model.layers}
     have = {k: m[k] for k in want}
     if have != want:
@@ -353,12 +350,16 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
     return result
 
 
-def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
-    blob = load_checkpoint(path)
+def history_model_of(blob: dict[str, Any]) -> HistoryModel:
+    """A student/DDM checkpoint's blob as an eval-mode model."""
     net = HistoryModel.from_spec(blob["model"])
     net.load_state_dict(blob["state_dict"])
-    net.eval()
-    return net, blob
+    return net.eval()
+
+
+def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:
+    blob = load_checkpoint(path)
+    return history_model_of(blob), blob
 
 
 class TorchVisionFlyer:
