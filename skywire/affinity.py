@@ -35,6 +35,11 @@ def parse_cpus(text: str) -> tuple[int, ...]:
     return tuple(sorted(cores))
 
 
+def format_cpus(cpus: Iterable[int]) -> str:
+    """Cores as the list :func:`parse_cpus` reads (``"0,2"``): for a child process's ``--cpus``."""
+    return ",".join(str(c) for c in sorted(set(cpus)))
+
+
 def pin_cpus(cpus: Iterable[int]) -> tuple[int, ...]:
     """Restrict the calling process to ``cpus`` (call it before threads are started: they inherit it).
 

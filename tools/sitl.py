@@ -23,7 +23,7 @@ from typing import Any
 from companion.runtime import VISION_POLICIES
 from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
-from skywire.affinity import sitl_split
+from skywire.affinity import format_cpus, sitl_split
 from skywire.models import RUNTIMES, onnx_file
 
 log = logging.getLogger(__name__)
@@ -145,7 +145,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         "--ready-file", str(ready), "--companion-timeout", str(companion_timeout_s),
         "--camera" if camera else "--no-camera", "--spin", str(spin_s)] + key_args
     if split:
-        sitl_cmd += ["--cpus", ",".join(map(str, split[0]))]
+        sitl_cmd += ["--cpus", format_cpus(split[0])]
     if record:
         sitl_cmd += ["--record", str(record)]
     if config_path:
@@ -174,7 +174,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
             "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
             "--runtime", runtime, "--stats-json", str(stats)] + key_args
         if split:
-            comp_cmd += ["--cpus", ",".join(map(str, split[1]))]
+            comp_cmd += ["--cpus", format_cpus(split[1])]
         if zoo:
             comp_cmd += ["--zoo", str(zoo)]
         if camera:
@@ -277,19 +277,20 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
         vision = all((z / f"{n}.onnx").is_file() and (z / f"{n}.pt").is_file() for n in ("detector", "ddm"))
         tick_policy = "ddmp" if vision else "teacher"
         graphs = graph_latency_ms(z, ("detector", "ddm", "ddm-head") if vision else ("teacher",))
+
+        def flight(name: str, policy: str, runtime: str, **kw: Any) -> dict[str, Any]:
+            return fly(policy, runtime, cfg, zoo=z, workdir=Path(tmp) / name, pin=pin, **kw)
+
         runs = {
-            "teacher_onnx": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_onnx", pin=pin),
-            "teacher_onnx_no_spin": fly("teacher", "onnx", cfg, zoo=z, workdir=Path(tmp) / "t_block", spin_s=0.0,
-                                        pin=pin),
-            "teacher_onnx_camera": fly("teacher", "onnx", cfg, zoo=z, camera=True, workdir=Path(tmp) / "t_cam",
-                                       pin=pin),
-            "onnx": fly(tick_policy, "onnx", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "onnx", pin=pin),
-            "torch": fly(tick_policy, "torch", cfg, zoo=z, camera=vision, workdir=Path(tmp) / "torch", pin=pin),
+            "teacher_onnx": flight("t_onnx", "teacher", "onnx"),
+            "teacher_onnx_no_spin": flight("t_block", "teacher", "onnx", spin_s=0.0),
+            "teacher_onnx_camera": flight("t_cam", "teacher", "onnx", camera=True),
+            "onnx": flight("onnx", tick_policy, "onnx", camera=vision),
+            "torch": flight("torch", tick_policy, "torch", camera=vision),
         }
         int8 = vision and (z / onnx_file("ddm", "onnx-int8")).is_file()
         if int8:
-            runs["onnx-int8"] = fly(tick_policy, "onnx-int8", cfg, zoo=z, camera=True, workdir=Path(tmp) / "int8",
-                                    pin=pin)
+            runs["onnx-int8"] = flight("int8", tick_policy, "onnx-int8", camera=True)
             graphs_int8 = graph_latency_ms(z, ("ddm",), runtime="onnx-int8")
 
     tick_runtimes = [rt for rt in RUNTIMES if rt in runs]

@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from skywire.affinity import allowed_cpus, parse_cpus, pin_cpus, sitl_split
+from skywire.affinity import allowed_cpus, format_cpus, parse_cpus, pin_cpus, sitl_split
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
 
@@ -15,6 +15,7 @@ linux_only = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="ne
                                              ("4, 0-1,1", (0, 1, 4))])
 def test_parse_cpus(text, cores):
     assert parse_cpus(text) == cores
+    assert parse_cpus(format_cpus(cores)) == cores  # what fly hands its children reads back
 
 
 @pytest.mark.parametrize("text", ["", "a", "1,", "-1", "3-1", "1-", "0.5"])
