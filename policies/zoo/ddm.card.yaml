@@ -1,4 +1,4 @@
-title: ddm — Drone Dynamics Module (Transformer on 12 steps of [s_t ⊕ embedding] → ẑ ∈ R^8); DDMP = teacher head on (s_t, ẑ)
+title: ddm — Drone Dynamics Module (4-layer Transformer on 12 steps of [s_t ⊕ embedding] → ẑ ∈ R^8, distilled from a 6-layer soup); DDMP = teacher head on (s_t, ẑ)
 summary: |
   The Drone Dynamics Module reads the last k = 12 control steps (0.5 s at 24 Hz) of the drone state
   s_t (13) and the frozen detector's 128-d frame embedding, and predicts the teacher's privileged
@@ -12,6 +12,11 @@ summary: |
   then that soup flew one more DAgger round and the shipped DDM averages it with two fine-tunes of
   it: one on that round, one on that round plus the steps flown by the second soup and by the
   student Transformer (student-transformer.md).
+  The shipped DDM is a distillate of that 6-layer soup (runs/vision3/soup_1c.pt, the DDM shipped
+  until git e001a13): 4 encoder layers instead of 6, started from the soup's blocks 0, 2, 3 and 5
+  (`--set distill_init=blocks`), trained on the soup's own ẑ (through its head) on the 900,000 steps
+  flown by the soups, the student Transformer and a 3-layer distillate (`--distill-from`). It flies
+  as the soup did at two thirds of its weights (DDM graph ≈ 0.25 against ≈ 0.37 ms alone).
 commands:
 - 'skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # frames, detector, data, DDM, DAgger, students'
 - 'skydodge train ddm --init runs/vision/ddm_round7.pt $(for r in 0 1 2 3 4 5 6 7; do echo --data runs/vision/policy_round$r.npz; done) --epochs 3 --set lr=5e-4 --teacher runs/teacher/teacher.pt --out runs/vision/ddm_ft.pt   #
@@ -38,13 +43,16 @@ commands:
 - 'skydodge train dagger --student runs/student2/dagger/ddm_1.pt --teacher runs/teacher/teacher.pt --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=800 --out runs/student3   # the student flies 150,000 steps (student-transformer.md)'
 - skydodge train ddm --init runs/vision/ddm_soup.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --epochs 3 --set lr=1.25e-4 --teacher runs/teacher/teacher.pt --out runs/vision3/ddm_c.pt
 - skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt runs/vision3/ddm_c.pt --out runs/vision3/soup_1c.pt
-- cp runs/vision3/soup_1c.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
+- 'skydodge train ddm --distill-from runs/vision3/soup_1c.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --data runs/student4/policy_1.npz --epochs 6 --set layers=3 --set lr=5e-4 --set action_weight=3 --out runs/distill/ddm_l3.pt   # a 3-layer distillate of the soup from scratch: it flies the round below'
+- 'skydodge train dagger --ddm runs/distill/ddm_l3.pt --teacher runs/teacher/teacher.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --data runs/student4/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=2.5e-4 --set action_weight=3 --set distill_from=runs/vision3/soup_1c.pt --set seed=900 --out runs/distill/dagger_l3   # 150,000 steps flown by the 3-layer DDMP (only its data are used)'
+- 'skydodge train ddm --distill-from runs/vision3/soup_1c.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --data runs/student4/policy_1.npz --data runs/distill/dagger_l3/policy_1.npz --epochs 6 --set layers=4 --set distill_init=blocks --set lr=3e-4 --set action_weight=3 --out runs/distill/ddm_l4b.pt   # the shipped DDM: 4 layers from the soup''s blocks 0, 2, 3, 5'
+- cp runs/distill/ddm_l4b.pt policies/zoo/ddm.pt && cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo
 data: '710,000 control steps: 80,000 with the teacher flying (439 episodes, 4.96 gates each), then 7 DAgger rounds × 30,000 steps with the DDMP flying and the teacher labelling (teacher-action probability
   0.5, 0.25, 0.1, 0, 0, 0, 0; the DDMP''s own episodes passed 0.21, 0.31, 0.27, 1.59, 0.84, 1.07, 0.69 gates): the 290,000 steps ddm_ft2 was trained on; then 4 DAgger rounds × 30,000 flown by ddm_ft2 and
-  its fine-tunes (2.75, 2.73, 2.44, 1.67 gates per episode) and one of 300,000 flown by ddm_ft2 (2,383 episodes, 2.87 gates each); then 300,000 more flown by the first soup (2,078 episodes, 3.57 gates each; runs/dagger_soup/policy_1.json), the only data of the fine-tune runs/dagger_soup/ddm_1.pt; the last fine-tune (runs/vision3/ddm_c.pt) trains on those plus 150,000 flown by the second soup (959 episodes, 3.92 gates each) and 150,000 flown by the student Transformer (1,053 episodes, 3.24 gates each), 600,000 in all; 5 % of episodes held out'
+  its fine-tunes (2.75, 2.73, 2.44, 1.67 gates per episode) and one of 300,000 flown by ddm_ft2 (2,383 episodes, 2.87 gates each); then 300,000 more flown by the first soup (2,078 episodes, 3.57 gates each; runs/dagger_soup/policy_1.json), the only data of the fine-tune runs/dagger_soup/ddm_1.pt; the last fine-tune (runs/vision3/ddm_c.pt) trains on those plus 150,000 flown by the second soup (959 episodes, 3.92 gates each) and 150,000 flown by the student Transformer (1,053 episodes, 3.24 gates each), 600,000 in all; the shipped distillate: 900,000 steps, those flown by the first and second soups and by the student Transformer''s second and third rounds (runs/dagger_soup, dagger_soup2, student3, student4; 750,000) and 150,000 flown by the 3-layer distillate (runs/distill/dagger_l3: 1,055 episodes, 3.44 gates each), its targets the soup''s own ẑ on each history; 5 % of episodes held out'
 wall_time: 'DDM ≈ 2.7 h in all on 2 CPU cores (round 0: 10 epochs, 494 s; rounds 1-7: 2 epochs each, 114-259 s; ddm_ft 498 s; ddm_ft2 1,505 s; ddm_ft3 502 s; runs/dagger_big 2,110 s of training after 21
   min of rendering; ddm_ft4 987 s; the soups: seconds; the DAgger round of the first soup ≈ 25 min of rendering + 478 s of training; the rounds flown by the second soup and the student ≈ 18 and 15 min of rendering; ddm_c 1,129 s); data rendering ≈ 21 min for the first 290,000 steps, ≈ 35 min for the 420,000 more, with 2 worker processes; whole pipeline ≈ 5 h on 2 CPU cores,
-  partly shared with other jobs'
+  partly shared with other jobs; then the distillation: ddm_l3 1,069 s, its DAgger round 9.6 min of rendering (file times), ddm_l4b 1,780 s'
 facts:
 - AdamW lr 1e-4, weight decay 1e-2, lr ×0.5 every third of the epochs, batch 512; loss = MSE(ẑ, z) + 1.0 · MSE(clip(head(s, ẑ)), clip(head(s, z)))
 - 'fine-tunes on all 290,000 steps after the last DAgger round: 3 epochs from lr 5e-4 halving every epoch (validation z MSE 0.084 → 0.077; DDMP 1.35 / 1.20 → 1.86 / 1.58 gates), then 9 epochs from lr 5e-4
@@ -59,6 +67,9 @@ facts:
   eval --policy ddmp --runtime onnx --zoo Z --seed-base 1000 [--no-projectiles] --json` (Z a copy of policies/zoo; seed base 2000 for the second set)'
 - 'run to run spread: the same weights on the torch runtime score 3.54 / 3.30 gates (success 53 % / 46 %): the closed loop amplifies float differences of 1e-7, so differences below ≈ 0.4 gates on these
   20 layouts are noise'
+- 'distillation (the shipped DDM): its targets are the soup''s ẑ on each history and, 3× weighted, the soup''s head''s action on (s, ẑ); it starts from the soup''s weights with blocks 0, 2, 3 and 5 of its six (`--set distill_init=blocks`); 6 epochs from lr 3e-4 halving every 2; validation ẑ MSE to the soup 0.0052, action 0.0034 (ddm.report.json)'
+- 'choosing the distillate on held-out layouts (seeds 1000-1019 | 2000-2019, with / without projectiles; the soup: 4.19 / 3.83 | 3.92 / 3.70): 3 layers from scratch (ddm_l3) 3.33 / 2.96 | 3.38 / 3.09 (gate-frame crashes 37 / 46 of about 110 episodes); 3 layers from blocks 0, 2, 5 on the 750,000 steps (runs/distill/ddm_l3b.pt, lr 3e-4) 4.28 / 3.66 | 3.78 / 3.17, and 3.89 / 3.75 on the protocol (the target without projectiles is ≥ 4.0): not shipped; 4 layers from blocks 0, 2, 3, 5 on the 900,000 (shipped) 4.16 / 3.86 | 3.54 / 3.78, a mean of 3.84 against the soup''s 3.91: within the noise'
+- 'speed (`skydodge bench sitl --json`, two runs each beside the soup''s zoo on 2026-12-15, a slow day for the VM): DDM graph alone (`graph_ms_onnx`) 0.28 and 0.25 ms against 0.37 and 0.59 ms at the median; onnx tick p50 / p99 1.69 / 2.81 and 1.44 / 2.14 ms against 2.06 / 3.18 and 1.88 / 2.90 ms; the DDM stage in flight 0.58 and 0.45 ms against 0.83 and 0.81 ms at the median'
 eval_command: |
   Measured with `skydodge eval --policy ddmp --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
   (PyBullet engine with the camera, onnxruntime; targets ≥ 3.5 gates with projectiles, ≥ 4.0 without,
@@ -69,10 +80,12 @@ evals:
   int8 DDM (--runtime onnx-int8), with projectiles: ddmp.int8.eval.projectiles.json
   int8 DDM (--runtime onnx-int8), without projectiles: ddmp.int8.eval.no_projectiles.json
 reports:
-  The soup and its ingredients (ddm.report.json): ddm.report.json
+  The distillation and the soup it learned from, with its ingredients (ddm.report.json): ddm.report.json
 notes: |
-  Meets ≥ 3.5 gates with projectiles (4.05), ≥ 4.0 without (4.04) and time to gate ≤ 1.6 s
-  (1.53 / 1.50 s). It flies 3.1× the paper's DDMP (1.3 / 1.3 gates).
+  Meets ≥ 3.5 gates with projectiles (4.06), ≥ 4.0 without (4.16) and time to gate ≤ 1.6 s
+  (1.54 / 1.51 s). It flies 3.1–3.2× the paper's DDMP (1.3 / 1.3 gates). The 6-layer soup it was
+  distilled from flew 4.05 / 4.04 (1.53 / 1.50 s): the distillate is as good within the noise, with
+  a DDM graph a third faster (facts above). What follows up to the int8 graph is the soup's story.
   The first soup flew 3.58 / 3.35; one DAgger round flown by it and the average of it with its
   fine-tune on that round (the second soup) brought 3.80 / 3.85, with fewer tilt crashes (33 → 8 of
   the episodes with projectiles) and more missed gates (5 → 21): missing a gate became the first
@@ -103,7 +116,8 @@ notes: |
   its card `ddm.int8.card.md`) has int8 weights per output channel in every MatMul but the input
   projection, which stays float (quantised with one activation scale for the state and the embedding
   together, it doubled the z error). Its z differs from the float graph's by MSE 7e-5 on 2,764
-  states the DDMP flew (the DDM's own error against the teacher's z there: 0.044). Flown: 4.02 /
-  3.87 gates on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
+  states the DDMP flew (measured on the soup; the DDM's own error against the teacher's z there:
+  0.044). The distillate's int8 graph flies 4.05 / 4.29 gates on the protocol (the float graph 4.06
+  / 4.16). The soup's flew 4.02 / 3.87 on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
   projectiles; 3000, 4000 with, by hand with `eval --seed-base B`) a mean of 3.90 against 4.01 for
   the float graph, per set −0.59 to +0.24: within the noise. Up to ≈ 0.12 ms off the median tick (README, Benchmarks).

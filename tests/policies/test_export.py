@@ -134,7 +134,13 @@ def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projectio
     graph = onnx.load(str(tmp_path / f"{name}.int8.onnx")).graph
     first = next(n for n in graph.node if n.op_type in ("MatMul", "MatMulInteger", "Gemm"))
     assert first.op_type == "MatMul" and card["quantisation"]["float"] == [first.name]
-    assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 24
+    # Every encoder layer's four MatMuls (qkv, projection, feed-forward in and out) are int8.
+    from policies.networks import history_spec
+    from policies.students import load_checkpoint
+    from skywire.models import checkpoint_of
+
+    layers = history_spec(load_checkpoint(zoo / f"{checkpoint_of(name)}.pt")["model"])["layers"]
+    assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 4 * layers
     assert "int8" in (tmp_path / f"{name}.int8.card.md").read_text()
     # The shipped int8 graph is this quantisation of the shipped float graph (not a stale file).
     feed = random_inputs(INPUT_SHAPES[name], 8, np.random.default_rng(1))
