@@ -48,7 +48,7 @@ VISION_TEACHER = runs/teacher/teacher.pt
 DAGGER_DATA = $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).npz) --data runs/dagger_lr25e-5_try/policy_2.npz
 DDM_SOUP = runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt
 ALL_DATA = $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz
-TCN_DATA = $(foreach d,dagger_soup dagger_soup2 student3 student4,--data runs/$(d)/policy_1.npz)
+FLOWN_DATA = $(foreach d,dagger_soup dagger_soup2 student3 student4,--data runs/$(d)/policy_1.npz)
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
@@ -76,16 +76,20 @@ train-vision: setup
 	$(BIN)/skydodge train dagger --ddm runs/vision2/ddm_soup2.pt --teacher $(VISION_TEACHER) --data runs/dagger_soup/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=700 --out runs/dagger_soup2
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_soup.pt --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --epochs 3 --set lr=1.25e-4 --out runs/vision3/ddm_c.pt
 	$(BIN)/skydodge train soup runs/vision/ddm_soup.pt runs/dagger_soup/ddm_1.pt runs/vision3/ddm_c.pt --out runs/vision3/soup_1c.pt
-	cp runs/vision3/soup_1c.pt policies/zoo/ddm.pt && cp runs/vision3/soup_1c.json policies/zoo/ddm.report.json
 	# The student TCN: the steps flown by the DDM soups and the student Transformer (a third student round
 	# for its data), 3 epochs at lr 1e-3, then four DAgger rounds of its own (teacher's action flown 50 %, 25 %, 0 %, 0 %)
 	$(BIN)/skydodge train dagger --student runs/student3/ddm_1.pt --teacher $(VISION_TEACHER) --data runs/dagger_soup2/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=900 --out runs/student4
-	$(BIN)/skydodge train student --arch tcn $(TCN_DATA) --epochs 3 --set lr=1e-3 --set readout=last+mean --out runs/tcn2/student-tcn.pt
-	$(BIN)/skydodge train dagger --student runs/tcn2/student-tcn.pt --teacher $(VISION_TEACHER) $(TCN_DATA) --set rounds=1 --set steps=100000 --set beta=0.5 --set epochs=3 --set lr=2.5e-4 --set seed=1100 --out runs/tcn3
-	$(BIN)/skydodge train dagger --student runs/tcn3/ddm_1.pt --teacher $(VISION_TEACHER) $(TCN_DATA) --data runs/tcn3/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.25 --set epochs=3 --set lr=2.5e-4 --set seed=1200 --out runs/tcn4
-	$(BIN)/skydodge train dagger --student runs/tcn4/ddm_1.pt --teacher $(VISION_TEACHER) $(TCN_DATA) --data runs/tcn3/policy_1.npz --data runs/tcn4/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1300 --out runs/tcn5
-	$(BIN)/skydodge train dagger --student runs/tcn5/ddm_1.pt --teacher $(VISION_TEACHER) $(TCN_DATA) $(foreach r,3 4 5,--data runs/tcn$(r)/policy_1.npz) --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1400 --out runs/tcn6
+	$(BIN)/skydodge train student --arch tcn $(FLOWN_DATA) --epochs 3 --set lr=1e-3 --set readout=last+mean --out runs/tcn2/student-tcn.pt
+	$(BIN)/skydodge train dagger --student runs/tcn2/student-tcn.pt --teacher $(VISION_TEACHER) $(FLOWN_DATA) --set rounds=1 --set steps=100000 --set beta=0.5 --set epochs=3 --set lr=2.5e-4 --set seed=1100 --out runs/tcn3
+	$(BIN)/skydodge train dagger --student runs/tcn3/ddm_1.pt --teacher $(VISION_TEACHER) $(FLOWN_DATA) --data runs/tcn3/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.25 --set epochs=3 --set lr=2.5e-4 --set seed=1200 --out runs/tcn4
+	$(BIN)/skydodge train dagger --student runs/tcn4/ddm_1.pt --teacher $(VISION_TEACHER) $(FLOWN_DATA) --data runs/tcn3/policy_1.npz --data runs/tcn4/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1300 --out runs/tcn5
+	$(BIN)/skydodge train dagger --student runs/tcn5/ddm_1.pt --teacher $(VISION_TEACHER) $(FLOWN_DATA) $(foreach r,3 4 5,--data runs/tcn$(r)/policy_1.npz) --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1400 --out runs/tcn6
 	cp runs/tcn6/ddm_1.pt policies/zoo/student-tcn.pt && cp runs/tcn6/ddm_1.json policies/zoo/student-tcn.report.json
+	# The shipped DDM: a 4-layer distillate of the third soup (a 3-layer one from scratch flies a DAgger round for its data)
+	$(BIN)/skydodge train ddm --distill-from runs/vision3/soup_1c.pt $(FLOWN_DATA) --epochs 6 --set layers=3 --set lr=5e-4 --set action_weight=3 --out runs/distill/ddm_l3.pt
+	$(BIN)/skydodge train dagger --ddm runs/distill/ddm_l3.pt --teacher $(VISION_TEACHER) $(FLOWN_DATA) --set rounds=1 --set steps=150000 --set epochs=3 --set lr=2.5e-4 --set action_weight=3 --set distill_from=runs/vision3/soup_1c.pt --set seed=900 --out runs/distill/dagger_l3
+	$(BIN)/skydodge train ddm --distill-from runs/vision3/soup_1c.pt $(FLOWN_DATA) --data runs/distill/dagger_l3/policy_1.npz --epochs 6 --set layers=4 --set distill_init=blocks --set lr=3e-4 --set action_weight=3 --out runs/distill/ddm_l4b.pt
+	cp runs/distill/ddm_l4b.pt policies/zoo/ddm.pt && cp runs/distill/ddm_l4b.json policies/zoo/ddm.report.json && cp runs/vision3/soup_1c.json policies/zoo/ddm-soup.report.json
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
 

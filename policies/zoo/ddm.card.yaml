@@ -80,7 +80,8 @@ evals:
   int8 DDM (--runtime onnx-int8), with projectiles: ddmp.int8.eval.projectiles.json
   int8 DDM (--runtime onnx-int8), without projectiles: ddmp.int8.eval.no_projectiles.json
 reports:
-  The distillation and the soup it learned from, with its ingredients (ddm.report.json): ddm.report.json
+  The distillation (ddm.report.json): ddm.report.json
+  The 6-layer soup it learned from and its ingredients (ddm-soup.report.json): ddm-soup.report.json
 notes: |
   Meets ≥ 3.5 gates with projectiles (4.06), ≥ 4.0 without (4.16) and time to gate ≤ 1.6 s
   (1.54 / 1.51 s). It flies 3.1–3.2× the paper's DDMP (1.3 / 1.3 gates). The 6-layer soup it was
