@@ -34,7 +34,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
 
-# Retrain every shipped model from scratch (about 6 h on 2 CPU cores), export, score, write cards.
+# Retrain every shipped model from scratch (about 7 h on 2 CPU cores), export, score, write cards.
 .PHONY: train-teacher train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
