@@ -351,10 +351,8 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
 
 
 def history_model_of(blob: dict[str, Any]) -> HistoryModel:
-    """A student/DDM checkpoint's blob as an eval-mode model."""
-    net = HistoryModel.from_spec(blob["model"])
-    net.load_state_dict(blob["state_dict"])
-    return net.eval()
+    """A student/DDM checkpoint's blob as an eval-mode model (the export path's builder, one for both)."""
+    return build_exportable(blob["kind"], blob).eval()
 
 
 def load_history_model(path: str | Path) -> tuple[HistoryModel, dict[str, Any]]:

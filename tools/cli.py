@@ -243,7 +243,7 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
     teacher = None
-    if kind == "ddm" and not (distill_from and not teacher_path):  # a distilled DDM flies its source's head
+    if kind == "ddm" and (teacher_path or not distill_from):  # a distilled DDM flies its source's head
         from policies.teacher import load_teacher
 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
