@@ -11,6 +11,8 @@ Anything it cannot trust goes to :class:`~companion.failsafe.Failsafe`.
 Timing: ``tick_ms`` is a tick's compute (state decode, perception, policy, command); the time spent
 waiting for the tick's camera frame to arrive is I/O and reported apart as ``frame_wait_ms`` (in
 lockstep SITL it is the bridge rendering and sending the frame; on a drone, the camera driver's latency).
+Python's garbage collector runs right after a command goes out, not inside a tick
+(:mod:`companion.gcpause`, ``gc_between_ticks``).
 
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
@@ -29,6 +31,7 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from companion.failsafe import Failsafe
+from companion.gcpause import GcBetweenTicks
 from companion.link import Link, LinkClosed
 from companion.state import Episode, Sample, StateDecoder
 from companion.telemetry import TickTimer, rss_mb
@@ -77,6 +80,7 @@ class Companion:
         self._last_answer = b""
         self.repeated_samples = 0
         self.exit_reason = ""
+        self.gc: GcBetweenTicks | None = None  # while flying with cfg.gc_between_ticks
 
     # --- lifecycle ------------------------------------------------------------------------------------------
     def open(self) -> Companion:
@@ -209,6 +213,12 @@ class Companion:
 
     # --- the loop -------------------------------------------------------------------------------------------------
     def run(self) -> int:
+        if not self.cfg.gc_between_ticks:
+            return self._run()
+        with GcBetweenTicks() as self.gc:
+            return self._run()
+
+    def _run(self) -> int:
         cfg, link = self.cfg, self.link
         last_imu = time.monotonic()
         next_hb = 0.0
@@ -242,6 +252,8 @@ class Companion:
                     out += self.heartbeat()
                 if out:
                     link.send(out)
+                    if self.gc is not None:  # the other side works on what was sent: collect now
+                        self.gc.collect()
                 if self.run_ended and cfg.exit_on_run_end:
                     self.exit_reason = "run end"
                     return EXIT_OK
@@ -268,6 +280,7 @@ class Companion:
             "signing": link.signing_stats() if link else {},
             "camera_frames": getattr(self.camera, "frames", 0),
             "messages_by_type": dict(self.decoder.counts), "cpus": list(self.cpus) if self.cpus else None,
+            "gc_between_ticks": self.gc.stats() if self.gc is not None else None,
         } | rss_mb()
 
 

@@ -40,6 +40,9 @@ class CompanionConfig(BaseModel):
     failsafe_period_s: float = Field(0.02, gt=0.0, description="resend the safe command this often while starved")
     spin_s: float = Field(0.0, ge=0.0, le=1.0, description="poll the link (busy) this long before blocking on it: "
                           "a core kept awake for a lower, steadier tick latency; 0 blocks at once")
+    gc_between_ticks: bool = Field(True, description="run Python's garbage collector only right after a command "
+                                   "goes out, never inside a control tick (startup objects frozen out of it); "
+                                   "false: CPython collects wherever its thresholds are crossed")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(191, ge=0, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")
