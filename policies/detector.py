@@ -40,6 +40,8 @@ Embedding (128 values, what a student or the DDM sees instead of the privileged 
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import nn
 
@@ -47,6 +49,7 @@ GATE, PROJECTILE = 0, 1
 # Network classes of each design; the "ranked" one names the gates (label names, simbridge.camera).
 NET_CLASSES = {"visual": ("gate", "projectile"),
                "ranked": ("gate_current", "gate_next", "gate_other", "projectile")}
+WIDTHS = (16, 32, 48, 64, 96)  # channels of the five conv blocks (the shipped detector's)
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)
@@ -73,28 +76,35 @@ class Detector(nn.Module):
     ``fpn``: a top-down path brings each coarser map to the finer one below it.
     """
 
-    def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False) -> None:
+    def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False,
+                 widths: tuple[int, ...] = WIDTHS) -> None:
         super().__init__()
         if classes not in NET_CLASSES:
             raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
-        self.classes, self.context, self.fpn = classes, context, fpn
+        widths = tuple(int(w) for w in widths)
+        if len(widths) != len(WIDTHS) or min(widths) < 1:
+            raise ValueError(f"widths: {len(WIDTHS)} positive channel counts, one per conv block, got {widths}")
+        self.classes, self.context, self.fpn, self.widths = classes, context, fpn, widths
+        self.embeds_as: str | None = None  # distilled: the fingerprint of the detector whose embedding it makes
         self.n_classes = len(NET_CLASSES[classes])
-        self.c1 = _conv(3, 16, 2)
-        self.c2 = _conv(16, 32, 2)
-        self.c3 = _conv(32, 48, 2)  # stride 8
-        self.c4 = _conv(48, 64, 2)  # stride 16
-        self.c5 = nn.Sequential(_conv(64, 96, 2), _conv(96, 96, 1))  # stride 32
+        w1, w2, w8, w16, w32 = widths
+        self.c1 = _conv(3, w1, 2)
+        self.c2 = _conv(w1, w2, 2)
+        self.c3 = _conv(w2, w8, 2)  # stride 8
+        self.c4 = _conv(w8, w16, 2)  # stride 16
+        self.c5 = nn.Sequential(_conv(w16, w32, 2), _conv(w32, w32, 1))  # stride 32
         self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
-                                     for c in (48, 64, 96)])
-        self.ctx = nn.ModuleList([nn.Linear(96, HIDDEN) for _ in STRIDES]) if context else None
-        self.top_down = nn.ModuleList([nn.Conv2d(96, 64, 1), nn.Conv2d(64, 48, 1)]) if fpn else None
+                                     for c in (w8, w16, w32)])
+        self.ctx = nn.ModuleList([nn.Linear(w32, HIDDEN) for _ in STRIDES]) if context else None
+        self.top_down = nn.ModuleList([nn.Conv2d(w32, w16, 1), nn.Conv2d(w16, w8, 1)]) if fpn else None
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in STRIDES])
         # A fixed pooling window (the stride-16 map is 8 x 10): the same sums as an adaptive pool, and
         # its export does not need the map's size (which a top-down path's resize leaves unknown).
         self.pool = nn.AvgPool2d(tuple(n // p for n, p in zip(FEATURE_HW[1], EMBED_POOL)))
 
-    def heads(self, image: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
-        """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps."""
+    def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
+        """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps (the
+        embedding's), or with ``all_hidden`` the list of every scale's."""
         f8 = self.c3(self.c2(self.c1(image)))
         f16 = self.c4(f8)
         f32 = self.c5(f16)
@@ -112,7 +122,7 @@ class Detector(nn.Module):
             p = self.pred[i](h)
             outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))
             hidden.append(h)
-        return outs, hidden[1]
+        return outs, hidden if all_hidden else hidden[1]
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         outs, hid16 = self.heads(image)
@@ -123,8 +133,17 @@ class Detector(nn.Module):
 
 
 def fingerprint(det: nn.Module) -> str:
-    """A short hash of a detector's weights: which embedding a policy dataset or a model was made with
-    (a vision policy flies only the embedding it was trained on)."""
+    """Which embedding a detector makes, as a policy dataset or a model records it (a vision policy
+    flies only the embedding it was trained on): a short hash of the detector's weights, or for a
+    detector distilled to reproduce another one's embedding (``embeds_as``, set from its checkpoint
+    by :func:`policies.networks.build_exportable`) that one's."""
+    if getattr(det, "embeds_as", None):
+        return det.embeds_as
+    return weights_hash(det)
+
+
+def weights_hash(det: nn.Module) -> str:
+    """A short hash of a module's weights (its state dict)."""
     import hashlib
 
     h = hashlib.sha256()

@@ -164,7 +164,7 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor],
     return total, {"obj": float(obj_loss.detach()) / b, "box": float(box_loss.detach())}
 
 
-def _augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+def augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Photometric jitter only (geometry must stay: boxes encode where things are)."""
     b = img.shape[0]
     gain = 1.0 + 0.25 * (torch.rand(b, 1, 1, 1, generator=gen) - 0.5)
@@ -209,7 +209,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
             idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
             img = to_tensor(data["images"][idx])
             if cfg.augment:
-                img = _augment(img, gen)
+                img = augment(img, gen)
             outs, _ = model.heads(img)
             loss, parts = detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets], cfg.iou_objectness)
             opt.zero_grad()

@@ -245,6 +245,7 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
 
         det = Detector(**blob.get("model", {}))  # no "model": the first design (visual classes, no context)
         det.load_state_dict(blob["state_dict"])
+        det.embeds_as = blob.get("embeds_as")  # a distilled detector: the embedding it reproduces
         return det
     raise ValueError(f"no exportable network named {name!r}")
 

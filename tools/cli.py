@@ -220,16 +220,29 @@ def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progr
 @click.option("--data", "data_dir", type=click.Path(exists=True, file_okay=False), required=True)
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt.")
 @click.option("--epochs", type=click.IntRange(min=1), default=None)
-@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a DetectorTrainConfig field.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
+              help="Override a DetectorTrainConfig field (with --distill-from: a DetectorDistillConfig field, "
+                   "e.g. --set widths=[8,16,32,48,64]).")
+@click.option("--distill-from", "distill_from", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="A detector .pt: train a narrower one that makes its embedding (policies.detector_distill), "
+                   "which the vision policies trained on it then fly.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrides: tuple[str, ...],
-                       progress: bool) -> None:
-    """Train the one-stage detector from scratch; reports mAP@0.5 per class on a held-out split."""
-    from policies.detector_train import DetectorTrainConfig, train_detector
+                       distill_from: str | None, progress: bool) -> None:
+    """Train the one-stage detector from scratch (reports mAP@0.5 per class on a held-out split), or
+    with --distill-from a smaller one that reproduces a trained detector's embedding."""
     from skywire.config import load_config
 
-    cfg = load_config(DetectorTrainConfig, None, overrides + ((f"epochs={epochs}",) if epochs else ()))
-    res = train_detector(data_dir, out_path, cfg, progress=progress)
+    overrides = overrides + ((f"epochs={epochs}",) if epochs else ())
+    if distill_from:
+        from policies.detector_distill import DetectorDistillConfig, distill_detector
+
+        res = distill_detector(data_dir, distill_from, out_path, load_config(DetectorDistillConfig, None, overrides),
+                               progress=progress)
+    else:
+        from policies.detector_train import DetectorTrainConfig, train_detector
+
+        res = train_detector(data_dir, out_path, load_config(DetectorTrainConfig, None, overrides), progress=progress)
     _echo_json({k: v for k, v in res.items() if k != "history"})
 
 

@@ -122,6 +122,22 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     r = CliRunner().invoke(main, ["train", "dagger", "--ddm", str(tmp_path / "m.pt"), "--out", str(tmp_path / "dg"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", ranked, "--no-progress"])
     assert r.exit_code != 0 and "embeddings of different detectors" in r.output
+    # A narrower detector distilled from d.pt makes d.pt's embedding: its data mix with d.pt's.
+    r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out", str(tmp_path / "s.pt"),
+                                  "--distill-from", str(tmp_path / "d.pt"), "--epochs", "1", "--set", "batch_size=4",
+                                  "--set", "widths=[4,8,8,16,16]", "--no-progress"])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["widths"] == [4, 8, 8, 16, 16]
+    assert set(rep["agreement"]["slot_agreement"]) >= {"gate_current", "all_slots"}
+    assert rep["source"]["fingerprint"] == torch.load(tmp_path / "m.pt", weights_only=True)["detector"]
+    r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "ps.npz"),
+                                  "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "s.pt"),
+                                  "--no-progress"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(main, ["train", "ddm", "--data", str(tmp_path / "p.npz"), "--data", str(tmp_path / "ps.npz"),
+                                  "--out", str(tmp_path / "m2.pt"), "--epochs", "1", "--no-progress"])
+    assert r.exit_code == 0, r.output
 
 
 def _dagger_args(flag: str, model, run, out_dir, teacher_zoo, rounds: int) -> list[str]:  # noqa: ANN001

@@ -1,0 +1,195 @@
+"""A narrower detector distilled to make another one's embedding, so the vision policies trained on
+that embedding fly it unchanged.
+
+The student has the source's design (classes, context, top-down path) with fewer channels per conv
+block (``widths``); the source's 1x1 prediction convs are copied into it and frozen, so what it
+learns is the source's hidden head maps (the 27 channels each scale predicts from, and the stride-16
+ones are the embedding's pooled part). Loss per batch, on the source's outputs for the same
+(photometrically jittered) frames: the hidden maps' squared error weighted per cell by
+``1 + 20 x`` the source's confidence there (cells that make boxes count most) and 4x at stride 16;
+the objectness logits' squared error weighted by the source's confidence (clamped at 0.02); the
+decoded confidences' squared error (x 50); and the decoded boxes' absolute error weighted by the
+source's confidence. The checkpoint records ``embeds_as``, the source's fingerprint
+(:func:`policies.detector.fingerprint`): the runtimes and the training tools take it for the
+source's embedding. How closely it makes it is measured on held-out frames
+(:func:`embedding_agreement`) and, what matters, by flying the policies on it (the detector card).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt
+
+from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
+from policies.detector_train import augment, evaluate_map, load_frames, relabel_visible, split_frames, to_tensor
+
+log = logging.getLogger(__name__)
+
+SLOTS = ("gate_current", "gate_next", "projectile_1", "projectile_2")  # the geometry's (conf, cx, cy, w, h) slots
+EMBED_SCALE = STRIDES.index(16)  # the hidden maps the embedding pools
+
+
+class DetectorDistillConfig(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    widths: tuple[PositiveInt, PositiveInt, PositiveInt, PositiveInt, PositiveInt] = Field(
+        (8, 16, 32, 48, 64), description="channels of the student's five conv blocks (the source: 16, 32, 48, 64, 96)")
+    epochs: int = Field(24, ge=1)
+    batch_size: int = Field(64, ge=1)
+    lr: float = Field(3e-3, gt=0.0)
+    weight_decay: float = Field(1e-5, ge=0.0)
+    val_fraction: float = Field(0.1, gt=0.0, lt=1.0, description="held out; with the source's fraction and "
+                                "seed, the same frames as the source held out on the same data")
+    seed: int = 0
+    torch_threads: int = Field(2, ge=1)
+    augment: bool = True
+
+
+def _maps(model: Detector, image: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Hidden maps and raw predictions per scale (the latter (B, classes, 5, h, w))."""
+    outs, hidden = model.heads(image, all_hidden=True)
+    return hidden, outs
+
+
+def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of the module docstring for one batch, and its parts."""
+    with torch.no_grad():
+        t_hid, t_raw = _maps(source, image)
+        t_box = decode(t_raw, image.shape[-2:])
+    s_hid, s_raw = _maps(student, image)
+    s_box = decode(s_raw, image.shape[-2:])
+    hidden = torch.zeros(())
+    logits = torch.zeros(())
+    cells = torch.zeros(())
+    for i, (sh, th, sr, tr) in enumerate(zip(s_hid, t_hid, s_raw, t_raw)):
+        t_conf = torch.sigmoid(tr[:, :, 0])  # (B, classes, h, w)
+        cell_w = 1.0 + 20.0 * t_conf.amax(dim=1, keepdim=True)
+        hidden = hidden + (4.0 if i == EMBED_SCALE else 1.0) * torch.mean(cell_w * (sh - th) ** 2)
+        logits = logits + torch.mean(t_conf.clamp(min=0.02) * (sr[:, :, 0] - tr[:, :, 0]) ** 2)
+        # Each cell's box in its own stride's units (offsets after the sigmoid, log sizes): a few pixels
+        # off is a large error for a small box, which image-fraction errors hide.
+        s_cell = torch.cat([torch.sigmoid(sr[:, :, 1:3]), sr[:, :, 3:5]], dim=2)
+        t_cell = torch.cat([torch.sigmoid(tr[:, :, 1:3]), tr[:, :, 3:5]], dim=2)
+        cells = cells + 2.0 * torch.sum(t_conf.unsqueeze(2) * (s_cell - t_cell).abs()) / t_conf.sum().clamp(min=1e-6)
+    conf = 50.0 * torch.mean((s_box[..., 0] - t_box[..., 0]) ** 2)
+    w = t_box[..., :1]
+    boxes = (w * (s_box[..., 1:] - t_box[..., 1:]).abs()).sum() / w.sum().clamp(min=1e-6)
+    total = hidden + logits + conf + boxes + cells
+    parts = {"hidden": hidden, "logits": logits, "conf": conf, "boxes": boxes, "cells": cells}
+    return total, {k: float(v.detach()) for k, v in parts.items()}
+
+
+@torch.no_grad()
+def embedding_agreement(source: Detector, student: Detector, images: np.ndarray, batch: int = 100) -> dict[str, Any]:
+    """How closely ``student`` makes ``source``'s embedding on ``images`` (N, H, W, 3) uint8.
+
+    ``pooled_cosine``: of the 108 pooled head features (mean, min); ``geometry_abs``: mean absolute
+    difference of the 20 geometry values; ``slot_agreement``: per geometry slot, the share of frames
+    where both say present or both absent (and ``all_slots``: all four agree); ``box_abs``: the mean
+    absolute difference of (cx, cy, w, h) where both say present.
+    """
+    a, b = [], []
+    for s in range(0, len(images), batch):
+        img = to_tensor(images[s:s + batch])
+        a.append(source(img)[1].numpy())
+        b.append(student(img)[1].numpy())
+    ea, eb = np.concatenate(a), np.concatenate(b)
+    pooled = ea.shape[1] - GEOMETRY_DIM
+    pa, pb = ea[:, :pooled], eb[:, :pooled]
+    cos = (pa * pb).sum(1) / np.maximum(np.linalg.norm(pa, axis=1) * np.linalg.norm(pb, axis=1), 1e-12)
+    ga, gb = ea[:, pooled:].reshape(-1, len(SLOTS), 5), eb[:, pooled:].reshape(-1, len(SLOTS), 5)
+    present_a, present_b = ga[..., 0] > 0, gb[..., 0] > 0
+    agree = present_a == present_b
+    both = present_a & present_b
+    return {"frames": int(len(images)),
+            "pooled_cosine": {"mean": round(float(cos.mean()), 5), "min": round(float(cos.min()), 4)},
+            "geometry_abs": round(float(np.abs(ga - gb).mean()), 4),
+            "slot_agreement": {name: round(float(agree[:, i].mean()), 4) for i, name in enumerate(SLOTS)}
+            | {"all_slots": round(float(agree.all(axis=1).mean()), 4)},
+            "box_abs": round(float(np.abs(ga[..., 1:] - gb[..., 1:])[both].mean()), 4) if both.any() else None}
+
+
+def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: str | Path, cfg: DetectorDistillConfig,
+                     progress: bool = True) -> dict[str, Any]:
+    """Train a ``cfg.widths`` student of the detector at ``source_path`` on the frames of ``data_dir``;
+    writes the checkpoint and ``<out>.json`` (the report: agreement and mAP on the held-out frames)."""
+    from policies.networks import load_detector
+
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.torch_threads)
+    source = load_detector(source_path)
+    for p in source.parameters():
+        p.requires_grad_(False)
+    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths)
+    student.pred.load_state_dict(source.pred.state_dict())  # the same box read-out of the same hidden maps
+    for p in student.pred.parameters():
+        p.requires_grad_(False)
+    data = load_frames(data_dir)
+    rng = np.random.default_rng(cfg.seed)
+    val, tr = split_frames(len(data["images"]), cfg.val_fraction, rng)
+    params = [p for p in student.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = -(-len(tr) // cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="detector distillation", unit="batch", dynamic_ncols=True)
+    t0 = time.time()
+    history = []
+    for epoch in range(cfg.epochs):
+        student.train()
+        order = rng.permutation(tr)
+        losses = []
+        for s in range(steps_per_epoch):
+            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            img = to_tensor(data["images"][idx])
+            if cfg.augment:
+                img = augment(img, gen)
+            loss, parts = distill_loss(student, source, img)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(parts)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean([sum(p.values()) for p in losses[-20:]]):.3f}")
+        history.append({"epoch": epoch + 1} | {k: float(np.mean([p[k] for p in losses])) for k in losses[0]})
+        log.info("distillation epoch %d/%d: %s (%.0f s)", epoch + 1, cfg.epochs, history[-1], time.time() - t0)
+    if bar is not None:
+        bar.close()
+    student.eval()
+    # The source's labels, this split: `skydodge bench detector` scores it on frames it never trained on.
+    train_cfg = source_train_config(source_path) | {"val_fraction": cfg.val_fraction, "seed": cfg.seed}
+    classes = data["classes"][val]
+    if train_cfg.get("labels") == "visible":
+        classes = relabel_visible(classes)
+    result = {"source": {"file": str(source_path), "fingerprint": fingerprint(source)}, "widths": list(cfg.widths),
+              "frames": int(len(data["images"])), "train_frames": int(len(tr)), "val_frames": int(len(val)),
+              "epochs": cfg.epochs, "wall_s": round(time.time() - t0, 1),
+              "agreement": embedding_agreement(source, student, data["images"][val]),
+              "map50": evaluate_map(student, data["images"][val], data["boxes"][val], classes),
+              "map50_source": evaluate_map(source, data["images"][val], data["boxes"][val], classes),
+              "history": history}
+    design = {"classes": source.classes, "context": source.context, "fpn": source.fpn, "widths": list(cfg.widths)}
+    torch.save({"kind": "detector", "state_dict": student.state_dict(), "model": design,
+                "embeds_as": fingerprint(source), "train_config": train_cfg,
+                "distill_config": cfg.model_dump(mode="json"),
+                "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
+    Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
+    return result
+
+
+def source_train_config(source_path: str | Path) -> dict[str, Any]:
+    """The source checkpoint's training config (its labels and split), carried over to the student."""
+    return dict(torch.load(source_path, map_location="cpu", weights_only=True).get("train_config", {}))
