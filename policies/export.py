@@ -47,7 +47,7 @@ from skywire.models import INT8_ARTIFACTS, IO_NAMES, ONNX_OPSET, checkpoint_of
 log = logging.getLogger(__name__)
 
 DEFAULT_TOL = 1e-5
-INT8_TOL = 0.05  # max abs, int8 graph vs float graph on random inputs (the DDM: z in units of the teacher's z)
+INT8_TOL = 0.02  # max abs, int8 graph vs float graph on random inputs (the DDM: z in units of the teacher's z)
 HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
 
 # Per-sample input shapes (no batch axis) of each artifact; a blob may override them with
@@ -283,7 +283,10 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
     root, hint = logging.getLogger(), _DropMessage("Please consider to run pre-processing")
     root.addFilter(hint)  # the quantiser's advice for image models, logged on the root logger
     try:
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True,
+        # reduce_range: 7-bit weights. On x86 without VNNI (AVX2, AVX-512F) onnxruntime multiplies u8
+        # activations by s8 weights with a saturating 16-bit add (vpmaddubsw), which full-range weights
+        # overflow: the graph then depends on the CPU (an AVX2-only machine flew it at 1.8 gates of 4).
+        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
                          nodes_to_exclude=matmuls[:1])
     finally:
         root.removeFilter(hint)
