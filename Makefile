@@ -52,7 +52,6 @@ FLOWN_DATA = $(foreach d,dagger_soup dagger_soup2 student3 student4,--data runs/
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
-	cp runs/vision/detector.json policies/zoo/detector.report.json
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_round7.pt $(VISION_DATA) --epochs 3 --set lr=5e-4 --out runs/vision/ddm_ft.pt
 	$(BIN)/skydodge train ddm --teacher $(VISION_TEACHER) --init runs/vision/ddm_ft.pt $(VISION_DATA) --epochs 9 --set lr=5e-4 --out runs/vision/ddm_ft2.pt
 	# More DAgger data flown by ddm_ft2: 3 gentle rounds; a branch at lr 2.5e-4 (its round-2 data kept); one 300k-step round
@@ -91,6 +90,11 @@ train-vision: setup
 	$(BIN)/skydodge train ddm --distill-from runs/vision3/soup_1c.pt $(FLOWN_DATA) --data runs/distill/dagger_l3/policy_1.npz --epochs 6 --set layers=4 --set distill_init=blocks --set lr=3e-4 --set action_weight=3 --out runs/distill/ddm_l4b.pt
 	cp runs/distill/ddm_l4b.pt policies/zoo/ddm.pt && cp runs/distill/ddm_l4b.json policies/zoo/ddm.report.json && cp runs/vision3/soup_1c.json policies/zoo/ddm-soup.report.json
 	cp runs/vision/vision_report.json policies/zoo/vision_report.json
+	# The onboard detector: a narrower one distilled to make the trained detector's embedding
+	cp policies/zoo/detector.pt policies/zoo/detector-source.pt && cp runs/vision/detector.json policies/zoo/detector-source.report.json
+	$(BIN)/skydodge dataset detector --frames 16000 --seed 0 --out runs/vision/detector_frames16k
+	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --distill-from policies/zoo/detector-source.pt --out runs/vision/detector_small.pt
+	cp runs/vision/detector_small.pt policies/zoo/detector.pt && cp runs/vision/detector_small.json policies/zoo/detector.report.json
 	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
 
 zoo-eval: setup

@@ -83,8 +83,10 @@ reports:
   The distillation (ddm.report.json): ddm.report.json
   The 6-layer soup it learned from and its ingredients (ddm-soup.report.json): ddm-soup.report.json
 notes: |
-  Meets ≥ 3.5 gates with projectiles (4.06), ≥ 4.0 without (4.16) and time to gate ≤ 1.6 s
-  (1.54 / 1.51 s). It flies 3.1–3.2× the paper's DDMP (1.3 / 1.3 gates). The 6-layer soup it was
+  Meets ≥ 3.5 gates with projectiles (4.26), ≥ 4.0 without (4.36) and time to gate ≤ 1.6 s
+  (1.55 / 1.51 s), flying the onboard detector distilled from the one it was trained on (detector.md;
+  on that one, detector-source, it flew 4.06 / 4.16, 1.54 / 1.51 s). It flies 3.3–3.4× the paper's
+  DDMP (1.3 / 1.3 gates). The 6-layer soup it was
   distilled from flew 4.05 / 4.04 (1.53 / 1.50 s): the distillate is as good within the noise, with
   a DDM graph a third faster (facts above). What follows up to the int8 graph is the soup's story.
   The first soup flew 3.58 / 3.35; one DAgger round flown by it and the average of it with its
@@ -118,7 +120,9 @@ notes: |
   projection, which stays float (quantised with one activation scale for the state and the embedding
   together, it doubled the z error). Its z differs from the float graph's by MSE 7e-5 on 2,764
   states the DDMP flew (measured on the soup; the DDM's own error against the teacher's z there:
-  0.044). The distillate's int8 graph flies 4.05 / 4.29 gates on the protocol (the float graph 4.06
-  / 4.16). The soup's flew 4.02 / 3.87 on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
+  0.044). The distillate's int8 graph (7-bit weights since 2026-12-16: README, Benchmarks) flies 4.33 /
+  4.41 gates on the protocol with the onboard detector (the float graph 4.26 / 4.36); with 8-bit
+  weights and detector-source it had flown 4.05 / 4.29 on an earlier machine, and 1.81 / 1.56 on this
+  one, whose CPU (no VNNI) saturates onnxruntime's 8-bit products. The soup's flew 4.02 / 3.87 on the protocol; over eight sets of 20 layouts (seeds 0, 1000, 2000 with and without
   projectiles; 3000, 4000 with, by hand with `eval --seed-base B`) a mean of 3.90 against 4.01 for
   the float graph, per set −0.59 to +0.24: within the noise. Up to ≈ 0.12 ms off the median tick (README, Benchmarks).

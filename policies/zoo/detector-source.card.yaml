@@ -1,4 +1,4 @@
-title: "detector — compact one-stage (YOLO-style, anchor-free) gate and projectile detector, 128-d embedding"
+title: "detector-source — the trained detector (compact one-stage, YOLO-style, anchor-free; 128-d embedding) whose embedding the vision policies learned; the onboard detector is distilled from it (detector.md)"
 summary: |
   Five stride-2 conv blocks (16, 32, 48, 64, 96 channels, BatchNorm, ReLU) on the 160×120 RGB
   frame; heads at strides 8, 16 and 32 (boxes up to 24 px, up to 64 px, larger) predict per cell and
@@ -11,16 +11,16 @@ summary: |
 commands:
   - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # step 1-2: frames, detector"
   - "skydodge train detector --data runs/vision/detector_frames --out runs/vision/detector.pt --epochs 30   # the same step alone"
-  - "cp runs/vision/detector.pt policies/zoo/ && skydodge export --policy ddmp --out policies/zoo"
+  - "cp runs/vision/detector.pt policies/zoo/detector-source.pt   # shipped as detector.pt until the distilled one (detector.md)"
   - "skydodge dataset detector --frames 2000 --seed 7 --teacher runs/teacher/teacher.pt --out runs/detector_test   # frames it never saw, for the second benchmark"
-  - "skydodge bench detector --data runs/vision/detector_frames --json > policies/zoo/detector.bench.json   # mAP on the held-out split, latency"
-  - "skydodge bench detector --data runs/detector_test --all-frames --json > policies/zoo/detector.bench_seed7.json"
+  - "skydodge bench detector --data runs/vision/detector_frames --json > policies/zoo/detector-source.bench.json   # mAP on the held-out split, latency"
+  - "skydodge bench detector --data runs/detector_test --all-frames --json > policies/zoo/detector-source.bench_seed7.json"
 data: "16,000 frames rendered in the PyBullet world while flying the teacher (80 %) and the scripted controller (20 %) with per-episode rotor noise, 40 % of episodes started mid-course; 10 % held out (runs/vision/detector_frames)"
 wall_time: "frames 199 s, training 780 s (30 epochs) on 2 CPU cores"
 reports:
-  "Benchmark on the 1,600 held-out frames (`skydodge bench detector --data runs/vision/detector_frames --json`)": detector.bench.json
-  "Benchmark on 2,000 frames rendered with seed 7 (`skydodge bench detector --data runs/detector_test --all-frames --json`)": detector.bench_seed7.json
-  "Training report (its mAP@0.5 predates the boxes' clipping to the image)": detector.report.json
+  "Benchmark on the 1,600 held-out frames (`skydodge bench detector --data runs/vision/detector_frames --json`)": detector-source.bench.json
+  "Benchmark on 2,000 frames rendered with seed 7 (`skydodge bench detector --data runs/detector_test --all-frames --json`)": detector-source.bench_seed7.json
+  "Training report (its mAP@0.5 predates the boxes' clipping to the image)": detector-source.report.json
 facts:
   - "mAP@0.5 on the 1,600 held-out frames (`skydodge bench detector`, predicted boxes clipped to the image as the labels are): current gate 0.877, projectile 0.947, next gate 0.068, other gates 0.172, any gate (the network's class) 0.628; ranked as the embedding's geometry ranks them (the 3 most confident gates by height): current 0.819, next 0.184. On 2,000 frames of other episodes (seed 7): 0.864 / 0.965 / 0.066, as embedded 0.812 / 0.140. Targets: gates ≥ 0.9 (missed), projectiles ≥ 0.8 (met)"
   - "the training report's 0.85 / 0.93 / 0.05 were scored before the predicted boxes were clipped to the image: boxes of gates cut by the frame edge hung over it and missed IoU 0.5 against the clipped labels"

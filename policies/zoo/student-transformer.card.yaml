@@ -34,7 +34,8 @@ evals:
 reports:
   "Training report (student-transformer.report.json)": student-transformer.report.json
 notes: |
-  4.20 / 4.47 gates per episode with / without projectiles (paper 1.1 / 1.3; target ≥ 3.0 met in both;
+  4.30 / 4.67 gates per episode with / without projectiles on the onboard detector (4.20 / 4.47 on
+  detector-source, the one it was trained on; paper 1.1 / 1.3; target ≥ 3.0 met in both;
   the first-round student flew 3.31 / 2.89). The pipeline's student trained from scratch on 290,000
   steps flew 0.85 / 0.84.
   Held-out layouts, with / without projectiles, seeds 1000–1019 | 2000–2019: st_enc (the DDM's encoder,
@@ -58,5 +59,7 @@ notes: |
   The int8 graph `student-transformer.int8.onnx` (`--runtime onnx-int8`, written by `skydodge export
   --policy student-transformer`, card `student-transformer.int8.card.md`; the DDM's recipe: int8
   weights per output channel, input projection kept float): action MSE 1.6e-4 against the float
-  graph on 2,762 states it flew (runs/student3; by hand), 0.26 ms alone against 0.36–0.39 ms (by hand), and 4.26 / 4.61
-  gates on the protocol (float 4.20 / 4.47).
+  graph on 2,762 states it flew (runs/student3; by hand), 0.26 ms alone against 0.36–0.39 ms (by hand), and 4.15 / 4.21
+  gates on the protocol with 7-bit weights (since 2026-12-16, README) and the onboard detector (float
+  4.30 / 4.67); with 8-bit weights and detector-source it had flown 4.26 / 4.61 on an earlier machine,
+  1.81 / 1.70 on this one (no VNNI: saturated int8 products).
