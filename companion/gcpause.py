@@ -42,10 +42,9 @@ class GcBetweenTicks:
         """Run the pass CPython's automatic collector would have run by now, if any: the oldest
         generation whose count is over its threshold. Returns that generation, or None."""
         counts, thresholds = gc.get_count(), gc.get_threshold()
-        due = [g for g in range(3) if thresholds[g] and counts[g] > thresholds[g]]
-        if not due or counts[0] <= thresholds[0]:
+        if thresholds[0] == 0 or counts[0] <= thresholds[0]:  # a zero threshold: collection switched off
             return None
-        generation = max(due)
+        generation = max(g for g in range(3) if counts[g] > thresholds[g])
         t0 = time.perf_counter()
         gc.collect(generation)
         self.max_s = max(self.max_s, time.perf_counter() - t0)

@@ -2,7 +2,7 @@
 
 Torch only (no simbridge import): the companion's torch runtime builds it from its state dict.
 
-Network: 5 stride-2 conv blocks (16, 32, 48, 64, 96 channels; the last with a second 3×3 conv)
+Network: 5 stride-2 conv blocks (16, 32, 48, 64, 96 channels, ``widths``; the last with a second 3×3 conv)
 take a 120×160 RGB frame to feature maps at strides 8 (15×20), 16 (8×10) and 32 (4×5). Each scale
 has a head: 1×1 conv to ``HIDDEN`` channels, ReLU, 1×1 conv to 2 (or 4, below) classes ×
 (objectness, cx, cy, log w, log h). Targets: each ground-truth box is assigned to the scale that fits its size (up to 24
@@ -49,7 +49,7 @@ GATE, PROJECTILE = 0, 1
 # Network classes of each design; the "ranked" one names the gates (label names, simbridge.camera).
 NET_CLASSES = {"visual": ("gate", "projectile"),
                "ranked": ("gate_current", "gate_next", "gate_other", "projectile")}
-WIDTHS = (16, 32, 48, 64, 96)  # channels of the five conv blocks (the shipped detector's)
+WIDTHS = (16, 32, 48, 64, 96)  # channels of the five conv blocks (the trained detector's, detector-source)
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 IMAGE_HW = (120, 160)

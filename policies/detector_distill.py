@@ -8,10 +8,11 @@ ones are the embedding's pooled part). Loss per batch, on the source's outputs f
 (photometrically jittered) frames: the hidden maps' squared error weighted per cell by
 ``1 + 20 x`` the source's confidence there (cells that make boxes count most) and 4x at stride 16;
 the objectness logits' squared error weighted by the source's confidence (clamped at 0.02); the
-decoded confidences' squared error (x 50); and the decoded boxes' absolute error weighted by the
-source's confidence. The checkpoint records ``embeds_as``, the source's fingerprint
-(:func:`policies.detector.fingerprint`): the runtimes and the training tools take it for the
-source's embedding. How closely it makes it is measured on held-out frames
+decoded confidences' squared error (x 50); and the boxes' absolute error weighted by the source's
+confidence, decoded (image fractions) and per cell in its own stride's units (x 2; a few pixels off
+is a large error for a small box, which image fractions hide). The checkpoint records
+``embeds_as``, the source's fingerprint (:func:`policies.detector.fingerprint`): the runtimes and
+the training tools take it for the source's embedding. How closely it makes it is measured on held-out frames
 (:func:`embedding_agreement`) and, what matters, by flying the policies on it (the detector card).
 """
 
