@@ -19,7 +19,6 @@ the training tools take it for the source's embedding. How closely it makes it i
 from __future__ import annotations
 
 import json
-import logging
 import time
 from pathlib import Path
 from typing import Any
@@ -29,9 +28,14 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
 from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
-from policies.detector_train import augment, evaluate_map, load_frames, relabel_visible, split_frames, to_tensor
-
-log = logging.getLogger(__name__)
+from policies.detector_train import (
+    evaluate_map,
+    fit_on_frames,
+    load_frames,
+    relabel_visible,
+    split_frames,
+    to_tensor,
+)
 
 SLOTS = ("gate_current", "gate_next", "projectile_1", "projectile_2")  # the geometry's (conf, cx, cy, w, h) slots
 EMBED_SCALE = STRIDES.index(16)  # the hidden maps the embedding pools
@@ -121,11 +125,12 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
                      progress: bool = True) -> dict[str, Any]:
     """Train a ``cfg.widths`` student of the detector at ``source_path`` on the frames of ``data_dir``;
     writes the checkpoint and ``<out>.json`` (the report: agreement and mAP on the held-out frames)."""
-    from policies.networks import load_detector
+    from policies.networks import build_exportable
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
-    source = load_detector(source_path)
+    blob = torch.load(source_path, map_location="cpu", weights_only=True)
+    source = build_exportable("detector", blob).eval()
     for p in source.parameters():
         p.requires_grad_(False)
     student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths)
@@ -135,43 +140,12 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     data = load_frames(data_dir)
     rng = np.random.default_rng(cfg.seed)
     val, tr = split_frames(len(data["images"]), cfg.val_fraction, rng)
-    params = [p for p in student.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = -(-len(tr) // cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="detector distillation", unit="batch", dynamic_ncols=True)
     t0 = time.time()
-    history = []
-    for epoch in range(cfg.epochs):
-        student.train()
-        order = rng.permutation(tr)
-        losses = []
-        for s in range(steps_per_epoch):
-            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
-            img = to_tensor(data["images"][idx])
-            if cfg.augment:
-                img = augment(img, gen)
-            loss, parts = distill_loss(student, source, img)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(parts)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean([sum(p.values()) for p in losses[-20:]]):.3f}")
-        history.append({"epoch": epoch + 1} | {k: float(np.mean([p[k] for p in losses])) for k in losses[0]})
-        log.info("distillation epoch %d/%d: %s (%.0f s)", epoch + 1, cfg.epochs, history[-1], time.time() - t0)
-    if bar is not None:
-        bar.close()
+    history = fit_on_frames(student, data["images"], tr, lambda img, _: distill_loss(student, source, img), cfg, rng,
+                            "detector distillation", progress)
     student.eval()
     # The source's labels, this split: `skydodge bench detector` scores it on frames it never trained on.
-    train_cfg = source_train_config(source_path) | {"val_fraction": cfg.val_fraction, "seed": cfg.seed}
+    train_cfg = dict(blob.get("train_config", {})) | {"val_fraction": cfg.val_fraction, "seed": cfg.seed}
     classes = data["classes"][val]
     if train_cfg.get("labels") == "visible":
         classes = relabel_visible(classes)
@@ -190,7 +164,3 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
 
-
-def source_train_config(source_path: str | Path) -> dict[str, Any]:
-    """The source checkpoint's training config (its labels and split), carried over to the student."""
-    return dict(torch.load(source_path, map_location="cpu", weights_only=True).get("train_config", {}))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Literal
 
@@ -190,41 +191,13 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
         data["classes"] = relabel_visible(data["classes"])
     targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes)
     model = Detector(cfg.classes, cfg.context, cfg.fpn)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    steps_per_epoch = -(-len(tr) // cfg.batch_size)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
-    gen = torch.Generator().manual_seed(cfg.seed)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=cfg.epochs * steps_per_epoch, desc="detector", unit="batch", dynamic_ncols=True)
     t0 = time.time()
-    history = []
-    for epoch in range(cfg.epochs):
-        model.train()
-        order = rng.permutation(tr)
-        losses = []
-        for s in range(steps_per_epoch):
-            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
-            img = to_tensor(data["images"][idx])
-            if cfg.augment:
-                img = augment(img, gen)
-            outs, _ = model.heads(img)
-            loss, parts = detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets], cfg.iou_objectness)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            sched.step()
-            losses.append(float(loss.detach()))
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(losses[-20:]):.3f}")
-        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses))})
-        log.info("detector epoch %d/%d: loss %.4f (%.0f s)", epoch + 1, cfg.epochs, history[-1]["loss"],
-                 time.time() - t0)
-    if bar is not None:
-        bar.close()
+
+    def batch_loss(img: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        outs, _ = model.heads(img)
+        return detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets], cfg.iou_objectness)
+
+    history = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
     model.eval()
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
@@ -235,6 +208,53 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndarray,
+                  batch_loss: Callable[[torch.Tensor, np.ndarray], tuple[torch.Tensor, dict[str, float]]],
+                  cfg: Any, rng: np.random.Generator, desc: str, progress: bool = True) -> list[dict[str, float]]:
+    """The detectors' training loop: AdamW and a one-cycle schedule over ``cfg.epochs`` passes of
+    ``train_idx`` in shuffled batches of ``cfg.batch_size`` (frames photometrically jittered when
+    ``cfg.augment``); ``batch_loss(images, indices)`` returns the loss and its parts. Trains the
+    parameters that require grad; returns per epoch the mean loss and parts."""
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = -(-len(train_idx) // cfg.batch_size)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.epochs * steps_per_epoch)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * steps_per_epoch, desc=desc, unit="batch", dynamic_ncols=True)
+    t0 = time.time()
+    history = []
+    for epoch in range(cfg.epochs):
+        model.train()
+        order = rng.permutation(train_idx)
+        losses, parts = [], []
+        for s in range(steps_per_epoch):
+            idx = np.sort(order[s * cfg.batch_size:(s + 1) * cfg.batch_size])
+            img = to_tensor(images[idx])
+            if cfg.augment:
+                img = augment(img, gen)
+            loss, part = batch_loss(img, idx)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            losses.append(float(loss.detach()))
+            parts.append(part)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(epoch=epoch + 1, loss=f"{np.mean(losses[-20:]):.3f}")
+        history.append({"epoch": epoch + 1, "loss": float(np.mean(losses))}
+                       | {k: float(np.mean([p[k] for p in parts])) for k in parts[0]})
+        log.info("%s epoch %d/%d: loss %.4f (%.0f s)", desc, epoch + 1, cfg.epochs, history[-1]["loss"],
+                 time.time() - t0)
+    if bar is not None:
+        bar.close()
+    return history
 
 
 # --- evaluation -----------------------------------------------------------------------------------------
