@@ -11,7 +11,6 @@ runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from skywire.models import IO_NAMES, RUNTIMES, checkpoint_of, onnx_file
+from skywire.models import IO_NAMES, RUNTIMES, VISION_POLICIES, checkpoint_of, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -53,11 +52,7 @@ class OnnxModel:
             opts.add_free_dimension_override_by_name("batch", batch)
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
         self.outputs = [o.name for o in self.session.get_outputs()]
-        # The detector whose embedding this graph makes or reads, from the float graph's export card.
-        card = path.with_name(path.name.split(".")[0] + ".card.json")
-        self.detector_fingerprint = json.loads(card.read_text()).get("detector_fingerprint") if card.is_file() else None
-        shape = self.session.get_inputs()[0].shape
-        self.history_len = shape[1] if len(shape) == 3 and isinstance(shape[1], int) else None
+        self.history_len = history_len({i.name: i.shape for i in self.session.get_inputs()})
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         feed = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()}
@@ -67,26 +62,14 @@ class OnnxModel:
 class TorchModel:
     """A :mod:`policies.networks` module behind the same named-array interface as :class:`OnnxModel`."""
 
-    def __init__(self, path: Path, name: str, threads: int = 1) -> None:
+    def __init__(self, module: Any, name: str, threads: int = 1) -> None:
         import torch
 
-        from policies.networks import build_exportable
-
-        if not path.is_file():
-            raise FileNotFoundError(f"model not found: {path}")
         torch.set_num_threads(threads)
         self._torch = torch
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-        self.module = build_exportable(name, blob)
-        self.module.eval()
+        self.module = module.eval()
         self.inputs, self.outputs = IO_NAMES[name]
         self.history_len = getattr(self.module, "history", None)
-        if name == "detector":
-            from policies.detector import fingerprint
-
-            self.detector_fingerprint = fingerprint(self.module)
-        else:
-            self.detector_fingerprint = blob.get("detector")
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         torch = self._torch
@@ -103,7 +86,27 @@ def load_model(name: str, runtime: str = "onnx", zoo: Path | None = None, thread
     zoo = zoo or default_zoo()
     if runtime != "torch":
         return OnnxModel(zoo / onnx_file(name, runtime), threads)
-    return TorchModel(zoo / f"{checkpoint_of(name)}.pt", name, threads)
+    import torch
+
+    from policies.networks import build_exportable, load_pipeline
+
+    policy = next((p for p in VISION_POLICIES if pipeline_of(p) == name), None)
+    if policy is not None:
+        return TorchModel(load_pipeline(policy, zoo), name, threads)
+    path = zoo / f"{checkpoint_of(name)}.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"model not found: {path}")
+    return TorchModel(build_exportable(name, torch.load(path, map_location="cpu", weights_only=True)), name, threads)
+
+
+def history_len(input_shapes: dict[str, Any]) -> int | None:
+    """The history length k a graph reads, from its inputs' shapes: ``history`` (B, k, d) or a
+    pipeline's ``past`` (B, k - 1, d); None for a graph without a history."""
+    for name, extra in (("history", 0), ("past", 1)):
+        shape = input_shapes.get(name)
+        if shape is not None and len(shape) == 3 and isinstance(shape[1], int):
+            return shape[1] + extra
+    return None
 
 
 class TeacherRuntime:
@@ -142,69 +145,52 @@ def image_tensor(frame: Any) -> np.ndarray:
 
 
 class VisionRuntime:
-    """Camera + IMU only: detector embedding -> k-step history -> student (action) or DDMP (z -> head)."""
+    """Camera + IMU only, one graph per tick (the policy's pipeline, :data:`skywire.models.PIPELINE_IO`):
+    detector embedding -> k-step history -> the student's action, or the DDM's z -> the head's action.
+    The history lives here as the graph's ``past``: the k - 1 steps before this one."""
 
     privileged = False
     needs_camera = True
 
     def __init__(self, kind: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> None:
-        if kind not in ("student-tcn", "student-transformer", "ddmp"):
+        if kind not in VISION_POLICIES:
             raise ValueError(f"unknown vision policy {kind!r}")
         self.kind = kind
-        self.detector = load_model("detector", runtime, zoo, threads)
-        self.model = load_model("ddm" if kind == "ddmp" else kind, runtime, zoo, threads)
-        # The DDMP flies the head its DDM was trained through (shipped with the DDM), so a retrained
-        # teacher does not silently change it.
-        self.head = load_model("ddm-head", runtime, zoo, threads) if kind == "ddmp" else None
-        made, read = self.detector.detector_fingerprint, self.model.detector_fingerprint
-        if made is not None and read is not None and made != read:
-            # A vision policy flies only the embedding it was trained on: another detector's is noise to it.
-            raise ValueError(f"{kind} was trained on the embedding of detector {read}, but this zoo's detector "
-                             f"is {made}: ship the detector it was trained with")
+        # The pipeline holds the detector its policy was trained on (the export and the torch build refuse another).
+        self.pipeline = load_model(pipeline_of(kind), runtime, zoo, threads)
         from companion.telemetry import TickTimer
-        from skywire.history import HistoryBuffer
 
-        self.history = HistoryBuffer(self.model.history_len or 12, FEATURE_DIM)
-        # Per-stage compute of each act() (s): where a control tick's time goes.
-        self.stages = {"image": TickTimer(), "detector": TickTimer(), "model": TickTimer()}
-        if self.head is not None:
-            self.stages["head"] = TickTimer()
+        k = self.pipeline.history_len or 12
+        self.past = np.zeros((1, k - 1, FEATURE_DIM), np.float32)
+        self.fresh = _FRESH
+        # Per-stage compute of each act() (s): frame to tensor, then the graph.
+        self.stages = {"image": TickTimer(), "pipeline": TickTimer()}
 
     def reset(self) -> None:
-        self.history.reset()
-
-    def embed(self, frame: Any) -> np.ndarray:
-        return self.detector(image=image_tensor(frame))["embedding"][0]
+        self.fresh = _FRESH
 
     def stage_ms(self) -> dict[str, dict[str, float | int]]:
-        """p50/p99/max ms of each stage of act(): frame to tensor, detector, history model, head."""
+        """p50/p99/max ms of each stage of act(): frame to tensor, the pipeline graph."""
         return {k: t.summary_ms() for k, t in self.stages.items()}
 
     def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: Any | None) -> np.ndarray:
         if frame is None:
             raise ValueError(f"{self.kind} needs a camera frame every tick")
-        st, clock = self.stages, time.perf_counter
+        clock = time.perf_counter
         t0 = clock()
         image = image_tensor(frame)
         t1 = clock()
-        emb = self.detector(image=image)["embedding"][0]
-        t2 = clock()
-        state32 = np.asarray(state, np.float32)
-        hist = self.history.push(np.concatenate([state32, emb]))[None]
-        out = self.model(history=hist)
-        t3 = clock()
-        st["image"].add(t1 - t0)
-        st["detector"].add(t2 - t1)
-        st["model"].add(t3 - t2)
-        if self.head is None:
-            return np.clip(out["action"][0], -1.0, 1.0)
-        action = self.head(state=state32[None], z=out["z"])["action"][0]
-        st["head"].add(clock() - t3)
-        return np.clip(action, -1.0, 1.0)
+        out = self.pipeline(image=image, state=np.asarray(state, np.float32)[None], past=self.past, fresh=self.fresh)
+        self.past, self.fresh = out["next_past"], _NOT_FRESH
+        self.stages["image"].add(t1 - t0)
+        self.stages["pipeline"].add(clock() - t1)
+        return np.clip(out["action"][0], -1.0, 1.0)
 
 
-VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")  # camera + IMU only
-POLICIES = ("teacher",) + VISION_POLICIES
+_FRESH, _NOT_FRESH = np.ones((1, 1), np.float32), np.zeros((1, 1), np.float32)
+
+
+POLICIES = ("teacher",) + VISION_POLICIES  # the vision policies: camera + IMU only
 
 
 def make_policy(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1):  # noqa: ANN201

@@ -22,8 +22,15 @@ int8: :func:`quantize_int8` writes ``<name>.int8.onnx`` beside the float graph f
 quantisation, int8 weights per output channel, activations quantised per call. The input
 projection (the graph's first MatMul) stays float: its input mixes the state and the embedding,
 and one per-tensor activation scale for both raised the DDM's z error against the float graph
-from 7e-5 to 8e-3 (MSE on flown states). Its parity is against the float graph, to
-:data:`INT8_TOL`, and has its own card (``<name>.int8.card.json``).
+from 7e-5 to 8e-3 (MSE on flown states). A pipeline quantises only its history model's MatMuls
+(the same ones, its first kept float); the detector and the head stay float. Its parity is against
+the float graph, to :data:`INT8_TOL` (a pipeline's action: :data:`INT8_PIPELINE_TOL`), and has its
+own card (``<name>.int8.card.json``).
+
+Pipelines: a vision policy also ships as one graph, ``<policy>-pipeline.onnx``
+(:func:`export_pipeline`, :class:`policies.networks.VisionPipeline`): detector, history and policy,
+so an onboard tick is one onnxruntime call. By hand, detector + DDM + head with a 6-ms pause
+between ticks: 0.94-1.01 ms at the median as one graph, against 1.08-1.18 ms as three.
 """
 
 from __future__ import annotations
@@ -41,13 +48,26 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable
-from skywire.models import INT8_ARTIFACTS, IO_NAMES, ONNX_OPSET, checkpoint_of
+from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
+from skywire.models import (
+    INT8_ARTIFACTS,
+    IO_NAMES,
+    ONNX_OPSET,
+    PIPELINE_PARTS,
+    VISION_POLICIES,
+    checkpoint_of,
+    pipeline_of,
+)
 
 log = logging.getLogger(__name__)
 
 DEFAULT_TOL = 1e-5
 INT8_TOL = 0.02  # max abs, int8 graph vs float graph on random inputs (the DDM: z in units of the teacher's z)
+# A pipeline's int8 graph against its float graph: its output is the action, through the DDMP's head,
+# which is steep in some directions of z. On random inputs (batch 256, 4 seeds, by hand) the shipped
+# DDMP's pipeline reads 0.031-0.061 with 7-bit weights, and 0.149-0.176 with saturating 8-bit ones on
+# this AVX2 machine (the failure the tolerance is for: the comment at quantize_int8's reduce_range).
+INT8_PIPELINE_TOL = 0.08
 HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
 
 # Per-sample input shapes (no batch axis) of each artifact; a blob may override them with
@@ -61,9 +81,19 @@ INPUT_SHAPES: dict[str, dict[str, tuple[int, ...]]] = {
     "student-transformer": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
     "ddm": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
 }
+
+
+def pipeline_shapes(history: int = HISTORY, embed_dim: int = EMBED_DIM) -> dict[str, tuple[int, ...]]:
+    """Per-sample input shapes of a vision policy's pipeline graph (:data:`skywire.models.PIPELINE_IO`)."""
+    return {"image": INPUT_SHAPES["detector"]["image"], "state": (STATE_DIM,),
+            "past": (history - 1, STATE_DIM + embed_dim), "fresh": (1,)}
+
+
+INPUT_SHAPES.update({pipeline_of(p): pipeline_shapes() for p in VISION_POLICIES})
 # Random test inputs per input name (images live in [0, 1]; the rest are SI-ish values).
 _SAMPLERS: dict[str, Callable[[np.random.Generator, tuple[int, ...]], np.ndarray]] = {
     "image": lambda rng, shape: rng.uniform(0.0, 1.0, shape),
+    "fresh": lambda rng, shape: rng.integers(0, 2, shape),  # an episode's first step or not
 }
 
 
@@ -268,16 +298,24 @@ class _DropMessage(logging.Filter):
 
 
 def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
-                  tol: float = INT8_TOL, parity_batch: int = 256, seed: int = 0) -> dict[str, Any]:
-    """``out_dir/<name>.onnx`` -> ``out_dir/<name>.int8.onnx`` (module docstring); check it; write its card."""
+                  tol: float | None = None, parity_batch: int = 256, seed: int = 0) -> dict[str, Any]:
+    """``out_dir/<name>.onnx`` -> ``out_dir/<name>.int8.onnx`` (module docstring); check it against the
+    float graph to ``tol`` (default :data:`INT8_TOL`, a pipeline's :data:`INT8_PIPELINE_TOL`); write its card."""
     import onnx
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
     out_dir = Path(out_dir)
+    tol = tol if tol is not None else INT8_PIPELINE_TOL if name in PIPELINE_PARTS else INT8_TOL
     src, dst = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx"
     graph = onnx.load(str(src)).graph
-    matmuls = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm")]
+    # A pipeline quantises its history model only (the torch exporter names its nodes /model/…): the
+    # same MatMuls as that model's own int8 graph; its detector and head stay float as they do there.
+    within = "/model/" if name in PIPELINE_PARTS else ""
+    matmuls = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm") and n.name.startswith(within)]
+    # (the quantiser first rewrites each Gemm as a MatMul named <Gemm's name>_MatMul: exclude both names)
+    outside = [m for n in graph.node if not n.name.startswith(within)
+               for m in ((n.name, f"{n.name}_MatMul") if n.op_type == "Gemm" else (n.name,))]
     if not matmuls:
         raise ExportError(f"{name}: no MatMul or Gemm to quantise")
     root, hint = logging.getLogger(), _DropMessage("Please consider to run pre-processing")
@@ -287,7 +325,7 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
         # activations by s8 weights with a saturating 16-bit add (vpmaddubsw), which full-range weights
         # overflow: the graph then depends on the CPU (an AVX2-only machine flew it at 1.8 gates of 4).
         quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
-                         nodes_to_exclude=matmuls[:1])
+                         nodes_to_exclude=matmuls[:1] + outside)
     finally:
         root.removeFilter(hint)
     quantised = onnx.load(str(dst))
@@ -322,8 +360,35 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
     return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph")
 
 
+def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
+    """Export a vision policy's whole tick as one graph, ``<policy>-pipeline.onnx``
+    (:class:`policies.networks.VisionPipeline`, from ``zoo``'s checkpoints); returns its card."""
+    module = load_pipeline(policy, zoo)  # refuses a detector the policy was not trained on
+    name = pipeline_of(policy)
+    sources = sorted({checkpoint_of(part) for part in PIPELINE_PARTS[name]})
+    paths = [Path(zoo) / f"{c}.pt" for c in sources]
+    from policies.detector import fingerprint
+
+    extra = {"source": {"file": ", ".join(p.name for p in paths), "sha256": _sha256_files(paths), "kind": "pipeline"},
+             "parts": list(PIPELINE_PARTS[name]), "detector_fingerprint": fingerprint(module.detector),
+             "history": module.history}
+    shapes = pipeline_shapes(module.history, module.model.embed_dim)
+    return export_module(module, name, out_dir, shapes, tol=tol, extra_card=extra)
+
+
+def _sha256_files(paths: list[Path]) -> str:
+    """One hash of several files' bytes, in the given order."""
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.read_bytes())
+    return h.hexdigest()
+
+
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
-    """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards."""
+    """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards.
+
+    A vision policy: its parts' graphs (the detector, the student or the DDM and its head, which
+    the benchmark times one by one) and its pipeline, the one graph its runtimes fly."""
     artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "ddm-head"],
                  "student-tcn": ["detector", "student-tcn"],
                  "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
@@ -332,4 +397,9 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
         cards.append(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
         if a in INT8_ARTIFACTS:
             cards.append(quantize_int8(a, out_dir, {i["name"]: tuple(i["shape"][1:]) for i in cards[-1]["inputs"]}))
+    if policy in VISION_POLICIES:
+        cards.append(export_pipeline(policy, zoo, out_dir, tol))
+        if pipeline_of(policy) in INT8_ARTIFACTS:
+            cards.append(quantize_int8(pipeline_of(policy), out_dir,
+                                       {i["name"]: tuple(i["shape"][1:]) for i in cards[-1]["inputs"]}))
     return cards

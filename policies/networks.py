@@ -21,6 +21,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from skywire.models import PIPELINE_PARTS, pipeline_of
+
 STATE_DIM = 13
 PRIV_DIM = 20
 Z_DIM = 8
@@ -248,6 +250,68 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         det.embeds_as = blob.get("embeds_as")  # a distilled detector: the embedding it reproduces
         return det
     raise ValueError(f"no exportable network named {name!r}")
+
+
+class VisionPipeline(nn.Module):
+    """A vision policy's whole control tick as one module (one exported graph, one onnxruntime call
+    per tick): camera image -> detector embedding -> history of [s_t ⊕ embedding] -> the student's
+    action, or the DDM's ẑ -> the teacher head's action.
+
+    ``forward(image, state, past, fresh) -> (action, next_past)`` (:data:`skywire.models.PIPELINE_IO`):
+    ``past`` is the k - 1 steps before this one; where ``fresh`` is 1 (an episode's first step) the
+    history is this step repeated instead, the rule of :class:`skywire.history.HistoryBuffer`. The
+    caller feeds ``next_past`` back at the next tick, so the history lives in the graph's terms.
+    """
+
+    def __init__(self, detector: nn.Module, model: HistoryModel, head: PolicyHead | None = None) -> None:
+        super().__init__()
+        self.detector, self.model, self.head = detector, model, head
+        self.history = model.history
+
+    def forward(self, image: torch.Tensor, state: torch.Tensor, past: torch.Tensor,
+                fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        _, embedding = self.detector(image)
+        step = torch.cat([state, embedding], dim=1)[:, None]  # (B, 1, 13 + 128)
+        past = torch.where(fresh[:, :, None] > 0.5, step.expand_as(past), past)
+        history = torch.cat([past, step], dim=1)
+        out = self.model(history)
+        action = out if self.head is None else self.head(state, out)
+        return action, history[:, 1:]
+
+
+def _pipeline_model(policy: str) -> str:
+    """The history model (its checkpoint's name) in a vision policy's pipeline: ``ddm`` or the student."""
+    return PIPELINE_PARTS[pipeline_of(policy)][1]
+
+
+def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> VisionPipeline:
+    """The one-module tick of a vision policy (``student-tcn``, ``student-transformer`` or ``ddmp``)
+    from the detector's checkpoint and the policy's (the DDMP's: ``ddm.pt``, which holds its head).
+
+    A vision policy flies only the embedding it was trained on: a detector whose fingerprint is not
+    the one the policy's checkpoint records is refused.
+    """
+    from policies.detector import fingerprint
+
+    model_name = _pipeline_model(policy)
+    det = build_exportable("detector", detector_blob)
+    trained_on, made = model_blob.get("detector"), fingerprint(det)
+    if trained_on and trained_on != made:
+        raise ValueError(f"{policy} was trained on the embedding of detector {trained_on}, but this zoo's detector "
+                         f"is {made}: ship the detector it was trained with")
+    model = build_exportable(model_name, model_blob)
+    head = build_exportable("ddm-head", model_blob) if policy == "ddmp" else None
+    return VisionPipeline(det, model, head).eval()
+
+
+def load_pipeline(policy: str, zoo: str | Path) -> VisionPipeline:
+    """:func:`build_pipeline` from a zoo folder's ``detector.pt`` and the policy's checkpoint."""
+    paths = [Path(zoo) / "detector.pt", Path(zoo) / f"{_pipeline_model(policy)}.pt"]
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"checkpoint not found: {path}")
+    det, model = (torch.load(p, map_location="cpu", weights_only=True) for p in paths)
+    return build_pipeline(policy, det, model)
 
 
 def load_detector(path: str | Path) -> nn.Module:

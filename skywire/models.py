@@ -2,8 +2,11 @@
 
 Every network ships as ``policies/zoo/<name>.pt`` (torch state dict + metadata) and
 ``policies/zoo/<name>.onnx`` (opset :data:`ONNX_OPSET`); both take and return float32 arrays with
-these names and shapes (B = batch, k = history length). The artifacts of :data:`INT8_ARTIFACTS`
-also ship as ``<name>.int8.onnx``: the same graph with int8 weights (``--runtime onnx-int8``).
+these names and shapes (B = batch, k = history length). A vision policy's pipeline
+(``<policy>-pipeline.onnx``, :data:`PIPELINE_PARTS`) is the one graph its runtimes fly: its parts'
+networks in one, built from their checkpoints (it has no ``.pt`` of its own). The artifacts of
+:data:`INT8_ARTIFACTS` also ship as ``<name>.int8.onnx``: the same graph with int8 weights
+(``--runtime onnx-int8``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,29 @@ IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # the DDMP's head: the teacher head the DDM was trained through, shipped inside ddm.pt
     "ddm-head": (("state", "z"), ("action",)),
 }
+# A vision policy's whole control tick in one graph (:class:`policies.networks.VisionPipeline`): the
+# detector, the history and the policy, so an onboard tick is one onnxruntime call, not three.
+# image (B, 3, H, W) in [0, 1], state (B, 13), past (B, k - 1, 13 + 128): the history before this
+# step, fresh (B, 1): 1 at an episode's first step (the history is then this step repeated), else 0
+# -> action (B, 4), next_past (B, k - 1, 13 + 128): the past to feed the next tick.
+PIPELINE_IO = (("image", "state", "past", "fresh"), ("action", "next_past"))
+VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")
+
+
+def pipeline_of(policy: str) -> str:
+    """The one-graph artifact of a vision policy: ``<policy>-pipeline``."""
+    if policy not in VISION_POLICIES:
+        raise ValueError(f"not a vision policy: {policy!r} (choose from {VISION_POLICIES})")
+    return f"{policy}-pipeline"
+
+
+IO_NAMES.update({pipeline_of(p): PIPELINE_IO for p in VISION_POLICIES})
+# the networks each pipeline is built from (their checkpoints), in graph order
+PIPELINE_PARTS: dict[str, tuple[str, ...]] = {
+    pipeline_of("ddmp"): ("detector", "ddm", "ddm-head"),
+    pipeline_of("student-tcn"): ("detector", "student-tcn"),
+    pipeline_of("student-transformer"): ("detector", "student-transformer"),
+}
 
 # artifact -> the checkpoint (``<name>.pt``) it is built from, where that is not its own name
 CHECKPOINT_OF: dict[str, str] = {"teacher-head": "teacher", "ddm-head": "ddm"}
@@ -38,7 +64,8 @@ def checkpoint_of(artifact: str) -> str:
 RUNTIMES = ("torch", "onnx", "onnx-int8")
 # artifacts with an int8-weight graph ``<name>.int8.onnx`` (dynamic quantisation of their MatMuls,
 # :func:`policies.export.quantize_int8`); the other artifacts run their float32 graph on every onnx runtime
-INT8_ARTIFACTS: tuple[str, ...] = ("ddm", "student-transformer")
+INT8_ARTIFACTS: tuple[str, ...] = ("ddm", "student-transformer",
+                                   pipeline_of("ddmp"), pipeline_of("student-transformer"))
 
 
 def onnx_file(artifact: str, runtime: str = "onnx") -> str:

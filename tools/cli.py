@@ -602,13 +602,16 @@ def replay_cmd(log_path: str, policy_name: str | None, runtime: str, zoo: str | 
 @click.option("--tol", default=1e-5, show_default=True, help="Max abs torch vs onnxruntime difference allowed.")
 @click.option("--json", "as_json", is_flag=True, help="Print the cards as one JSON object.")
 def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_json: bool) -> None:
-    """Export a policy's networks to ONNX (fixed I/O names, pinned opset), with parity check and card."""
+    """Export a policy's networks to ONNX (fixed I/O names, pinned opset), with parity check and card.
+
+    A vision policy's networks are also exported as one graph, <policy>-pipeline.onnx (detector,
+    history and policy: one onnxruntime call per control tick), which its onnx runtimes fly."""
     from companion.runtime import default_zoo
     from policies.export import ExportError, export_policy
 
     try:
         cards = export_policy(policy_name, zoo or default_zoo(), out_dir, tol)
-    except (ExportError, ValueError) as exc:
+    except (ExportError, ValueError, FileNotFoundError) as exc:
         raise click.ClickException(str(exc)) from None
     if as_json:
         _echo_json({c["name"]: c for c in cards})

@@ -24,7 +24,7 @@ from companion.runtime import VISION_POLICIES
 from policies.evaluate import EvalConfig, summarize
 from simbridge.rollout import EpisodeResult
 from skywire.affinity import format_cpus, sitl_split
-from skywire.models import RUNTIMES, onnx_file
+from skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -263,20 +263,23 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
     other's message before they block (:func:`fly`'s ``spin_s``); ``realtime_factor_no_spin`` is the
     same flight with both blocking at once. ``tick_ms`` and ``companion_rss_mb`` are
     measured on the DDMP when the zoo ships it (one tick = detector on the camera frame + DDM +
-    teacher head), else on the teacher; ``tick_policy`` says which. A tick is compute only: the wait
-    for its camera frame (the bridge rendering and sending it) is ``frame_wait_ms``; ``tick_stages_ms``
-    splits a vision tick into its stages (frame to tensor, detector, DDM, head); ``graph_ms_onnx``
-    times the tick policy's onnx graphs alone, back to back (:func:`graph_latency_ms`). When the
-    zoo has the DDM's int8 graph, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS)
-    and ``graph_ms_onnx_int8`` times that graph alone. ``pin`` flies every run with the bridge and
+    teacher head, one graph: the DDMP's pipeline), else on the teacher; ``tick_policy`` says which. A
+    tick is compute only: the wait for its camera frame (the bridge rendering and sending it) is
+    ``frame_wait_ms``; ``tick_stages_ms`` splits a vision tick into frame to tensor and the pipeline
+    graph; ``graph_ms_onnx`` times the tick policy's onnx graphs alone, back to back
+    (:func:`graph_latency_ms`): the pipeline and, for comparison, its three parts. When the zoo has
+    the int8 graphs, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS) and
+    ``graph_ms_onnx_int8`` times the int8 DDM and pipeline alone. ``pin`` flies every run with the bridge and
     the companion on separate cores (:func:`fly`); ``cpus`` says which the kernel gave each (null: unpinned).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
         cfg = EvalConfig(layouts=1, seconds=seconds, seed_base=0, projectiles=True)
-        vision = all((z / f"{n}.onnx").is_file() and (z / f"{n}.pt").is_file() for n in ("detector", "ddm"))
+        vision = (z / f"{pipeline_of('ddmp')}.onnx").is_file() and all((z / f"{n}.pt").is_file()
+                                                                        for n in ("detector", "ddm"))
         tick_policy = "ddmp" if vision else "teacher"
-        graphs = graph_latency_ms(z, ("detector", "ddm", "ddm-head") if vision else ("teacher",))
+        graphs = graph_latency_ms(z, PIPELINE_PARTS[pipeline_of("ddmp")] + (pipeline_of("ddmp"),) if vision
+                                  else ("teacher",))
 
         def flight(name: str, policy: str, runtime: str, **kw: Any) -> dict[str, Any]:
             return fly(policy, runtime, cfg, zoo=z, workdir=Path(tmp) / name, pin=pin, **kw)
@@ -288,10 +291,10 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
             "onnx": flight("onnx", tick_policy, "onnx", camera=vision),
             "torch": flight("torch", tick_policy, "torch", camera=vision),
         }
-        int8 = vision and (z / onnx_file("ddm", "onnx-int8")).is_file()
+        int8 = vision and all((z / onnx_file(n, "onnx-int8")).is_file() for n in ("ddm", pipeline_of("ddmp")))
         if int8:
             runs["onnx-int8"] = flight("int8", tick_policy, "onnx-int8", camera=True)
-            graphs_int8 = graph_latency_ms(z, ("ddm",), runtime="onnx-int8")
+            graphs_int8 = graph_latency_ms(z, ("ddm", pipeline_of("ddmp")), runtime="onnx-int8")
 
     tick_runtimes = [rt for rt in RUNTIMES if rt in runs]
 

@@ -5,6 +5,10 @@ summary: |
   latent z_t. The DDMP flies the teacher's frozen policy head on (s_t, ẑ_t): camera and IMU only.
   The teacher is the curriculum teacher (runs/teacher/teacher.pt, before the shipped teacher's
   speed fine-tune); its head ships inside ddm.pt and is exported as ddm-head.onnx.
+  The runtimes fly detector, DDM and head as one graph, ddmp-pipeline.onnx (`skydodge export
+  --policy ddmp`; int8: ddmp-pipeline.int8.onnx, the same MatMuls quantised as in ddm.int8.onnx).
+  It flies the very episodes the three graphs flew: all four eval JSONs of the DDMP here came out
+  the same to the last digit when rerun on it (2026-12-16).
   Trained by MSE to z_t on teacher unrolls, then DAgger rounds in which the DDMP flies and the
   teacher labels the states it visits.
   The shipped weights are a soup of a soup (`skydodge train soup`, the element-wise mean of the

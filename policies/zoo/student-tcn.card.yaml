@@ -1,5 +1,8 @@
 title: "student-tcn — vision student (TCN on 12 steps of [s_t ⊕ embedding], newest step ⊕ mean, MLP head → 4 rotor commands)"
 summary: |
+  The runtimes fly it with the detector as one graph, student-tcn-pipeline.onnx
+  (`skydodge export --policy student-tcn`), which flies the very episodes the two graphs flew (its
+  eval JSONs here came out the same to the last digit when rerun on it, 2026-12-16).
   Imitates the teacher's action directly from the last k = 12 control steps of the drone state and
   the frozen detector's 128-d frame embedding (camera and IMU only): three dilated causal 1-D
   convolutions, the newest step's encoding beside the mean over the 12 (readout last+mean), MLP head.

@@ -1,5 +1,8 @@
 title: "student-transformer — vision student (transformer on 12 steps of [s_t ⊕ embedding], mean-pooled, MLP head → 4 rotor commands)"
 summary: |
+  The runtimes fly it with the detector as one graph, student-transformer-pipeline.onnx (int8: student-transformer-pipeline.int8.onnx)
+  (`skydodge export --policy student-transformer`), which flies the very episodes the two graphs flew (its
+  eval JSONs here came out the same to the last digit when rerun on it, 2026-12-16).
   Imitates the teacher's action directly from the last k = 12 control steps of the drone state and
   the frozen detector's 128-d frame embedding (camera and IMU only). Trained by MSE to the
   teacher's action (no teacher head at run time: the network outputs the rotor commands).

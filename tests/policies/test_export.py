@@ -102,7 +102,24 @@ def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_
         np.testing.assert_allclose(a, b, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["detector", "ddm"])
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["ddmp", "student-tcn", "student-transformer"])
+def test_every_shipped_pipeline_exports_with_parity_and_matches_its_onnx(policy, tmp_path):
+    from companion.runtime import default_zoo
+    from policies.export import export_pipeline, pipeline_shapes, random_inputs
+    from skywire.models import pipeline_of
+
+    card = export_pipeline(policy, default_zoo(), tmp_path)
+    assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
+    name = pipeline_of(policy)
+    shipped = ort.InferenceSession(str(default_zoo() / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+    fresh = ort.InferenceSession(str(tmp_path / f"{name}.onnx"), providers=["CPUExecutionProvider"])
+    feed = random_inputs(pipeline_shapes(card["history"]), 4, np.random.default_rng(0))
+    for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
+        np.testing.assert_allclose(a, b, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["detector", "ddm", "ddmp-pipeline"])
 def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
     from companion.runtime import OnnxModel, default_zoo
     from policies.export import INPUT_SHAPES, random_inputs
@@ -118,28 +135,33 @@ def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
     assert len(dynamic(**random_inputs(INPUT_SHAPES[name], 2, np.random.default_rng(3)))[next(iter(a))]) == 2
 
 
-@pytest.mark.parametrize("name", ["ddm", "student-transformer"])
+@pytest.mark.parametrize("name", ["ddm", "student-transformer", "ddmp-pipeline", "student-transformer-pipeline"])
 def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projection_float(name, tmp_path):
     import shutil
 
     from companion.runtime import default_zoo
-    from policies.export import INPUT_SHAPES, INT8_TOL, quantize_int8, random_inputs
+    from policies.export import INPUT_SHAPES, INT8_PIPELINE_TOL, INT8_TOL, quantize_int8, random_inputs
+    from skywire.models import PIPELINE_PARTS, checkpoint_of
 
     zoo = default_zoo()
     if not (zoo / f"{name}.int8.onnx").is_file():
         pytest.skip(f"no shipped int8 {name}")
     shutil.copy(zoo / f"{name}.onnx", tmp_path / f"{name}.onnx")
     card = quantize_int8(name, tmp_path, INPUT_SHAPES[name])
-    assert card["parity"]["passed"] and 0.0 < card["parity"]["max_abs_diff"] <= INT8_TOL  # quantised, and close
+    tol = INT8_PIPELINE_TOL if name in PIPELINE_PARTS else INT8_TOL
+    assert card["parity"]["passed"] and 0.0 < card["parity"]["max_abs_diff"] <= tol  # quantised, and close
     graph = onnx.load(str(tmp_path / f"{name}.int8.onnx")).graph
     first = next(n for n in graph.node if n.op_type in ("MatMul", "MatMulInteger", "Gemm"))
     assert first.op_type == "MatMul" and card["quantisation"]["float"] == [first.name]
+    # A pipeline's detector and head stay float: only its history model (/model/…) is quantised.
+    assert not any(n.op_type in ("ConvInteger", "DynamicQuantizeLinear", "MatMulInteger")
+                   and not n.name.startswith("/model/") for n in graph.node if name in PIPELINE_PARTS)
     # Every encoder layer's four MatMuls (qkv, projection, feed-forward in and out) are int8.
     from policies.networks import history_spec
     from policies.students import load_checkpoint
-    from skywire.models import checkpoint_of
 
-    layers = history_spec(load_checkpoint(zoo / f"{checkpoint_of(name)}.pt")["model"])["layers"]
+    model = PIPELINE_PARTS[name][1] if name in PIPELINE_PARTS else name
+    layers = history_spec(load_checkpoint(zoo / f"{checkpoint_of(model)}.pt")["model"])["layers"]
     assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 4 * layers
     assert "int8" in (tmp_path / f"{name}.int8.card.md").read_text()
     # The shipped int8 graph is this quantisation of the shipped float graph (not a stale file).
@@ -155,5 +177,7 @@ def test_onnx_file_picks_the_int8_graph_only_where_one_ships():
     assert onnx_file("ddm", "onnx-int8") == "ddm.int8.onnx" and "ddm" in INT8_ARTIFACTS
     assert onnx_file("detector", "onnx-int8") == "detector.onnx"
     assert onnx_file("ddm", "onnx") == "ddm.onnx"
+    assert onnx_file("ddmp-pipeline", "onnx-int8") == "ddmp-pipeline.int8.onnx"
+    assert onnx_file("student-tcn-pipeline", "onnx-int8") == "student-tcn-pipeline.onnx"
     with pytest.raises(ValueError, match="onnx runtime"):
         onnx_file("ddm", "torch")

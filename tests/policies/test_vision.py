@@ -97,35 +97,45 @@ def test_vision_runtime_times_each_stage_of_its_tick():
     for _ in range(5):
         policy.act(state, None, frame)
     stages = policy.stage_ms()
-    assert set(stages) == {"image", "detector", "model", "head"}
+    assert set(stages) == {"image", "pipeline"}
     assert all(s["n"] == 4 and 0.0 < s["p50"] <= s["max"] for s in stages.values())  # first act is warm-up
 
 
+@pytest.mark.parametrize("name", list(FLOORS))
+def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(name):
+    """The runtimes' histories: the pipeline graph's ``past`` on onnx, the same module on torch."""
+    from companion.runtime import make_policy
+
+    _require("detector.onnx")
+    rng = np.random.default_rng(5)
+    frames = rng.integers(0, 255, (8, 120, 160, 3), dtype=np.uint8)
+    states = rng.normal(0.0, 0.5, (8, 13)).astype(np.float32)
+    actions = {}
+    for runtime in ("onnx", "torch"):
+        policy = make_policy(name, runtime)
+        out = []
+        for i in range(8):
+            if i == 5:
+                policy.reset()
+            out.append(policy.act(states[i], None, frames[i]))
+        actions[runtime] = np.array(out)
+    np.testing.assert_allclose(actions["onnx"], actions["torch"], atol=1e-4)
+    assert np.abs(np.diff(actions["onnx"], axis=0)).max() > 1e-3  # it reacts to its inputs
+
+
 def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refused(tmp_path):
-    import json
     import shutil
 
     import torch
 
     from companion.runtime import make_policy
-    from policies.detector import fingerprint
-    from policies.networks import build_exportable
+    from policies.export import export_pipeline
 
-    for f in ("detector", "ddm", "ddm-head"):
-        for ext in (".onnx", ".card.json", ".pt"):
-            if (default_zoo() / f"{f}{ext}").exists():  # the head's weights ship inside ddm.pt
-                shutil.copy(default_zoo() / f"{f}{ext}", tmp_path)
-    make_policy("ddmp", "onnx", tmp_path)  # the shipped DDM records no detector: nothing to compare
-    card = json.loads((tmp_path / "ddm.card.json").read_text())
-    shipped = json.loads((tmp_path / "detector.card.json").read_text())["detector_fingerprint"]
-    det = build_exportable("detector", torch.load(tmp_path / "detector.pt", weights_only=True))
-    assert shipped == fingerprint(det)
-    (tmp_path / "ddm.card.json").write_text(json.dumps(card | {"detector_fingerprint": shipped}))
-    make_policy("ddmp", "onnx", tmp_path)
-    (tmp_path / "ddm.card.json").write_text(json.dumps(card | {"detector_fingerprint": "0123456789abcdef"}))
-    with pytest.raises(ValueError, match="trained on the embedding of detector 0123456789abcdef"):
-        make_policy("ddmp", "onnx", tmp_path)
+    for f in ("detector.pt", "ddm.pt"):  # the head's weights ship inside ddm.pt
+        shutil.copy(_require(f), tmp_path)
     blob = torch.load(tmp_path / "ddm.pt", weights_only=True)
     torch.save(blob | {"detector": "0123456789abcdef"}, tmp_path / "ddm.pt")
-    with pytest.raises(ValueError, match="but this zoo's detector is " + shipped):
+    with pytest.raises(ValueError, match="trained on the embedding of detector 0123456789abcdef"):
         make_policy("ddmp", "torch", tmp_path)
+    with pytest.raises(ValueError, match="trained on the embedding of detector 0123456789abcdef"):
+        export_pipeline("ddmp", tmp_path, tmp_path)
