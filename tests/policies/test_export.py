@@ -181,3 +181,26 @@ def test_onnx_file_picks_the_int8_graph_only_where_one_ships():
     assert onnx_file("student-tcn-pipeline", "onnx-int8") == "student-tcn-pipeline.onnx"
     with pytest.raises(ValueError, match="onnx runtime"):
         onnx_file("ddm", "torch")
+
+
+@pytest.mark.parametrize("wrong_every", [128, 1])
+def test_parity_sets_aside_a_few_argmax_ties_but_not_a_wrong_graph(wrong_every):
+    from policies.export import TIE_FRACTION, _parity
+
+    def reference(feed):
+        return [feed["x"] * 2.0]
+
+    def candidate(feed):  # differs on one sample in ``wrong_every``
+        out = feed["x"] * 2.0
+        out[::wrong_every] += 1.0
+        return [out]
+
+    args = ("toy", reference, candidate, ("y",), {"x": (3,)}, (1, 256), np.random.default_rng(0), "torch", 1e-5)
+    if wrong_every * TIE_FRACTION > 1:  # 3 of 257 samples: ties, for a graph with an argmax
+        diffs, _, ties = _parity(*args, ties_allowed=True)
+        assert ties == 3 and diffs["y"] < 1e-5
+        diffs, _, ties = _parity(*args, ties_allowed=False)  # no argmax: nothing set aside
+        assert ties == 0 and diffs["y"] == pytest.approx(1.0)
+    else:
+        with pytest.raises(ExportError, match="257 of 257 random samples differ"):
+            _parity(*args, ties_allowed=True)
