@@ -101,15 +101,41 @@ def test_vision_runtime_times_each_stage_of_its_tick():
     assert all(s["n"] == 4 and 0.0 < s["p50"] <= s["max"] for s in stages.values())  # first act is warm-up
 
 
+@pytest.fixture(scope="module")
+def rendered_frames():
+    """8 camera frames of a course (every 5th control step of the scripted controller) and their states.
+
+    Rendered, not noise: on noise images the detector's projectile confidences saturate and tie
+    across cells, where torch and onnxruntime may pick different boxes (policies.export.TIE_FRACTION).
+    """
+    from simbridge.world import PyBulletWorld
+
+    world = WorldConfig().with_projectiles(False)
+    sim = PyBulletWorld(world, RewardConfig.for_phase(2))
+    ctl = ScriptedController(world.airframe)
+    rng = np.random.default_rng(3)
+    frames, states = [], []
+    try:
+        c, y = layout_course(world, 1002)
+        sim.reset(rng, courses=(c[None], y[None]))
+        obs = sim.observe()
+        for k in range(40):
+            if k % 5 == 0:
+                frames.append(sim.render_frame().rgb)
+                states.append(np.asarray(obs[0, :13], np.float32))  # s_t: the first 13 values
+            obs, *_ = sim.step(ctl(obs), rng)
+    finally:
+        sim.close()
+    return frames, states
+
+
 @pytest.mark.parametrize("name", list(FLOORS))
-def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(name):
+def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(name, rendered_frames):
     """The runtimes' histories: the pipeline graph's ``past`` on onnx, the same module on torch."""
     from companion.runtime import make_policy
 
     _require("detector.onnx")
-    rng = np.random.default_rng(5)
-    frames = rng.integers(0, 255, (8, 120, 160, 3), dtype=np.uint8)
-    states = rng.normal(0.0, 0.5, (8, 13)).astype(np.float32)
+    frames, states = rendered_frames
     actions = {}
     for runtime in ("onnx", "torch"):
         policy = make_policy(name, runtime)
@@ -121,6 +147,8 @@ def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(n
         actions[runtime] = np.array(out)
     np.testing.assert_allclose(actions["onnx"], actions["torch"], atol=1e-4)
     assert np.abs(np.diff(actions["onnx"], axis=0)).max() > 1e-3  # it reacts to its inputs
+    # After reset() the history is this step repeated, as at a new runtime's first tick.
+    np.testing.assert_array_equal(actions["onnx"][5], make_policy(name, "onnx").act(states[5], None, frames[5]))
 
 
 def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refused(tmp_path):
