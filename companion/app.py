@@ -14,6 +14,14 @@ lockstep SITL it is the bridge rendering and sending the frame; on a drone, the 
 Python's garbage collector runs right after a command goes out, not inside a tick
 (:mod:`companion.gcpause`, ``gc_between_ticks``).
 
+Warm-up (``warm_before_tick``): right after answering the sample before a tick, the companion
+runs the policy once more on its last inputs and drops the result. A tick's inference is slower
+the longer the CPU was away from it (in SITL, the pipeline graph takes 1.0 ms after a gap of under
+5 ms and 1.5 ms after one of 10 ms; 0.72 ms back to back), and on a drone the camera's next frame
+is due at a known time, so the warm-up lands just before it. Should the tick's sample be waiting
+already when the warm-up ends, that tick's ``tick_ms`` counts the whole warm-up too (the sample may
+have waited that long), and ``warm_before_tick.late`` counts it.
+
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
 """
@@ -56,6 +64,10 @@ class Companion:
         self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
         self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
         self.frame_wait = TickTimer()  # waiting for the tick's camera frame to arrive (I/O, not compute)
+        self.warm = TickTimer()  # the warm-ups before ticks (cfg.warm_before_tick)
+        self.warm_late = 0  # warm-ups that ended with a message already waiting
+        self._warm_due = False
+        self._late_s = 0.0  # the last warm-up, when the tick's sample may have waited for it
         self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
         self._pk_act = self.encoder.packer("HIL_ACTUATOR_CONTROLS")
         self._pk_hb = self.encoder.packer("HEARTBEAT")
@@ -130,8 +142,10 @@ class Companion:
                 return self._last_answer
             self.samples += 1
             self.last_sample = r
+            self._warm_due = r.precedes_tick and self.cfg.warm_before_tick and hasattr(self.policy, "warm")
             if r.tick:
                 self._tick(r)
+            self._late_s = 0.0  # a late warm-up delays only the sample right after it
             self._last_answer = self._actuator(r.time_usec)
             return self._last_answer
         if isinstance(r, Episode):
@@ -188,7 +202,7 @@ class Companion:
             self.prev_action = a
             self.failsafe.clear()
         finally:
-            self.timer.add(time.perf_counter() - t0 - waited)
+            self.timer.add(time.perf_counter() - t0 - waited + self._late_s)
 
     def _fail(self, reason: str) -> None:
         self.failsafe.trigger(reason)
@@ -206,6 +220,17 @@ class Companion:
         armed = self.held is not None and not (self.failsafe.active and self.failsafe.mode == "cut")
         return self._pk_hb(*self._hb_static, self._mode_armed if armed else self._mode_disarmed, 0,
                            self._state_critical if self.failsafe.active else self._state_active, 3)
+
+    def _warm_up(self) -> None:
+        """Run the policy on its last inputs before a tick (module docstring, Warm-up)."""
+        self._warm_due = False
+        t0 = time.perf_counter()
+        self.policy.warm()
+        took = time.perf_counter() - t0
+        self.warm.add(took)
+        if self.link is not None and self.link.pending():
+            self.warm_late += 1
+            self._late_s = took
 
     def _recv(self, timeout_s: float) -> list[Any]:
         """The link's next messages; with ``spin_s`` it polls (busy) that long before it blocks."""
@@ -254,6 +279,8 @@ class Companion:
                     link.send(out)
                     if self.gc is not None:  # the other side works on what was sent: collect now
                         self.gc.collect()
+                    if self._warm_due:
+                        self._warm_up()
                 if self.run_ended and cfg.exit_on_run_end:
                     self.exit_reason = "run end"
                     return EXIT_OK
@@ -281,6 +308,8 @@ class Companion:
             "camera_frames": getattr(self.camera, "frames", 0),
             "messages_by_type": dict(self.decoder.counts), "cpus": list(self.cpus) if self.cpus else None,
             "gc_between_ticks": self.gc.stats() if self.gc is not None else None,
+            "warm_before_tick": {"runs": len(self.warm.durations), "late": self.warm_late,
+                                 "ms": self.warm.summary_ms()} if self.cfg.warm_before_tick else None,
         } | rss_mb()
 
 

@@ -43,6 +43,9 @@ class CompanionConfig(BaseModel):
     gc_between_ticks: bool = Field(True, description="run Python's garbage collector only right after a command "
                                    "goes out, never inside a control tick (startup objects frozen out of it); "
                                    "false: CPython collects wherever its thresholds are crossed")
+    warm_before_tick: bool = Field(True, description="right after answering the sample before a tick, run the "
+                                   "policy once on its last inputs (output discarded), so that the tick finds "
+                                   "its weights in the CPU caches; one more inference per tick")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(191, ge=0, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")

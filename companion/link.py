@@ -115,6 +115,11 @@ class Link:
     def fileno(self) -> int | None:
         return self._sock.fileno() if self._sock is not None else getattr(self.conn, "fd", None)
 
+    def pending(self) -> bool:
+        """Whether bytes wait on the live link right now (never for a recorded log)."""
+        fd = None if self.is_log else self.fileno()
+        return fd is not None and bool(select.select([fd], [], [], 0.0)[0])
+
     def recv(self, timeout: float) -> list[Any]:
         """Messages that arrive within ``timeout`` s (all already buffered ones first); [] on timeout.
 

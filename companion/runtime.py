@@ -3,6 +3,8 @@
 Every runtime implements the rollout interface the evaluator and the companion loop both use:
 ``privileged`` / ``needs_camera`` flags, ``reset()`` at an episode start, and
 ``act(state, privileged, frame) -> action`` once per control tick. Runtimes keep their own history.
+The shipped runtimes also have ``warm()``: the last tick's inference again, result dropped, which
+the companion runs just before a tick so that the tick finds the weights in the CPU caches.
 
 Backends: ``"onnx"`` imports only onnxruntime (no torch, no policies package) and is what a drone
 runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.models.INT8_ARTIFACTS`
@@ -117,14 +119,21 @@ class TeacherRuntime:
 
     def __init__(self, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> None:
         self.model = load_model("teacher", runtime, zoo, threads)
+        self._last: dict[str, np.ndarray] | None = None
 
     def reset(self) -> None:
         pass
 
+    def warm(self) -> None:
+        """Run the network once on the last tick's inputs, result dropped (the companion's warm-up)."""
+        if self._last is not None:
+            self.model(**self._last)
+
     def act(self, state: np.ndarray, privileged: np.ndarray | None, frame: Any | None) -> np.ndarray:
         if privileged is None:
             raise ValueError("the teacher needs the privileged vector (SITL ground truth)")
-        out = self.model(state=state[None], privileged=privileged[None])
+        self._last = {"state": state[None], "privileged": privileged[None]}
+        out = self.model(**self._last)
         return np.clip(out["action"][0], -1.0, 1.0)
 
 
@@ -163,11 +172,18 @@ class VisionRuntime:
         k = self.pipeline.history_len or 12
         self.past = np.zeros((1, k - 1, FEATURE_DIM), np.float32)
         self.fresh = _FRESH
+        self._last: dict[str, np.ndarray] | None = None
         # Per-stage compute of each act() (s): frame to tensor, then the graph.
         self.stages = {"image": TickTimer(), "pipeline": TickTimer()}
 
     def reset(self) -> None:
         self.fresh = _FRESH
+
+    def warm(self) -> None:
+        """Run the pipeline once on the last tick's inputs, result dropped (the companion's warm-up);
+        the history is left as it was."""
+        if self._last is not None:
+            self.pipeline(**self._last)
 
     def stage_ms(self) -> dict[str, dict[str, float | int]]:
         """p50/p99/max ms of each stage of act(): frame to tensor, the pipeline graph."""
@@ -180,7 +196,9 @@ class VisionRuntime:
         t0 = clock()
         image = image_tensor(frame)
         t1 = clock()
-        out = self.pipeline(image=image, state=np.asarray(state, np.float32)[None], past=self.past, fresh=self.fresh)
+        self._last = {"image": image, "state": np.asarray(state, np.float32)[None], "past": self.past,
+                      "fresh": self.fresh}
+        out = self.pipeline(**self._last)
         self.past, self.fresh = out["next_past"], _NOT_FRESH
         self.stages["image"].add(t1 - t0)
         self.stages["pipeline"].add(clock() - t1)

@@ -50,6 +50,7 @@ class Sample:
     tick: bool
     gyro_frd: tuple[float, float, float]
     accel_frd: tuple[float, float, float]
+    precedes_tick: bool = False  # the next sample is a tick
 
 
 @dataclass
@@ -95,7 +96,8 @@ class StateDecoder:
         if t == "HIL_SENSOR" or t == "HIGHRES_IMU":  # SITL / a flight controller's IMU (both FRD, SI)
             step = self.step_of(m.time_usec)
             s = Sample(m.time_usec, step, (step - self._start_step) % self.substeps == 0,
-                       (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc))
+                       (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc),
+                       (step + 1 - self._start_step) % self.substeps == 0)
             self.last_sample = s
             return s
         if t == "HIL_STATE_QUATERNION":

@@ -308,3 +308,62 @@ def test_spin_gives_up_after_its_budget_and_blocks_for_the_rest():
     comp = Companion(CompanionConfig(spin_s=0.01), policy=FakePolicy(), link=link)
     assert comp._recv(0.5) == []
     assert set(link.timeouts[:-1]) == {0.0} and link.timeouts[-1] == pytest.approx(0.49)
+
+
+class WarmPolicy(FakePolicy):
+    """Records when the companion warms it up (between which answers) and takes ``warm_s`` to do so."""
+
+    def __init__(self, warm_s=0.0):
+        super().__init__()
+        self.warm_s, self.warm_at = warm_s, []
+
+    def warm(self):
+        import time
+
+        self.warm_at.append(len(self.calls))
+        time.sleep(self.warm_s)
+
+
+class ListLink(SilentLink):
+    """Samples one by one; ``pending`` says whether the next is already waiting (``waiting``)."""
+
+    def __init__(self, msgs, waiting=False):
+        super().__init__(msgs)
+        self.waiting = waiting
+
+    def recv(self, timeout):
+        if not self.queue:
+            raise LinkClosed("end of the list")
+        return [self.queue.pop(0)]
+
+    def pending(self):
+        return self.waiting and bool(self.queue)
+
+
+def _flight(steps):
+    msgs = []
+    for step in range(steps):
+        msgs += _msgs(step, tick=step % 10 == 0, episode=step == 0)
+    return msgs
+
+
+@pytest.mark.parametrize("warm", [True, False])
+def test_the_policy_is_warmed_up_right_after_the_sample_before_each_tick(warm):
+    pol = WarmPolicy()
+    comp = Companion(CompanionConfig(warm_before_tick=warm), policy=pol, link=ListLink(_flight(31)))
+    comp.run()
+    assert len(pol.calls) == 4  # ticks at steps 0, 10, 20, 30
+    # after the answers to steps 9, 19 and 29: 1, 2 and 3 ticks flown by then
+    assert pol.warm_at == ([1, 2, 3] if warm else [])
+    st = comp.stats()["warm_before_tick"]
+    assert (st["runs"], st["late"]) == (3, 0) if warm else st is None
+
+
+def test_a_tick_whose_sample_waited_for_the_warm_up_counts_it():
+    on_time = Companion(CompanionConfig(), policy=WarmPolicy(0.02), link=ListLink(_flight(21)))
+    on_time.run()
+    late = Companion(CompanionConfig(), policy=WarmPolicy(0.02), link=ListLink(_flight(21), waiting=True))
+    late.run()
+    assert on_time.stats()["tick_ms"]["max"] < 20.0
+    assert late.warm_late == 2 and late.ticks == 3
+    assert sorted(late.timer.durations)[-2] >= 0.02  # the two ticks after a late warm-up

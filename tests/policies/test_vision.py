@@ -143,6 +143,8 @@ def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(n
         for i in range(8):
             if i == 5:
                 policy.reset()
+            if runtime == "onnx":
+                policy.warm()  # the companion's warm-up before a tick: no effect on what it flies
             out.append(policy.act(states[i], None, frames[i]))
         actions[runtime] = np.array(out)
     np.testing.assert_allclose(actions["onnx"], actions["torch"], atol=1e-4)
