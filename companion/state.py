@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from skywire.frames import frd_to_flu, matrix_enu_flu_of_ned_frd, matrix_to_rpy, ned_to_enu
+from skywire.frames import frd_to_flu, ned_to_enu, rpy_enu_flu_of_ned_frd
 
 log = logging.getLogger(__name__)
 
@@ -132,12 +132,10 @@ class StateDecoder:
         for name, (t, _) in (("attitude", self.attitude), ("velocity", self.velocity)):
             if sample.time_usec - t > max_age_usec:
                 return None, f"{name} estimate is {(sample.time_usec - t) / 1e3:.1f} ms old"
-        q_ned_frd_xyzw = np.array(self.attitude[1][1:] + self.attitude[1][:1], dtype=np.float64)
-        r_enu_flu = matrix_enu_flu_of_ned_frd(q_ned_frd_xyzw / np.linalg.norm(q_ned_frd_xyzw))
         s = np.empty(STATE_DIM)
         s[0:3] = ned_to_enu(np.asarray(self.velocity[1], dtype=np.float64))
         s[3:6] = frd_to_flu(np.asarray(sample.gyro_frd, dtype=np.float64))
-        s[6:9] = matrix_to_rpy(r_enu_flu)  # straight from the matrix: no quaternion round trip
+        s[6:9] = rpy_enu_flu_of_ned_frd(self.attitude[1])  # closed form, straight from the quaternion
         s[9:13] = prev_action
         return np.clip(s, STATE_LOW, STATE_HIGH).astype(np.float32), ""
 

@@ -76,3 +76,17 @@ def test_barometer_isa(alt):
 def test_mag_level_facing_north_points_north_and_down():
     q_north = F.rpy_to_quat(np.array([0.0, 0.0, np.pi / 2]))  # ENU yaw 90 = facing north
     np.testing.assert_allclose(F.mag_body_frd_gauss(q_north), F.MAG_FIELD_NED_GAUSS, atol=1e-12)
+
+
+def test_closed_form_rpy_of_a_mavlink_attitude_matches_the_matrix_path():
+    # Nose north, level (NED<-FRD identity) is ENU yaw +90 deg.
+    np.testing.assert_allclose(F.rpy_enu_flu_of_ned_frd((1.0, 0.0, 0.0, 0.0)), [0.0, 0.0, np.pi / 2], atol=1e-12)
+    rng = np.random.default_rng(3)
+    q_wxyz = rng.normal(size=(200, 4)) * rng.uniform(0.5, 2.0, (200, 1))  # any norm: it normalises
+    q_wxyz[:4] = [[np.cos(a / 2), 0.0, np.sin(a / 2), 0.0] for a in (np.pi / 2, -np.pi / 2, 1.5, -1.5)]  # pitch ±90°
+    q_xyzw = np.roll(q_wxyz, -1, axis=1) / np.linalg.norm(q_wxyz, axis=1, keepdims=True)
+    want = F.matrix_to_rpy(F.matrix_enu_flu_of_ned_frd(q_xyzw))
+    got = np.array([F.rpy_enu_flu_of_ned_frd(tuple(q)) for q in q_wxyz])
+    np.testing.assert_allclose(got[:, 1], want[:, 1], atol=1e-7)  # pitch: asin is flat at ±90°
+    ok = np.abs(np.abs(want[:, 1]) - np.pi / 2) > 1e-3  # roll and yaw: defined away from ±90° pitch
+    np.testing.assert_allclose(got[ok][:, [0, 2]], want[ok][:, [0, 2]], atol=1e-9)
