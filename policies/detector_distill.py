@@ -57,18 +57,12 @@ class DetectorDistillConfig(BaseModel):
     augment: bool = True
 
 
-def _maps(model: Detector, image: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    """Hidden maps and raw predictions per scale (the latter (B, classes, 5, h, w))."""
-    outs, hidden = model.heads(image, all_hidden=True)
-    return hidden, outs
-
-
 def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
     """The loss of the module docstring for one batch, and its parts."""
     with torch.no_grad():
-        t_hid, t_raw = _maps(source, image)
+        t_raw, t_hid = source.heads(image, all_hidden=True)  # raw predictions, hidden maps per scale
         t_box = decode(t_raw, image.shape[-2:])
-    s_hid, s_raw = _maps(student, image)
+    s_raw, s_hid = student.heads(image, all_hidden=True)
     s_box = decode(s_raw, image.shape[-2:])
     hidden = torch.zeros(())
     logits = torch.zeros(())

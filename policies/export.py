@@ -176,7 +176,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
     with _no_fused_attention():
         diffs, out_shapes, ties = _parity(name, lambda feed: _torch_outputs(module, feed, in_names),
                                           lambda feed: sess.run(list(out_names), feed), out_names, input_shapes,
-                                          (1, parity_batch), rng, "torch", tol, _has_argmax(onnx_path))
+                                          (1, parity_batch), rng, "torch", tol, _has_argmax(model.graph))
     max_diff = max(diffs.values())
     card = {
         "name": name,
@@ -217,10 +217,9 @@ def _session(path: Path) -> Any:
 TIE_FRACTION = 0.02
 
 
-def _has_argmax(path: Path) -> bool:
-    import onnx
-
-    return any(n.op_type in ("ArgMax", "ArgMin", "TopK") for n in onnx.load(str(path)).graph.node)
+def _has_argmax(graph: Any) -> bool:
+    """Whether an ONNX graph selects by an argmax (its outputs then jump at ties)."""
+    return any(n.op_type in ("ArgMax", "ArgMin", "TopK") for n in graph.node)
 
 
 def _parity(name: str, reference: Callable[[dict], list], candidate: Callable[[dict], list], out_names: tuple[str, ...],
@@ -427,9 +426,10 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
 
     A vision policy: its parts' graphs (the detector, the student or the DDM and its head, which
     the benchmark times one by one) and its pipeline, the one graph its runtimes fly."""
-    artifacts = {"teacher": ["teacher", "teacher-head"], "ddmp": ["detector", "ddm", "ddm-head"],
-                 "student-tcn": ["detector", "student-tcn"],
-                 "student-transformer": ["detector", "student-transformer"]}.get(policy, [policy])
+    if policy in VISION_POLICIES:
+        artifacts = list(PIPELINE_PARTS[pipeline_of(policy)])
+    else:
+        artifacts = ["teacher", "teacher-head"] if policy == "teacher" else [policy]
     cards = []
     for a in artifacts:
         cards.append(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
