@@ -20,7 +20,10 @@ the longer the CPU was away from it (in SITL, the pipeline graph takes 1.0 ms af
 5 ms and 1.5 ms after one of 10 ms; 0.72 ms back to back), and on a drone the camera's next frame
 is due at a known time, so the warm-up lands just before it. Should the tick's sample be waiting
 already when the warm-up ends, that tick's ``tick_ms`` counts the whole warm-up too (the sample may
-have waited that long), and ``warm_before_tick.late`` counts it.
+have waited that long), and ``warm_before_tick.late`` counts it. What waits then is read at once to
+tell: only a HIL_SENSOR makes it late. Other messages (in SITL the bridge's episode-end event,
+sent the moment physics ends an episode, well before the next episode's first sample) did not
+wait for anything that matters, and are handled as usual.
 
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
@@ -65,9 +68,10 @@ class Companion:
         self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
         self.frame_wait = TickTimer()  # waiting for the tick's camera frame to arrive (I/O, not compute)
         self.warm = TickTimer()  # the warm-ups before ticks (cfg.warm_before_tick)
-        self.warm_late = 0  # warm-ups that ended with a message already waiting
+        self.warm_late = 0  # warm-ups that ended with the tick's sample already waiting
         self._warm_due = False
         self._late_s = 0.0  # the last warm-up, when the tick's sample may have waited for it
+        self._early: list[Any] = []  # messages read right after a warm-up, handled next
         self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
         self._pk_act = self.encoder.packer("HIL_ACTUATOR_CONTROLS")
         self._pk_hb = self.encoder.packer("HEARTBEAT")
@@ -229,8 +233,10 @@ class Companion:
         took = time.perf_counter() - t0
         self.warm.add(took)
         if self.link is not None and self.link.pending():
-            self.warm_late += 1
-            self._late_s = took
+            self._early = self.link.recv(0.0)  # what waited: handled next, by the loop
+            if any(m.get_type() == "HIL_SENSOR" for m in self._early):
+                self.warm_late += 1
+                self._late_s = took
 
     def _recv(self, timeout_s: float) -> list[Any]:
         """The link's next messages; with ``spin_s`` it polls (busy) that long before it blocks."""
@@ -255,7 +261,7 @@ class Companion:
                 now = time.monotonic()
                 starved = now - last_imu > cfg.imu_timeout_s
                 wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
-                msgs = self._recv(min(wait, cfg.heartbeat_period_s))
+                msgs, self._early = self._early or self._recv(min(wait, cfg.heartbeat_period_s)), []
                 out = b"".join(self.handle(m) for m in msgs)
                 now = time.monotonic()
                 if self.samples != seen:

@@ -325,26 +325,34 @@ class WarmPolicy(FakePolicy):
 
 
 class ListLink(SilentLink):
-    """Samples one by one; ``pending`` says whether the next is already waiting (``waiting``)."""
+    """The bridge's messages step by step (one batch per recv); ``pending`` says whether the next
+    batch is already waiting (``waiting``)."""
 
-    def __init__(self, msgs, waiting=False):
-        super().__init__(msgs)
+    def __init__(self, batches, waiting=False):
+        super().__init__(batches)
         self.waiting = waiting
 
     def recv(self, timeout):
         if not self.queue:
             raise LinkClosed("end of the list")
-        return [self.queue.pop(0)]
+        return self.queue.pop(0)
 
     def pending(self):
         return self.waiting and bool(self.queue)
 
 
-def _flight(steps):
-    msgs = []
+def _flight(steps, episode_end_before=()):
+    """Per physics step, the bridge's batch; ticks every 10 steps. ``episode_end_before``: steps
+    preceded by a batch of their own holding only an episode-end event (the bridge sends it as
+    soon as physics ends an episode, and the next sample only after the world's reset)."""
+    d, enc = mv.dialect(), mv.Encoder(1, 1)
+    batches = []
     for step in range(steps):
-        msgs += _msgs(step, tick=step % 10 == 0, episode=step == 0)
-    return msgs
+        if step in episode_end_before:
+            data = enc.packer("SKYDODGE_EVENT")(step * 1_000_000 // 240, 1.0, 0, d.SKYDODGE_EVENT_EPISODE_END, 0, 1)
+            batches.append(d.MAVLink(None, 9, 9).parse_buffer(data))
+        batches.append(_msgs(step, tick=step % 10 == 0, episode=step == 0))
+    return batches
 
 
 @pytest.mark.parametrize("warm", [True, False])
@@ -367,3 +375,13 @@ def test_a_tick_whose_sample_waited_for_the_warm_up_counts_it():
     assert on_time.stats()["tick_ms"]["max"] < 20.0
     assert late.warm_late == 2 and late.ticks == 3
     assert sorted(late.timer.durations)[-2] >= 0.02  # the two ticks after a late warm-up
+
+
+def test_an_event_waiting_after_the_warm_up_is_handled_and_does_not_make_it_late():
+    pol = WarmPolicy(0.02)
+    comp = Companion(CompanionConfig(), policy=pol, link=ListLink(_flight(21, episode_end_before=(10,)),
+                                                                  waiting=True))
+    comp.run()
+    assert comp.events["episode_end"] == 1  # read right after the warm-up, then handled
+    assert comp.warm_late == 1 and comp.ticks == 3  # only the warm-up before step 20 met its sample waiting
+    assert sorted(comp.timer.durations)[-2] < 0.02 <= max(comp.timer.durations)
