@@ -23,7 +23,10 @@ already when the warm-up ends, that tick's ``tick_ms`` counts the whole warm-up 
 have waited that long), and ``warm_before_tick.late`` counts it. What waits then is read at once to
 tell: only a HIL_SENSOR makes it late. Other messages (in SITL the bridge's episode-end event,
 sent the moment physics ends an episode, well before the next episode's first sample) did not
-wait for anything that matters, and are handled as usual.
+wait for anything that matters, and are handled as usual. After a warm-up the companion polls the
+link (busy, ``spin_before_tick_s``, on machines of two cores or more) for the tick's sample instead of
+blocking: a core left idle for the few ms before the tick loses what the warm-up brought into its
+caches (in SITL, tick p50 ≈ 0.1 ms lower).
 
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
@@ -33,6 +36,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import time
 from collections import Counter
 from pathlib import Path
@@ -72,6 +76,9 @@ class Companion:
         self._warm_due = False
         self._late_s = 0.0  # the last warm-up, when the tick's sample may have waited for it
         self._early: list[Any] = []  # messages read right after a warm-up, handled next
+        self._warmed = False  # a warm-up just ran: the next wait is for the tick's sample (spin_before_tick_s)
+        # Busy-polling for the tick's sample pays only where the peer has a core of its own to work on.
+        self._spin_tick = cfg.spin_before_tick_s if (os.cpu_count() or 1) >= 2 else 0.0
         self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
         self._pk_act = self.encoder.packer("HIL_ACTUATOR_CONTROLS")
         self._pk_hb = self.encoder.packer("HEARTBEAT")
@@ -238,9 +245,9 @@ class Companion:
                 self.warm_late += 1
                 self._late_s = took
 
-    def _recv(self, timeout_s: float) -> list[Any]:
-        """The link's next messages; with ``spin_s`` it polls (busy) that long before it blocks."""
-        return mv.poll_then_wait(self.link.recv, timeout_s, self.cfg.spin_s)
+    def _recv(self, timeout_s: float, spin_s: float | None = None) -> list[Any]:
+        """The link's next messages; it polls (busy) ``spin_s`` (default: the config's) before it blocks."""
+        return mv.poll_then_wait(self.link.recv, timeout_s, self.cfg.spin_s if spin_s is None else spin_s)
 
     # --- the loop -------------------------------------------------------------------------------------------------
     def run(self) -> int:
@@ -261,7 +268,9 @@ class Companion:
                 now = time.monotonic()
                 starved = now - last_imu > cfg.imu_timeout_s
                 wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
-                msgs, self._early = self._early or self._recv(min(wait, cfg.heartbeat_period_s)), []
+                spin = max(cfg.spin_s, self._spin_tick) if self._warmed else cfg.spin_s
+                msgs, self._early = self._early or self._recv(min(wait, cfg.heartbeat_period_s), spin), []
+                self._warmed = False
                 out = b"".join(self.handle(m) for m in msgs)
                 now = time.monotonic()
                 if self.samples != seen:
@@ -287,6 +296,7 @@ class Companion:
                         self.gc.collect()
                     if self._warm_due:
                         self._warm_up()
+                        self._warmed = True
                 if self.run_ended and cfg.exit_on_run_end:
                     self.exit_reason = "run end"
                     return EXIT_OK

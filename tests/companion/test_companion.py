@@ -367,6 +367,36 @@ def test_the_policy_is_warmed_up_right_after_the_sample_before_each_tick(warm):
     assert (st["runs"], st["late"]) == (3, 0) if warm else st is None
 
 
+class TimeoutsLink(ListLink):
+    """A ListLink that records the timeout of every recv."""
+
+    def __init__(self, batches):
+        super().__init__(batches)
+        self.timeouts = []
+
+    def recv(self, timeout):
+        self.timeouts.append(timeout)
+        return super().recv(timeout)
+
+
+def _zero_timeouts(spin_before_tick_s, cores, monkeypatch):
+    """How many recv(0.0) a 31-step flight makes: a busy poll starts with one, a blocking wait does not."""
+    monkeypatch.setattr("companion.app.os.cpu_count", lambda: cores)
+    link = TimeoutsLink(_flight(31))
+    Companion(CompanionConfig(spin_before_tick_s=spin_before_tick_s), policy=WarmPolicy(), link=link).run()
+    return link.timeouts.count(0.0)
+
+
+def test_after_a_warm_up_the_wait_for_the_tick_polls_busy(monkeypatch):
+    # the three warm-ups (before steps 10, 20 and 30) each start a poll; the rest is the same
+    assert _zero_timeouts(0.02, 2, monkeypatch) == _zero_timeouts(0.0, 2, monkeypatch) + 3
+
+
+def test_no_busy_poll_before_the_tick_on_one_core(monkeypatch):
+    # the bridge would need the only core the companion spins on
+    assert _zero_timeouts(0.02, 1, monkeypatch) == _zero_timeouts(0.0, 1, monkeypatch)
+
+
 def test_a_tick_whose_sample_waited_for_the_warm_up_counts_it():
     on_time = Companion(CompanionConfig(), policy=WarmPolicy(0.02), link=ListLink(_flight(21)))
     on_time.run()
