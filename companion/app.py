@@ -23,10 +23,10 @@ already when the warm-up ends, that tick's ``tick_ms`` counts the whole warm-up 
 have waited that long), and ``warm_before_tick.late`` counts it. What waits then is read at once to
 tell: only a HIL_SENSOR makes it late. Other messages (in SITL the bridge's episode-end event,
 sent the moment physics ends an episode, well before the next episode's first sample) did not
-wait for anything that matters, and are handled as usual. After a warm-up the companion polls the
-link (busy, ``spin_before_tick_s``, on machines of two cores or more) for the tick's sample instead of
-blocking: a core left idle for the few ms before the tick loses what the warm-up brought into its
-caches (in SITL, tick p50 ≈ 0.1 ms lower).
+wait for anything that matters, and are handled as usual. Then the companion polls the link (busy,
+``spin_before_tick_s``, on machines of two cores or more) for the tick's sample instead of blocking:
+a core left idle for the few ms before the tick loses what the warm-up brought into its caches (in
+SITL, tick p50 ≈ 0.1 ms lower).
 
 :meth:`Companion.handle` is the whole decode -> decide -> encode path for one message, with no I/O
 of its own, so ``skydodge replay`` feeds a recorded .tlog through exactly the code that flew.
@@ -76,7 +76,7 @@ class Companion:
         self._warm_due = False
         self._late_s = 0.0  # the last warm-up, when the tick's sample may have waited for it
         self._early: list[Any] = []  # messages read right after a warm-up, handled next
-        self._warmed = False  # a warm-up just ran: the next wait is for the tick's sample (spin_before_tick_s)
+        self._tick_next = False  # the last sample preceded a tick: the next wait is for it (spin_before_tick_s)
         # Busy-polling for the tick's sample pays only where the peer has a core of its own to work on.
         self._spin_tick = cfg.spin_before_tick_s if (os.cpu_count() or 1) >= 2 else 0.0
         self.encoder = mv.Encoder(cfg.system_id, cfg.component_id, self.key)
@@ -153,6 +153,7 @@ class Companion:
                 return self._last_answer
             self.samples += 1
             self.last_sample = r
+            self._tick_next = r.precedes_tick
             self._warm_due = r.precedes_tick and self.cfg.warm_before_tick and hasattr(self.policy, "warm")
             if r.tick:
                 self._tick(r)
@@ -268,9 +269,9 @@ class Companion:
                 now = time.monotonic()
                 starved = now - last_imu > cfg.imu_timeout_s
                 wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
-                spin = max(cfg.spin_s, self._spin_tick) if self._warmed else cfg.spin_s
+                spin = max(cfg.spin_s, self._spin_tick) if self._tick_next else cfg.spin_s
                 msgs, self._early = self._early or self._recv(min(wait, cfg.heartbeat_period_s), spin), []
-                self._warmed = False
+                self._tick_next = False
                 out = b"".join(self.handle(m) for m in msgs)
                 now = time.monotonic()
                 if self.samples != seen:
@@ -296,7 +297,6 @@ class Companion:
                         self.gc.collect()
                     if self._warm_due:
                         self._warm_up()
-                        self._warmed = True
                 if self.run_ended and cfg.exit_on_run_end:
                     self.exit_reason = "run end"
                     return EXIT_OK

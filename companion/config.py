@@ -46,9 +46,10 @@ class CompanionConfig(BaseModel):
     warm_before_tick: bool = Field(True, description="right after answering the sample before a tick, run the "
                                    "policy once on its last inputs (output discarded), so that the tick finds "
                                    "its weights in the CPU caches; one more inference per tick")
-    spin_before_tick_s: float = Field(0.02, ge=0.0, le=1.0, description="after a warm-up, poll the link (busy) "
-                                      "up to this long for the tick's sample (at least spin_s): the core stays "
-                                      "awake through the last few ms before the tick; 0: spin_s alone")
+    spin_before_tick_s: float = Field(0.02, ge=0.0, le=1.0, description="after answering the sample before a "
+                                      "tick, poll the link (busy) up to this long for the tick's sample (at least "
+                                      "spin_s): the core stays awake through the last few ms before the tick (2+ "
+                                      "cores only); 0: spin_s alone")
     heartbeat_period_s: float = Field(1.0, gt=0.0)
     system_id: int = Field(1, ge=1, le=255)
     component_id: int = Field(191, ge=0, le=255, description="MAV_COMP_ID_ONBOARD_COMPUTER")
