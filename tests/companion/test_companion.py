@@ -397,6 +397,33 @@ def test_no_busy_poll_before_the_tick_on_one_core(monkeypatch):
     assert _zero_timeouts(0.02, 1, monkeypatch) == _zero_timeouts(0.0, 1, monkeypatch)
 
 
+class PollTimesLink(SilentLink):
+    """A SilentLink that notes when each busy poll (recv(0.0)) comes."""
+
+    def __init__(self, msgs):
+        super().__init__(msgs)
+        self.poll_times = []
+
+    def recv(self, timeout):
+        import time
+
+        if timeout == 0.0:
+            self.poll_times.append(time.perf_counter())
+        return super().recv(timeout)
+
+    def pending(self):
+        return False
+
+
+def test_a_silent_bridge_after_the_sample_before_a_tick_is_not_polled_for_long():
+    link = PollTimesLink([m for b in _flight(10) for m in b])  # ends on the sample before step 10's tick
+    comp = Companion(CompanionConfig(spin_before_tick_s=0.02, imu_timeout_s=0.1, link_timeout_s=0.4),
+                     policy=WarmPolicy(), link=link)
+    assert comp.run() == EXIT_LINK_LOST  # after 0.4 s of silence
+    polls = link.poll_times
+    assert len(polls) > 10 and polls[-1] - polls[0] < 0.1  # polled for its 20 ms, then blocked
+
+
 def test_a_tick_whose_sample_waited_for_the_warm_up_counts_it():
     on_time = Companion(CompanionConfig(), policy=WarmPolicy(0.02), link=ListLink(_flight(21)))
     on_time.run()
