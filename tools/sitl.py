@@ -269,7 +269,8 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
     graph; ``graph_ms_onnx`` times the tick policy's onnx graphs alone, back to back
     (:func:`graph_latency_ms`): the pipeline and, for comparison, its three parts. When the zoo has
     the int8 graphs, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS) and
-    ``graph_ms_onnx_int8`` times the int8 DDM and pipeline alone. ``pin`` flies every run with the bridge and
+    ``graph_ms_onnx_int8`` times the int8 DDM and pipeline alone. ``warm_ups_late``: per runtime, the
+    ticks whose sample waited for the companion's warm-up (their ``tick_ms`` counts it; null: no warm-up). ``pin`` flies every run with the bridge and
     the companion on separate cores (:func:`fly`); ``cpus`` says which the kernel gave each (null: unpinned).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
@@ -310,6 +311,8 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
         "realtime_factor_camera": rf("teacher_onnx_camera"),
         "realtime_factor_vision": rf("onnx") if vision else None,
         "tick_ms": {rt: {k: comp(rt)["tick_ms"].get(k) for k in ("p50", "p99")} for rt in tick_runtimes},
+        "tick_max_ms": {rt: comp(rt)["tick_ms"].get("max") for rt in tick_runtimes},
+        "warm_ups_late": {rt: (comp(rt).get("warm_before_tick") or {}).get("late") for rt in tick_runtimes},
         "frame_wait_ms": {rt: {k: comp(rt).get("frame_wait_ms", {}).get(k) for k in ("p50", "p99")}
                           for rt in tick_runtimes},
         "tick_policy": tick_policy,

@@ -110,6 +110,7 @@ def test_bench_sitl_json(teacher_zoo):
     for rt in ("torch", "onnx"):
         assert data["tick_ms"][rt]["p50"] > 0 and data["tick_ms"][rt]["p99"] >= data["tick_ms"][rt]["p50"]
         assert data["companion_rss_mb"][rt] > 0
+        assert data["tick_max_ms"][rt] >= data["tick_ms"][rt]["p99"] and data["warm_ups_late"][rt] >= 0
     assert data["tick_policy"] == "teacher" and 0 < data["graph_ms_onnx"]["teacher"]["p50"] < 100
     split = sitl_split()
     assert data["cpus"] == ({"bridge": list(split[0]), "companion": list(split[1])} if split else
