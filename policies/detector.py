@@ -23,7 +23,9 @@ Classes, two designs (``Detector(classes=...)``):
   (a linear map of it added before the hidden ReLU), so a cell can tell whether a bigger gate is
   in view, which a receptive field of a few dozen pixels can not. With ``fpn=True`` the stride-16 and
   stride-8 maps also get the coarser map above them (a 1×1 conv, nearest upsampling, added: a
-  feature pyramid's top-down path), so the small, far gates' cells see what surrounds them.
+  feature pyramid's top-down path), so the small, far gates' cells see what surrounds them. With
+  ``p2=True`` a fourth head works at stride 4 (30×40 cells, on the second block's map, which the
+  top-down path reaches too with ``fpn``) for the boxes of up to 12 px: far gates and projectiles.
 
 Either way the output classes are gate_current, gate_next, projectile, gate_other
 (:data:`simbridge.camera.CLASS_NAMES`).
@@ -52,8 +54,16 @@ NET_CLASSES = {"visual": ("gate", "projectile"),
 WIDTHS = (16, 32, 48, 64, 96)  # channels of the five conv blocks (the trained detector's, detector-source)
 HIDDEN = 27
 STRIDES = (8, 16, 32)
+STRIDES_P2 = (4,) + STRIDES  # with the stride-4 head (Detector(p2=True))
 IMAGE_HW = (120, 160)
-FEATURE_HW = tuple((-(-IMAGE_HW[0] // s), -(-IMAGE_HW[1] // s)) for s in STRIDES)  # (15, 20), (8, 10), (4, 5)
+
+
+def feature_hw(stride: int) -> tuple[int, int]:
+    """The (h, w) of a head's map at ``stride`` on the 120×160 frame: (30, 40) at 4 ... (4, 5) at 32."""
+    return -(-IMAGE_HW[0] // stride), -(-IMAGE_HW[1] // stride)
+
+
+FEATURE_HW = tuple(feature_hw(s) for s in STRIDES)  # (15, 20), (8, 10), (4, 5)
 LOG_SIZE_MAX = 2.5  # box side <= e^2.5 strides: 2.4 frame widths at stride 32; keeps outputs O(1)
 TIE_BREAK = 1e-6
 EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
@@ -73,18 +83,20 @@ class Detector(nn.Module):
 
     ``classes``: ``"visual"`` (gate, projectile; current and next by height) or ``"ranked"`` (the
     network names current, next and other gates); ``context``: the heads see the frame's mean feature;
-    ``fpn``: a top-down path brings each coarser map to the finer one below it.
+    ``fpn``: a top-down path brings each coarser map to the finer one below it; ``p2``: a fourth head
+    at stride 4 (``strides``: the heads' strides, finest first).
     """
 
     def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False,
-                 widths: tuple[int, ...] = WIDTHS) -> None:
+                 widths: tuple[int, ...] = WIDTHS, p2: bool = False) -> None:
         super().__init__()
         if classes not in NET_CLASSES:
             raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
         widths = tuple(int(w) for w in widths)
         if len(widths) != len(WIDTHS) or min(widths) < 1:
             raise ValueError(f"widths: {len(WIDTHS)} positive channel counts, one per conv block, got {widths}")
-        self.classes, self.context, self.fpn, self.widths = classes, context, fpn, widths
+        self.classes, self.context, self.fpn, self.widths, self.p2 = classes, context, fpn, widths, p2
+        self.strides = STRIDES_P2 if p2 else STRIDES
         self.embeds_as: str | None = None  # distilled: the fingerprint of the detector whose embedding it makes
         self.n_classes = len(NET_CLASSES[classes])
         w1, w2, w8, w16, w32 = widths
@@ -94,26 +106,31 @@ class Detector(nn.Module):
         self.c4 = _conv(w8, w16, 2)  # stride 16
         self.c5 = nn.Sequential(_conv(w16, w32, 2), _conv(w32, w32, 1))  # stride 32
         self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
-                                     for c in (w8, w16, w32)])
-        self.ctx = nn.ModuleList([nn.Linear(w32, HIDDEN) for _ in STRIDES]) if context else None
-        self.top_down = nn.ModuleList([nn.Conv2d(w32, w16, 1), nn.Conv2d(w16, w8, 1)]) if fpn else None
-        self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in STRIDES])
+                                     for c in ((w2,) if p2 else ()) + (w8, w16, w32)])
+        self.ctx = nn.ModuleList([nn.Linear(w32, HIDDEN) for _ in self.strides]) if context else None
+        top_down = [nn.Conv2d(w32, w16, 1), nn.Conv2d(w16, w8, 1)] + ([nn.Conv2d(w8, w2, 1)] if p2 else [])
+        self.top_down = nn.ModuleList(top_down) if fpn else None
+        self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in self.strides])
+        self.embed_scale = self.strides.index(16)  # the head whose hidden maps the embedding pools
         # A fixed pooling window (the stride-16 map is 8 x 10): the same sums as an adaptive pool, and
         # its export does not need the map's size (which a top-down path's resize leaves unknown).
-        self.pool = nn.AvgPool2d(tuple(n // p for n, p in zip(FEATURE_HW[1], EMBED_POOL)))
+        self.pool = nn.AvgPool2d(tuple(n // p for n, p in zip(feature_hw(16), EMBED_POOL)))
 
     def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
         """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps (the
         embedding's), or with ``all_hidden`` the list of every scale's."""
-        f8 = self.c3(self.c2(self.c1(image)))
+        f4 = self.c2(self.c1(image))
+        f8 = self.c3(f4)
         f16 = self.c4(f8)
         f32 = self.c5(f16)
         if self.top_down is not None:
-            f16 = f16 + nn.functional.interpolate(self.top_down[0](f32), size=FEATURE_HW[1], mode="nearest")
-            f8 = f8 + nn.functional.interpolate(self.top_down[1](f16), size=FEATURE_HW[0], mode="nearest")
+            f16 = f16 + nn.functional.interpolate(self.top_down[0](f32), size=feature_hw(16), mode="nearest")
+            f8 = f8 + nn.functional.interpolate(self.top_down[1](f16), size=feature_hw(8), mode="nearest")
+            if self.p2:
+                f4 = f4 + nn.functional.interpolate(self.top_down[2](f8), size=feature_hw(4), mode="nearest")
         frame = f32.mean(dim=(2, 3)) if self.ctx is not None else None
         outs, hidden = [], []
-        for i, f in enumerate((f8, f16, f32)):
+        for i, f in enumerate(((f4,) if self.p2 else ()) + (f8, f16, f32)):
             conv, relu = self.hidden[i]
             pre = conv(f)
             if frame is not None:
@@ -122,11 +139,11 @@ class Detector(nn.Module):
             p = self.pred[i](h)
             outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))
             hidden.append(h)
-        return outs, hidden if all_hidden else hidden[1]
+        return outs, hidden if all_hidden else hidden[self.embed_scale]
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         outs, hid16 = self.heads(image)
-        boxes = decode(outs, image.shape[-2:])
+        boxes = decode(outs, image.shape[-2:], self.strides)
         pooled = torch.flatten(self.pool(hid16), 1)
         pooled = pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6)
         return boxes, torch.cat([pooled, geometry(boxes, self.classes)], dim=1)
@@ -159,15 +176,18 @@ def cell_grid(h: int, w: int, device: torch.device | None = None) -> tuple[torch
     return xs, ys
 
 
-def decode(outs: list[torch.Tensor], image_hw) -> torch.Tensor:  # noqa: ANN001 - torch.Size or tuple
-    """Per-cell boxes of all scales, (B, cells, classes, 5) with (conf, cx, cy, w, h) in image fractions.
+def decode(outs: list[torch.Tensor], image_hw, strides: tuple[int, ...] = STRIDES) -> torch.Tensor:  # noqa: ANN001
+    """Per-cell boxes of all scales, (B, cells, classes, 5) with (conf, cx, cy, w, h) in image fractions;
+    ``strides``: the scales' (the detector's ``strides``; ``image_hw`` a torch.Size or a tuple).
 
-    Cells run scale by scale (stride 8 first), row-major within a scale. All scales are decoded in one
+    Cells run scale by scale (the finest first), row-major within a scale. All scales are decoded in one
     pass over their concatenated cells, so the exported graph holds one set of ops, not one per scale.
     """
     dev = outs[0].device
     grid, stride = [], []
-    for p, s in zip(outs, STRIDES):
+    if len(outs) != len(strides):
+        raise ValueError(f"{len(outs)} scales of predictions for {len(strides)} strides {strides}")
+    for p, s in zip(outs, strides):
         xs, ys = cell_grid(p.shape[3], p.shape[4], dev)
         grid.append(torch.stack([xs.flatten(), ys.flatten()]))
         stride.append(torch.full((p.shape[3] * p.shape[4],), float(s), device=dev))

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
+from policies.detector import GEOMETRY_DIM, Detector, decode, fingerprint
 from policies.detector_train import (
     evaluate_map,
     fit_on_frames,
@@ -38,7 +38,6 @@ from policies.detector_train import (
 )
 
 SLOTS = ("gate_current", "gate_next", "projectile_1", "projectile_2")  # the geometry's (conf, cx, cy, w, h) slots
-EMBED_SCALE = STRIDES.index(16)  # the hidden maps the embedding pools
 
 
 class DetectorDistillConfig(BaseModel):
@@ -61,16 +60,16 @@ def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tu
     """The loss of the module docstring for one batch, and its parts."""
     with torch.no_grad():
         t_raw, t_hid = source.heads(image, all_hidden=True)  # raw predictions, hidden maps per scale
-        t_box = decode(t_raw, image.shape[-2:])
+        t_box = decode(t_raw, image.shape[-2:], source.strides)
     s_raw, s_hid = student.heads(image, all_hidden=True)
-    s_box = decode(s_raw, image.shape[-2:])
+    s_box = decode(s_raw, image.shape[-2:], student.strides)
     hidden = torch.zeros(())
     logits = torch.zeros(())
     cells = torch.zeros(())
     for i, (sh, th, sr, tr) in enumerate(zip(s_hid, t_hid, s_raw, t_raw)):
         t_conf = torch.sigmoid(tr[:, :, 0])  # (B, classes, h, w)
         cell_w = 1.0 + 20.0 * t_conf.amax(dim=1, keepdim=True)
-        hidden = hidden + (4.0 if i == EMBED_SCALE else 1.0) * torch.mean(cell_w * (sh - th) ** 2)
+        hidden = hidden + (4.0 if i == source.embed_scale else 1.0) * torch.mean(cell_w * (sh - th) ** 2)
         logits = logits + torch.mean(t_conf.clamp(min=0.02) * (sr[:, :, 0] - tr[:, :, 0]) ** 2)
         # Each cell's box in its own stride's units (offsets after the sigmoid, log sizes): a few pixels
         # off is a large error for a small box, which image-fraction errors hide.
@@ -127,7 +126,7 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     source = build_exportable("detector", blob).eval()
     for p in source.parameters():
         p.requires_grad_(False)
-    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths)
+    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths, p2=source.p2)
     student.pred.load_state_dict(source.pred.state_dict())  # the same box read-out of the same hidden maps
     for p in student.pred.parameters():
         p.requires_grad_(False)
@@ -150,7 +149,8 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
               "map50": evaluate_map(student, data["images"][val], data["boxes"][val], classes),
               "map50_source": evaluate_map(source, data["images"][val], data["boxes"][val], classes),
               "history": history}
-    design = {"classes": source.classes, "context": source.context, "fpn": source.fpn, "widths": list(cfg.widths)}
+    design = {"classes": source.classes, "context": source.context, "fpn": source.fpn, "widths": list(cfg.widths)} | (
+        {"p2": True} if source.p2 else {})
     torch.save({"kind": "detector", "state_dict": student.state_dict(), "model": design,
                 "embeds_as": fingerprint(source), "train_config": train_cfg,
                 "distill_config": cfg.model_dump(mode="json"),

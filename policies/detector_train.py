@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.detector import GATE, MIN_CONF, NET_CLASSES, PROJECTILE, STRIDES, Detector, decode
+from policies.detector import GATE, MIN_CONF, NET_CLASSES, PROJECTILE, STRIDES, STRIDES_P2, Detector, decode
 from simbridge.camera import CLASS_NAMES
 
 # Label classes (simbridge.camera.CLASS_NAMES) -> the network's classes, per design (policies.detector).
@@ -28,6 +28,7 @@ GATE_LABELS = tuple(CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", 
 
 log = logging.getLogger(__name__)
 SIZE_SPLITS_PX = (24.0, 64.0)  # max box side up to these goes to the stride-8 / stride-16 head, larger: 32
+SIZE_SPLITS_PX_P2 = (12.0,) + SIZE_SPLITS_PX  # with the stride-4 head: up to 12 px there
 
 
 class DetectorTrainConfig(BaseModel):
@@ -48,6 +49,7 @@ class DetectorTrainConfig(BaseModel):
                                                  "projectile (policies.detector)")
     context: bool = Field(False, description="the heads see the frame's mean stride-32 feature")
     fpn: bool = Field(False, description="a top-down path adds each coarser feature map to the finer one")
+    p2: bool = Field(False, description="a fourth head at stride 4 for the boxes of up to 12 px (policies.detector)")
     labels: Literal["progress", "visible"] = Field(
         "progress", description="which gates are current and next: by course progress, as rendered, or the "
                                 "first and second gates in view (see relabel_visible)")
@@ -85,13 +87,17 @@ def split_frames(n: int, val_fraction: float, rng: np.random.Generator) -> tuple
 
 
 def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int],
-                  design: str = "visual") -> list[np.ndarray]:
+                  design: str = "visual", strides: tuple[int, ...] = STRIDES) -> list[np.ndarray]:
     """Per scale (N, C, 5, h, w) targets: [objectness, tx, ty, log w, log h] (tx/ty in sigmoid space);
-    C: the network classes of ``design`` (:data:`policies.detector.NET_CLASSES`)."""
+    C: the network classes of ``design`` (:data:`policies.detector.NET_CLASSES`); ``strides``: the
+    detector's (with the stride-4 head, :data:`SIZE_SPLITS_PX_P2` assigns the boxes)."""
+    if strides not in (STRIDES, STRIDES_P2):
+        raise ValueError(f"strides must be {STRIDES} or {STRIDES_P2}, got {strides}")
+    splits = SIZE_SPLITS_PX_P2 if strides == STRIDES_P2 else SIZE_SPLITS_PX
     to_net = TO_NET_CLASS[design]
     n = boxes.shape[0]
     out = []
-    for stride in STRIDES:
+    for stride in strides:
         gh, gw = -(-hw[0] // stride), -(-hw[1] // stride)
         out.append(np.zeros((n, len(NET_CLASSES[design]), 5, gh, gw), np.float32))
     for i in range(n):
@@ -102,8 +108,8 @@ def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int],
             x0, y0, x1, y1 = b
             w, h = max(x1 - x0, 1.0), max(y1 - y0, 1.0)
             cx, cy = (x0 + x1) / 2, (y0 + y1) / 2
-            s = int(np.searchsorted(SIZE_SPLITS_PX, max(w, h)))
-            stride, t = STRIDES[s], out[s]
+            s = int(np.searchsorted(splits, max(w, h)))
+            stride, t = strides[s], out[s]
             gh, gw = t.shape[3], t.shape[4]
             gx, gy = cx / stride, cy / stride
             j, k = min(int(gx), gw - 1), min(int(gy), gh - 1)
@@ -189,8 +195,8 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     hw = data["images"].shape[1:3]
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
-    targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes)
-    model = Detector(cfg.classes, cfg.context, cfg.fpn)
+    model = Detector(cfg.classes, cfg.context, cfg.fpn, p2=cfg.p2)
+    targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes, model.strides)
     t0 = time.time()
 
     def batch_loss(img: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
@@ -202,7 +208,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
-    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn}
+    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
     torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
                 "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
@@ -309,7 +315,7 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
     with torch.inference_mode():
         for s in range(0, len(images), batch):
             outs, _ = model.heads(to_tensor(images[s:s + batch]))
-            cells = decode(outs, hw).numpy()  # (B, cells, C, 5)
+            cells = decode(outs, hw, model.strides).numpy()  # (B, cells, C, 5)
             for per in cells:
                 dets = []
                 for c in net_classes:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.detector import GATE, NET_CLASSES, PROJECTILE, Detector, geometry
+from policies.detector import GATE, NET_CLASSES, PROJECTILE, Detector, decode, geometry
 from policies.detector_train import (
     average_precision,
     boxes_px,
@@ -197,11 +197,40 @@ def test_ranked_detector_names_its_gates_and_sees_the_frame(fpn):
         Detector("colour")
 
 
-@pytest.mark.parametrize("classes,context,fpn", [("visual", False, False), ("ranked", True, True)])
-def test_detector_exports_with_parity(tmp_path, classes, context, fpn):
+def test_the_stride_4_head_takes_the_smallest_boxes_and_leaves_the_embedding_its_scale():
     torch.manual_seed(0)
-    card = export_module(Detector(classes, context, fpn).eval(), "detector", tmp_path, {"image": (3, 120, 160)},
-                         parity_batch=4)
+    det = Detector("ranked", context=True, fpn=True, p2=True).eval()
+    img = torch.rand(2, 3, 120, 160)
+    outs, hid16 = det.heads(img)
+    assert [o.shape[3:] for o in outs] == [(30, 40), (15, 20), (8, 10), (4, 5)] and hid16.shape[2:] == (8, 10)
+    boxes, emb = det(img)
+    assert boxes.shape == (2, 1200 + 300 + 80 + 20, 4, 5) and emb.shape == (2, 128)
+    with pytest.raises(ValueError, match="4 scales of predictions for 3 strides"):
+        decode(outs, (120, 160))  # the default strides are the three-head detector's
+    with torch.no_grad():  # the top-down path reaches the stride-4 map: a change in a corner moves the far corner
+        img2 = img.clone()
+        img2[:, :, :20, :20] = 0.0
+        far = det.heads(img)[0][0][:, :, :, -1, -1] - det.heads(img2)[0][0][:, :, :, -1, -1]
+    assert far.abs().max() > 0
+    # A 10-px box goes to the stride-4 head, a 20-px one to stride 8, as without it to stride 8 both.
+    b = np.array([[[40.0, 40.0, 50.0, 50.0], [100.0, 60.0, 120.0, 80.0]]], np.float32)
+    c = np.array([[CLASS_NAMES.index("gate_next"), CLASS_NAMES.index("gate_other")]], np.int8)
+    t4, t8, t16, t32 = build_targets(b, c, (120, 160), "ranked", det.strides)
+    ranked = NET_CLASSES["ranked"]
+    assert t4[0, ranked.index("gate_next"), 0].sum() >= 1 and t4[0, ranked.index("gate_other"), 0].sum() == 0
+    assert t8[0, ranked.index("gate_other"), 0].sum() >= 1 and t8[0, ranked.index("gate_next"), 0].sum() == 0
+    plain = build_targets(b, c, (120, 160), "ranked")
+    assert len(plain) == 3 and plain[0][0, :, 0].sum() == t4[0, :, 0].sum() + t8[0, :, 0].sum()
+    with pytest.raises(ValueError, match="strides"):
+        build_targets(b, c, (120, 160), "ranked", (8, 16))
+
+
+@pytest.mark.parametrize("classes,context,fpn,p2", [("visual", False, False, False), ("ranked", True, True, False),
+                                                    ("ranked", True, True, True)])
+def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2):
+    torch.manual_seed(0)
+    card = export_module(Detector(classes, context, fpn, p2=p2).eval(), "detector", tmp_path,
+                         {"image": (3, 120, 160)}, parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
 
