@@ -83,3 +83,15 @@ notes: |
   what is left. It is the detector for the next retraining of the vision chain, whose policy data
   keep every step's frame (`store_frames`) so a later detector can re-embed them (`skydodge dataset
   reembed`) instead of flying them again.
+
+  A head at stride 4 for the boxes of up to 12 px (`--set p2=true`, 2026-12-16) does not get there.
+  On the 16,000 frames of `skydodge dataset detector --frames 16000 --seed 0`, 30 epochs each
+  (`skydodge train detector --data DIR --epochs 30 --set classes=ranked --set context=true --set
+  fpn=true --set labels=visible --set iou_objectness=true [--set p2=true]`, 864 against 1,026 s),
+  scored with `skydodge bench detector --zoo DIR --data DIR --json` on the held-out split, without
+  it / with it: current gate 0.963 / 0.970, next 0.788 / 0.729, projectile 0.937 / 0.952, other
+  gates 0.238 / 0.263. A confident box of some gate class covers 92.4 / 93.0 % of the next gates
+  (`found_by_any_gate_box`) and 50.5 / 62.6 % of the other gates: the finer head finds
+  the small, far gates better, but names the next gate worse (likely: its shallow map cannot tell the next
+  gate from the ones after it). On these frames the naming costs more than the finding: 92 % found
+  against 0.79 AP. torch 2.3 against 2.8 ms per frame.
