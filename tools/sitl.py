@@ -270,8 +270,9 @@ def bench_sitl(seconds: float = 30.0, zoo: str | Path | None = None, pin: bool =
     (:func:`graph_latency_ms`): the pipeline and, for comparison, its three parts. When the zoo has
     the int8 graphs, the DDMP flies once more on ``onnx-int8`` (its tick, stages, RSS) and
     ``graph_ms_onnx_int8`` times the int8 DDM and pipeline alone. ``warm_ups_late``: per runtime, the
-    ticks whose sample waited for the companion's warm-up (their ``tick_ms`` counts it; null: no warm-up). ``pin`` flies every run with the bridge and
-    the companion on separate cores (:func:`fly`); ``cpus`` says which the kernel gave each (null: unpinned).
+    ticks whose sample waited for the companion's warm-up (their ``tick_ms`` counts it; null: no
+    warm-up). ``pin`` flies every run with the bridge and the companion on separate cores
+    (:func:`fly`); ``cpus`` says which the kernel gave each (null: unpinned).
     """
     with tempfile.TemporaryDirectory(prefix="skydodge-bench-") as tmp:
         z, weights = _bench_zoo(zoo, Path(tmp))
