@@ -63,7 +63,6 @@ def feature_hw(stride: int) -> tuple[int, int]:
     return -(-IMAGE_HW[0] // stride), -(-IMAGE_HW[1] // stride)
 
 
-FEATURE_HW = tuple(feature_hw(s) for s in STRIDES)  # (15, 20), (8, 10), (4, 5)
 LOG_SIZE_MAX = 2.5  # box side <= e^2.5 strides: 2.4 frame widths at stride 32; keeps outputs O(1)
 TIE_BREAK = 1e-6
 EMBED_POOL = (2, 2)  # must divide the stride-16 map (8 x 10) for ONNX export
