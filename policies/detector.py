@@ -26,9 +26,6 @@ Classes, two designs (``Detector(classes=...)``):
   feature pyramid's top-down path), so the small, far gates' cells see what surrounds them. With
   ``p2=True`` a fourth head works at stride 4 (30×40 cells, on the second block's map, which the
   top-down path reaches too with ``fpn``) for the boxes of up to 12 px: far gates and projectiles.
-  With ``layout=True`` every cell's head also sees the whole stride-32 map (a linear map of it, not
-  only its mean) and the cell's place in the frame (its normalised coordinates), both added before
-  the hidden ReLU, so a cell can tell where it sits relative to the other gates in view.
 
 Either way the output classes are gate_current, gate_next, projectile, gate_other
 (:data:`simbridge.camera.CLASS_NAMES`).
@@ -86,12 +83,11 @@ class Detector(nn.Module):
     ``classes``: ``"visual"`` (gate, projectile; current and next by height) or ``"ranked"`` (the
     network names current, next and other gates); ``context``: the heads see the frame's mean feature;
     ``fpn``: a top-down path brings each coarser map to the finer one below it; ``p2``: a fourth head
-    at stride 4 (``strides``: the heads' strides, finest first); ``layout``: the heads see the whole
-    coarse map and where their cell is.
+    at stride 4 (``strides``: the heads' strides, finest first).
     """
 
     def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False,
-                 widths: tuple[int, ...] = WIDTHS, p2: bool = False, layout: bool = False) -> None:
+                 widths: tuple[int, ...] = WIDTHS, p2: bool = False) -> None:
         super().__init__()
         if classes not in NET_CLASSES:
             raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
@@ -100,7 +96,6 @@ class Detector(nn.Module):
             raise ValueError(f"widths: {len(WIDTHS)} positive channel counts, one per conv block, got {widths}")
         self.classes, self.context, self.fpn, self.widths, self.p2 = classes, context, fpn, widths, p2
         self.strides = STRIDES_P2 if p2 else STRIDES
-        self.layout = layout
         self.embeds_as: str | None = None  # distilled: the fingerprint of the detector whose embedding it makes
         self.n_classes = len(NET_CLASSES[classes])
         w1, w2, w8, w16, w32 = widths
@@ -112,14 +107,6 @@ class Detector(nn.Module):
         self.hidden = nn.ModuleList([nn.Sequential(nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
                                      for c in ((w2,) if p2 else ()) + (w8, w16, w32)])
         self.ctx = nn.ModuleList([nn.Linear(w32, HIDDEN) for _ in self.strides]) if context else None
-        # layout: every cell sees the whole coarse map (not only its mean) and where it is in the frame
-        n32 = w32 * feature_hw(32)[0] * feature_hw(32)[1]
-        self.lay = nn.ModuleList([nn.Linear(n32, HIDDEN) for _ in self.strides]) if layout else None
-        self.where = nn.ModuleList([nn.Conv2d(2, HIDDEN, 1, bias=False) for _ in self.strides]) if layout else None
-        for i, s in enumerate(self.strides):
-            h, w = feature_hw(s)
-            ys, xs = torch.meshgrid(torch.linspace(-1, 1, h), torch.linspace(-1, 1, w), indexing="ij")
-            self.register_buffer(f"coords{i}", torch.stack([xs, ys])[None], persistent=False)
         top_down = [nn.Conv2d(w32, w16, 1), nn.Conv2d(w16, w8, 1)] + ([nn.Conv2d(w8, w2, 1)] if p2 else [])
         self.top_down = nn.ModuleList(top_down) if fpn else None
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in self.strides])
@@ -147,9 +134,6 @@ class Detector(nn.Module):
             pre = conv(f)
             if frame is not None:
                 pre = pre + self.ctx[i](frame)[:, :, None, None]
-            if self.lay is not None:
-                pre = pre + self.lay[i](torch.flatten(f32, 1))[:, :, None, None] + self.where[i](
-                    getattr(self, f"coords{i}"))
             h = relu(pre)
             p = self.pred[i](h)
             outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))

@@ -126,8 +126,7 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     source = build_exportable("detector", blob).eval()
     for p in source.parameters():
         p.requires_grad_(False)
-    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths, p2=source.p2,
-                       layout=source.layout)
+    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths, p2=source.p2)
     student.pred.load_state_dict(source.pred.state_dict())  # the same box read-out of the same hidden maps
     for p in student.pred.parameters():
         p.requires_grad_(False)
@@ -151,7 +150,7 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
               "map50_source": evaluate_map(source, data["images"][val], data["boxes"][val], classes),
               "history": history}
     design = {"classes": source.classes, "context": source.context, "fpn": source.fpn, "widths": list(cfg.widths)} | (
-        {"p2": True} if source.p2 else {}) | ({"layout": True} if source.layout else {})
+        {"p2": True} if source.p2 else {})
     torch.save({"kind": "detector", "state_dict": student.state_dict(), "model": design,
                 "embeds_as": fingerprint(source), "train_config": train_cfg,
                 "distill_config": cfg.model_dump(mode="json"),

@@ -49,7 +49,6 @@ class DetectorTrainConfig(BaseModel):
                                                  "projectile (policies.detector)")
     context: bool = Field(False, description="the heads see the frame's mean stride-32 feature")
     fpn: bool = Field(False, description="a top-down path adds each coarser feature map to the finer one")
-    layout: bool = Field(False, description="every head sees the whole stride-32 map and its cell's place in the frame")
     p2: bool = Field(False, description="a fourth head at stride 4 for the boxes of up to 12 px (policies.detector)")
     labels: Literal["progress", "visible"] = Field(
         "progress", description="which gates are current and next: by course progress, as rendered, or the "
@@ -196,7 +195,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     hw = data["images"].shape[1:3]
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
-    model = Detector(cfg.classes, cfg.context, cfg.fpn, p2=cfg.p2, layout=cfg.layout)
+    model = Detector(cfg.classes, cfg.context, cfg.fpn, p2=cfg.p2)
     targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes, model.strides)
     t0 = time.time()
 
@@ -209,8 +208,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
-    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {}) | (
-        {"layout": True} if cfg.layout else {})
+    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
     torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
                 "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)

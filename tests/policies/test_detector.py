@@ -225,33 +225,11 @@ def test_the_stride_4_head_takes_the_smallest_boxes_and_leaves_the_embedding_its
         build_targets(b, c, (120, 160), "ranked", (8, 16))
 
 
-def test_the_layout_lets_a_cell_see_where_it_is_and_the_whole_coarse_map():
+@pytest.mark.parametrize("classes,context,fpn,p2", [("visual", False, False, False), ("ranked", True, True, False),
+                                                    ("ranked", True, True, True)])
+def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2):
     torch.manual_seed(0)
-    det = Detector("ranked", layout=True).eval()
-    with torch.no_grad():
-        for lay in det.lay:  # the coarse map's share off: only the cell's place is left
-            lay.weight.zero_()
-        flat = torch.full((1, 3, 120, 160), 0.5)  # the same pixels everywhere: a plain detector's cells agree
-        raw8 = det.heads(flat)[0][0][0, :, :, 4:11, 4:16]  # cells away from the zero padding's reach
-        assert (raw8 - raw8[:, :, :1, :1]).abs().max() > 1e-4  # these differ by where they are
-        plain = Detector("ranked").eval()
-        p8 = plain.heads(flat)[0][0][0, :, :, 4:11, 4:16]
-        assert (p8 - p8[:, :, :1, :1]).abs().max() < 1e-5
-    det = Detector("ranked", layout=True).eval()
-    with torch.no_grad():  # a change in one corner reaches the far corner through the whole map
-        img = torch.rand(1, 3, 120, 160)
-        img2 = img.clone()
-        img2[:, :, :20, :20] = 0.0
-        assert (det.heads(img)[0][0][..., -1, -1] - det.heads(img2)[0][0][..., -1, -1]).abs().max() > 0
-
-
-@pytest.mark.parametrize("classes,context,fpn,p2,layout", [("visual", False, False, False, False),
-                                                           ("ranked", True, True, False, False),
-                                                           ("ranked", True, True, True, False),
-                                                           ("ranked", True, True, False, True)])
-def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2, layout):
-    torch.manual_seed(0)
-    card = export_module(Detector(classes, context, fpn, p2=p2, layout=layout).eval(), "detector", tmp_path,
+    card = export_module(Detector(classes, context, fpn, p2=p2).eval(), "detector", tmp_path,
                          {"image": (3, 120, 160)}, parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
