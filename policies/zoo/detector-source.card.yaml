@@ -95,3 +95,8 @@ notes: |
   the small, far gates better, but names the next gate worse (likely: its shallow map cannot tell the next
   gate from the ones after it). On these frames the naming costs more than the finding: 92 % found
   against 0.79 AP. torch 2.3 against 2.8 ms per frame.
+
+  A layout context for the naming (every head sees the whole stride-32 map and its cell's place in
+  the frame; git 9214a82, reverted) is no answer either: 30 epochs as above, held out, seed 0 / seed 1
+  (each seed its own split), without / with it: current gate 0.963 / 0.964 and 0.963 / 0.838, next
+  0.788 / 0.809 and 0.766 / 0.755, projectile 0.937 / 0.943 and 0.961 / 0.947 (840-880 s each).
