@@ -76,7 +76,6 @@ class Companion:
         self._warm_due = False
         self._late_s = 0.0  # the last warm-up, when the tick's sample may have waited for it
         self._early: list[Any] = []  # messages read right after a warm-up, handled next
-        self._tick_next = False  # the last sample preceded a tick: waits are for the tick's (spin_before_tick_s)
         # Busy-polling for the tick's sample pays only where the peer has a core of its own to work on.
         self._spin_tick = cfg.spin_before_tick_s if (os.cpu_count() or 1) >= 2 else 0.0
         self._spin_until = 0.0  # perf_counter time the poll for the tick's sample gives up
@@ -154,7 +153,6 @@ class Companion:
                 return self._last_answer
             self.samples += 1
             self.last_sample = r
-            self._tick_next = r.precedes_tick
             if r.precedes_tick:  # the loop polls for the tick's sample until then (spin_before_tick_s)
                 self._spin_until = time.perf_counter() + self._spin_tick
             self._warm_due = r.precedes_tick and self.cfg.warm_before_tick and hasattr(self.policy, "warm")
@@ -272,7 +270,8 @@ class Companion:
                 now = time.monotonic()
                 starved = now - last_imu > cfg.imu_timeout_s
                 wait = cfg.failsafe_period_s if starved else max(0.0, min(last_imu + cfg.imu_timeout_s, next_hb) - now)
-                spin = max(cfg.spin_s, self._spin_until - time.perf_counter()) if self._tick_next else cfg.spin_s
+                tick_next = self.last_sample is not None and self.last_sample.precedes_tick  # waits are for a tick's
+                spin = max(cfg.spin_s, self._spin_until - time.perf_counter()) if tick_next else cfg.spin_s
                 msgs, self._early = self._early or self._recv(min(wait, cfg.heartbeat_period_s), spin), []
                 out = b"".join(self.handle(m) for m in msgs)
                 now = time.monotonic()

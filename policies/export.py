@@ -430,14 +430,16 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
         artifacts = list(PIPELINE_PARTS[pipeline_of(policy)])
     else:
         artifacts = ["teacher", "teacher-head"] if policy == "teacher" else [policy]
-    cards = []
+    cards: list[dict[str, Any]] = []
+
+    def add(card: dict[str, Any]) -> None:  # a float graph's card, then its int8 graph's if it has one
+        cards.append(card)
+        if card["name"] in INT8_ARTIFACTS:
+            shapes = {i["name"]: tuple(i["shape"][1:]) for i in card["inputs"]}
+            cards.append(quantize_int8(card["name"], out_dir, shapes))
+
     for a in artifacts:
-        cards.append(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
-        if a in INT8_ARTIFACTS:
-            cards.append(quantize_int8(a, out_dir, {i["name"]: tuple(i["shape"][1:]) for i in cards[-1]["inputs"]}))
+        add(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
     if policy in VISION_POLICIES:
-        cards.append(export_pipeline(policy, zoo, out_dir, tol))
-        if pipeline_of(policy) in INT8_ARTIFACTS:
-            cards.append(quantize_int8(pipeline_of(policy), out_dir,
-                                       {i["name"]: tuple(i["shape"][1:]) for i in cards[-1]["inputs"]}))
+        add(export_pipeline(policy, zoo, out_dir, tol))
     return cards

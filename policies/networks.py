@@ -293,14 +293,14 @@ def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> Vision
     """
     from policies.detector import fingerprint
 
-    model_name = _pipeline_model(policy)
-    det = build_exportable("detector", detector_blob)
+    detector_name, model_name, *head_name = PIPELINE_PARTS[pipeline_of(policy)]  # the DDMP's head: ddm-head
+    det = build_exportable(detector_name, detector_blob)
     trained_on, made = model_blob.get("detector"), fingerprint(det)
     if trained_on and trained_on != made:
         raise ValueError(f"{policy} was trained on the embedding of detector {trained_on}, but this zoo's detector "
                          f"is {made}: ship the detector it was trained with")
     model = build_exportable(model_name, model_blob)
-    head = build_exportable("ddm-head", model_blob) if policy == "ddmp" else None
+    head = build_exportable(head_name[0], model_blob) if head_name else None
     return VisionPipeline(det, model, head).eval()
 
 
