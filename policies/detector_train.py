@@ -15,9 +15,19 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from policies.detector import GATE, MIN_CONF, NET_CLASSES, PROJECTILE, STRIDES, STRIDES_P2, Detector, decode
+from policies.detector import (
+    GATE,
+    MIN_CONF,
+    NET_CLASSES,
+    PROJECTILE,
+    STRIDES,
+    STRIDES_P2,
+    WIDTHS,
+    Detector,
+    decode,
+)
 from simbridge.camera import CLASS_NAMES
 
 # Label classes (simbridge.camera.CLASS_NAMES) -> the network's classes, per design (policies.detector).
@@ -42,6 +52,8 @@ class DetectorTrainConfig(BaseModel):
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     augment: bool = True
+    mirror: bool = Field(False, description="mirror half of each batch left to right, labels with it (the course "
+                         "and the camera are symmetric, so a mirrored frame is as plausible a view)")
     iou_objectness: bool = Field(False, description="objectness target at a positive cell = its box's GIoU "
                                                      "with the ground truth, clamped at 0 (YOLOv5), instead of 1")
     classes: Literal["visual", "ranked"] = Field("visual", description="network classes: gate + projectile "
@@ -50,6 +62,8 @@ class DetectorTrainConfig(BaseModel):
     context: bool = Field(False, description="the heads see the frame's mean stride-32 feature")
     fpn: bool = Field(False, description="a top-down path adds each coarser feature map to the finer one")
     p2: bool = Field(False, description="a fourth head at stride 4 for the boxes of up to 12 px (policies.detector)")
+    widths: tuple[PositiveInt, PositiveInt, PositiveInt, PositiveInt, PositiveInt] = Field(
+        WIDTHS, description="channels of the five conv blocks (strides 2, 4, 8, 16, 32)")
     labels: Literal["progress", "visible"] = Field(
         "progress", description="which gates are current and next: by course progress, as rendered, or the "
                                 "first and second gates in view (see relabel_visible)")
@@ -180,6 +194,16 @@ def augment(img: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return (img * gain + bias + noise).clamp(0.0, 1.0)
 
 
+def mirror_targets(targets: torch.Tensor) -> torch.Tensor:
+    """The targets (N, C, 5, h, w) of :func:`build_targets` for the frames mirrored left to right: the
+    cells' columns reversed and, at the positive cells, the x offset mirrored within its cell (its
+    sigmoid-space value e -> 1 - e); width and height stay."""
+    out = targets.flip(-1).clone()
+    pos = out[:, :, 0] > 0
+    out[:, :, 1] = torch.where(pos, 1.0 - out[:, :, 1], out[:, :, 1])
+    return out
+
+
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
 
@@ -195,20 +219,28 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     hw = data["images"].shape[1:3]
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
-    model = Detector(cfg.classes, cfg.context, cfg.fpn, p2=cfg.p2)
+    model = Detector(cfg.classes, cfg.context, cfg.fpn, widths=cfg.widths, p2=cfg.p2)
     targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes, model.strides)
     t0 = time.time()
 
+    flip_gen = torch.Generator().manual_seed(cfg.seed + 1)
+
     def batch_loss(img: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        tgt = [torch.from_numpy(t[idx]) for t in targets]
+        if cfg.mirror:  # half the frames mirrored left to right, their targets with them
+            m = torch.rand(len(idx), generator=flip_gen) < 0.5
+            img = torch.where(m[:, None, None, None], img.flip(-1), img)
+            tgt = [torch.where(m[:, None, None, None, None], mirror_targets(t), t) for t in tgt]
         outs, _ = model.heads(img)
-        return detector_loss(outs, [torch.from_numpy(t[idx]) for t in targets], cfg.iou_objectness)
+        return detector_loss(outs, tgt, cfg.iou_objectness)
 
     history = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
     model.eval()
     metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
               "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
-    design = {"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
+    design = ({"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
+              | ({"widths": list(cfg.widths)} if cfg.widths != WIDTHS else {}))
     torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
                 "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
@@ -274,16 +306,49 @@ def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return inter / np.maximum(area, 1e-9)
 
 
-def nms(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.5) -> np.ndarray:
+def nms(boxes: np.ndarray, scores: np.ndarray, iou: float = 0.5, centre_iou: float | None = None) -> np.ndarray:
+    """Greedy non-maximum suppression: indices of the kept boxes (k, 4), most confident first. A box goes
+    when it overlaps a kept one at IoU >= ``iou``, or with ``centre_iou`` also when its centre lies inside
+    a kept box that it overlaps at IoU >= ``centre_iou`` (two neighbouring cells' boxes of one 15-px gate,
+    a few pixels apart, overlap at less than 0.5 but share the gate's middle)."""
     order = np.argsort(-scores)
     keep = []
     while order.size:
         i = order[0]
         keep.append(i)
-        if order.size == 1:
+        rest = order[1:]
+        if not rest.size:
             break
-        order = order[1:][_iou(boxes[i], boxes[order[1:]]) < iou]
+        others = boxes[rest]
+        overlap = _iou(boxes[i], others)
+        gone = overlap >= iou
+        if centre_iou is not None:
+            cx, cy = (others[:, 0] + others[:, 2]) / 2, (others[:, 1] + others[:, 3]) / 2
+            inside = (cx > boxes[i, 0]) & (cx < boxes[i, 2]) & (cy > boxes[i, 1]) & (cy < boxes[i, 3])
+            gone |= inside & (overlap >= centre_iou)
+        order = rest[~gone]
     return np.array(keep, dtype=np.int64)
+
+
+# detections(refine=True): suppression by centres too, then weighted fusion (chosen on the held-out split
+# of a ranked detector among 5 settings, and checked on frames of another seed: bench detector's map50_refined)
+REFINE_CENTRE_IOU = 0.1
+REFINE_FUSE_IOU = 0.3
+
+
+def fuse(boxes: np.ndarray, scores: np.ndarray, keep: np.ndarray, iou: float = 0.3,
+         power: float = 4.0) -> np.ndarray:
+    """Refine each kept box (after :func:`nms`) to the mean of all the boxes (k, 4) that overlap it at
+    IoU > ``iou``, itself included, weighted by score ** ``power``: a small gate is predicted by a few
+    neighbouring cells, each a pixel or two off, and their consensus sits closer than the most
+    confident one alone (weighted box fusion). Returns the refined boxes (len(keep), 4)."""
+    out = np.empty((len(keep), 4), boxes.dtype)
+    for n, k in enumerate(keep):
+        near = _iou(boxes[k], boxes) > iou
+        near[k] = True
+        w = scores[near].astype(np.float64) ** power
+        out[n] = (boxes[near] * w[:, None]).sum(axis=0) / max(w.sum(), 1e-12)
+    return out
 
 
 def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -300,8 +365,10 @@ def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.nda
 
 
 def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128,
-               candidates: int | None = None) -> list[list[tuple]]:
-    """Per image, (label class, score, box_px) after NMS per network class.
+               candidates: int | None = None, refine: bool = False) -> list[list[tuple]]:
+    """Per image, (label class, score, box_px) after NMS per network class. With ``refine``, the NMS
+    also suppresses by centres (``REFINE_CENTRE_IOU``) and each kept box becomes the :func:`fuse` of its
+    class's boxes that overlap it (``REFINE_FUSE_IOU``); its score stays its own.
 
     The ``"ranked"`` design names its gates itself. The ``"visual"`` one's gates are labelled by height
     rank (detector.py); ``candidates``: rank only that many of the most confident gates, as the
@@ -324,7 +391,9 @@ def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: i
                     if not m.any():
                         continue
                     bx, height = boxes_px(per[m, c], hw)
-                    keep = nms(bx, sc[m])
+                    keep = nms(bx, sc[m], centre_iou=REFINE_CENTRE_IOU if refine else None)
+                    if refine:
+                        bx[keep] = fuse(bx, sc[m], keep, REFINE_FUSE_IOU)
                     if ranked or c == PROJECTILE:
                         label = CLASS_NAMES.index(NET_CLASSES["ranked"][c] if ranked else "projectile")
                         dets += [(label, float(sc[m][k]), bx[k]) for k in keep]
@@ -382,6 +451,36 @@ def found_by_any_gate(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
                 hit[int(c)][1] += 1
                 hit[int(c)][0] += bool(found) and float(max(_iou(b, np.asarray(found)))) >= iou_thr
     return {CLASS_NAMES[c]: (k / n if n else None) for c, (k, n) in hit.items()}
+
+
+SIDE_BUCKETS_PX = (12.0, 24.0, 64.0)  # found_by_side: boxes by their longest side, up to these (px) and beyond
+
+
+def found_by_side(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarray,
+                  sides_px: tuple[float, ...] = SIDE_BUCKETS_PX, iou_thr: float = 0.5) -> dict[str, dict]:
+    """Per gate label class and size (the ground-truth box's longest side, in ``sides_px`` buckets): how
+    many boxes, the share that a confident (> ``MIN_CONF``) detection of their own class covers at IoU
+    >= ``iou_thr`` (``named``), and the share that one of any gate class covers (``any_gate``). Where
+    ``any_gate`` is high and ``named`` low, the gates of that size are found and misnamed; where both
+    are low, they are missed or placed too loosely for the IoU."""
+    gate_ids = [CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]
+    edges = [0.0, *sides_px, np.inf]
+    names = [f"{a:g}-{b:g}" for a, b in zip(edges[:-1], edges[1:])]
+    tally = {c: np.zeros((len(names), 3), np.int64) for c in gate_ids}  # n, named, any gate
+    for d, bx, cl in zip(dets, boxes, classes):
+        confident = [(c, b) for c, s, b in d if c in gate_ids and s > MIN_CONF]
+        for b, c in zip(bx, cl):
+            if int(c) not in tally:
+                continue
+            k = int(np.searchsorted(sides_px, max(b[2] - b[0], b[3] - b[1]), side="right"))
+            iou = _iou(b, np.asarray([db for _, db in confident])) if confident else np.zeros(0)
+            named = [i for i, (dc, _) in enumerate(confident) if dc == int(c)]
+            tally[int(c)][k] += [1, bool(named) and float(iou[named].max()) >= iou_thr,
+                                 bool(confident) and float(iou.max()) >= iou_thr]
+    return {CLASS_NAMES[c]: {name: {"n": int(n), "named": round(h / n, 4) if n else None,
+                                    "any_gate": round(a / n, 4) if n else None}
+                             for name, (n, h, a) in zip(names, t)}
+            for c, t in tally.items()}
 
 
 def next_without_current(classes: np.ndarray) -> int:

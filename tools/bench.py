@@ -76,7 +76,11 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     confident, as the embedding's geometry does (:func:`policies.detector.geometry`); a "ranked"
     detector names its gates itself, so the two agree. ``diagnostics``: the share of each gate
     class's boxes that some confident gate box finds whatever its name (found but misnamed vs
-    missed), and the frames whose labels the view can not tell (a next gate, no current one:
+    missed), the same by box size (``found_by_side_px``: :func:`policies.detector_train.found_by_side`),
+    the gates' AP at IoU 0.3 (``map30``: how much of the AP@0.5 is lost to loose boxes), the AP@0.5 with
+    the boxes refined (``map50_refined``: suppression by centres, then weighted fusion,
+    :func:`policies.detector_train.detections`), and the
+    frames whose labels the view can not tell (a next gate, no current one:
     :func:`policies.detector_train.next_without_current`). Latency: one 160×120 frame, batch 1, 1
     thread, ``n`` calls after a warm-up: the torch module (decode and geometry included) and, when
     the zoo has it, ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
@@ -87,10 +91,13 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     from companion.telemetry import call_latency_ms
     from policies.detector import GATE_CANDIDATES
     from policies.detector_train import (
+        GATE_LABELS,
         DetectorTrainConfig,
+        average_precision,
         detections,
         evaluate_map,
         found_by_any_gate,
+        found_by_side,
         load_frames,
         next_without_current,
         relabel_visible,
@@ -120,6 +127,11 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         dets = detections(model, frames[0])
         map50 = evaluate_map(model, *frames, dets=dets)
         diagnostics = {"found_by_any_gate_box": _rounded(found_by_any_gate(dets, *frames[1:])),
+                       "found_by_side_px": found_by_side(dets, *frames[1:]),
+                       "map30": _rounded({CLASS_NAMES[c]: average_precision(dets, *frames[1:], c, iou_thr=0.3)
+                                          for c in GATE_LABELS}),
+                       "map50_refined": _rounded(evaluate_map(model, *frames,
+                                                              dets=detections(model, frames[0], refine=True))),
                        "frames_next_without_current": next_without_current(frames[2])}
         as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
         image = to_tensor(data["images"][idx[:1]])

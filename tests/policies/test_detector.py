@@ -12,6 +12,7 @@ from policies.detector_train import (
     detections,
     detector_loss,
     found_by_any_gate,
+    found_by_side,
     next_without_current,
     relabel_visible,
 )
@@ -246,3 +247,65 @@ def test_fingerprint_names_the_weights_and_same_detector_refuses_a_mix():
     assert same_detector({"old.npz": None}) is None
     with pytest.raises(ValueError, match="embeddings of different detectors: x.npz"):
         same_detector({"x.npz": fingerprint(a), "y.npz": fingerprint(b)})
+
+
+def test_found_by_side_buckets_boxes_by_their_longest_side_and_tells_named_from_found():
+    cur, nxt = (CLASS_NAMES.index(n) for n in ("gate_current", "gate_next"))
+    # A 40-px current gate found and named; a 10-px next gate found but named current; a 30 x 8 px next gate
+    # (longest side 30) found as next; a 12-px next gate (on the edge of the first bucket) missed.
+    gt = np.array([[[0, 0, 40, 40], [60, 60, 70, 70], [80, 10, 110, 18], [120, 100, 132, 112]]], np.float32)
+    cls = np.array([[cur, nxt, nxt, nxt]], np.int8)
+    dets = [[(cur, 0.9, gt[0, 0]), (cur, 0.8, gt[0, 1]), (nxt, 0.7, gt[0, 2]), (nxt, 0.1, gt[0, 3])]]
+    res = found_by_side(dets, gt, cls)
+    assert set(res) == {"gate_current", "gate_next", "gate_other"}
+    assert res["gate_current"]["24-64"] == {"n": 1, "named": 1.0, "any_gate": 1.0}
+    assert res["gate_next"]["0-12"] == {"n": 1, "named": 0.0, "any_gate": 1.0}
+    assert res["gate_next"]["12-24"] == {"n": 1, "named": 0.0, "any_gate": 0.0}  # only an unconfident box
+    assert res["gate_next"]["24-64"] == {"n": 1, "named": 1.0, "any_gate": 1.0}
+    assert res["gate_other"]["64-inf"] == {"n": 0, "named": None, "any_gate": None}
+
+
+def test_fuse_moves_a_kept_box_to_the_weighted_mean_of_its_overlapping_neighbours():
+    from policies.detector_train import fuse, nms
+
+    boxes = np.array([[10, 10, 20, 20], [12, 10, 22, 20], [60, 60, 70, 70]], np.float32)
+    scores = np.array([0.9, 0.3, 0.5], np.float32)
+    keep = nms(boxes, scores)  # the two overlapping boxes have IoU 0.67: only the first is kept
+    assert list(keep) == [0, 2]
+    out = fuse(boxes, scores, keep, iou=0.3, power=1.0)
+    # the first box moves a quarter of the way (0.3 / 1.2) towards its neighbour; the lone box stays
+    np.testing.assert_allclose(out[0], [10.5, 10, 20.5, 20], atol=1e-5)
+    np.testing.assert_allclose(out[1], boxes[2])
+    # power 4: the confident box dominates (weights 0.6561 : 0.0081)
+    np.testing.assert_allclose(fuse(boxes, scores, keep[:1], power=4.0)[0, 0], 10 + 2 * 0.0081 / 0.6642, atol=1e-4)
+
+
+def test_nms_by_centres_suppresses_a_shifted_duplicate_that_plain_nms_keeps():
+    from policies.detector_train import _iou, nms
+
+    # Two boxes of one 12-px gate, 5 px apart (IoU 0.41), and a box of another gate beside it whose
+    # centre lies outside the first (it stays either way).
+    boxes = np.array([[10, 10, 22, 22], [15, 10, 27, 22], [24, 10, 36, 22]], np.float32)
+    scores = np.array([0.9, 0.6, 0.5], np.float32)
+    assert 0.1 < _iou(boxes[0], boxes[1:2])[0] < 0.5
+    assert list(nms(boxes, scores)) == [0, 1, 2]
+    assert list(nms(boxes, scores, centre_iou=0.1)) == [0, 2]
+    assert list(nms(boxes, scores, centre_iou=0.6)) == [0, 1, 2]  # too little overlap for that bound
+
+
+def test_mirrored_targets_are_the_targets_of_the_mirrored_boxes():
+    from policies.detector_train import mirror_targets
+
+    hw, w = (120, 160), 160
+    # boxes of all three scales' sizes, centres off the cells' halves (where the neighbour cell is a tie)
+    boxes = np.array([[[13.3, 20.1, 29.0, 33.7], [70.2, 40.6, 107.9, 90.3], [3.1, 5.2, 9.9, 14.4],
+                       [100.7, 2.0, 159.0, 119.0]]], np.float32)
+    classes = np.array([[0, 1, 2, 3]], np.int8)
+    mirrored = boxes.copy()
+    mirrored[..., 0], mirrored[..., 2] = w - boxes[..., 2], w - boxes[..., 0]
+    for design in ("visual", "ranked"):
+        direct = build_targets(mirrored, classes, hw, design)
+        flipped = [mirror_targets(torch.from_numpy(t)) for t in build_targets(boxes, classes, hw, design)]
+        for a, b in zip(direct, flipped):
+            assert (a[:, :, 0] > 0).any()  # every scale has a box here
+            np.testing.assert_allclose(b.numpy(), a, atol=1e-5)  # float32 mirrored coordinates

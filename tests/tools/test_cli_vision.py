@@ -77,13 +77,21 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert set(found) == {"gate_current", "gate_next", "gate_other"}
     assert all(v is None or 0.0 <= v <= 1.0 for v in found.values())
     assert 0 <= bench["diagnostics"]["frames_next_without_current"] <= 6
+    by_side = bench["diagnostics"]["found_by_side_px"]["gate_current"]
+    assert list(by_side) == ["0-12", "12-24", "24-64", "64-inf"]
+    assert sum(b["n"] for b in by_side.values()) == bench["objects"]["gate_current"]
+    assert set(bench["diagnostics"]["map30"]) == {"gate_current", "gate_next", "gate_other"}
+    assert set(bench["diagnostics"]["map50_refined"]) == set(bench["map50"])
     assert bench["labels"] == "progress"
-    # The other design: the network names the gates, sees the whole frame, learns in-view labels.
+    # The other design: the network names the gates, sees the whole frame, learns in-view labels; narrower,
+    # half of each batch mirrored.
     r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out",
                                   str(tmp_path / "z" / "detector.pt"), "--epochs", "1", "--set", "batch_size=4",
                                   "--set", "classes=ranked", "--set", "context=true", "--set", "labels=visible",
-                                  "--no-progress"])
+                                  "--set", "widths=[8,8,16,16,24]", "--set", "mirror=true", "--no-progress"])
     assert r.exit_code == 0, r.output
+    narrow = build_exportable("detector", torch.load(tmp_path / "z" / "detector.pt", weights_only=True))
+    assert narrow.widths == (8, 8, 16, 16, 24) and narrow.c5[1][0].out_channels == 24
     r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
                                   "--all-frames", "--json"])
     assert r.exit_code == 0, r.output
