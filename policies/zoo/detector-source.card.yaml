@@ -100,3 +100,35 @@ notes: |
   the frame; git 9214a82, reverted) is no answer either: 30 epochs as above, held out, seed 0 / seed 1
   (each seed its own split), without / with it: current gate 0.963 / 0.964 and 0.963 / 0.838, next
   0.788 / 0.809 and 0.766 / 0.755, projectile 0.937 / 0.943 and 0.961 / 0.947 (840-880 s each).
+
+  What the next gate still loses (2026-12-16, third session). `skydodge bench detector` now also
+  reports `found_by_side_px` (per gate class and box size, the share a confident box of its own class
+  covers, and one of any gate class), `map30` (AP at IoU 0.3) and `map50_refined` (the boxes of
+  `detections(refine=True)`: an NMS that also drops a box whose centre lies inside a kept one it
+  overlaps at IoU >= 0.1, then each kept box fused with its class's boxes that overlap it at IoU >
+  0.3, weighted by score^4; those settings were the best of five tried on the held-out split, then
+  checked on 2,000 frames of seed 7 that no detector saw, `skydodge dataset detector --frames 2000
+  --seed 7` and `bench detector --all-frames`). All four detectors below: 30 epochs on the 16,000
+  frames with ranked + context + fpn, `labels=visible`, `iou_objectness`, and what the row adds;
+  held out / seed 7, current gate, next gate, projectile:
+
+  - as above (845 s): 0.963 / 0.788 / 0.937, 0.967 / 0.780 / 0.938; refined 0.965 / 0.837 / 0.942,
+    0.972 / 0.856 / 0.947. Next gate: AP 0.861 at IoU 0.3; a confident next box covers 69 % of the
+    139 held-out next gates under 12 px, 95.5 % of the 560 of 12-24 px and 93 % of the 59 larger.
+    Its confident next boxes (by hand): 686 right, 721 more on a next gate but a few pixels off
+    (IoU 0.1-0.5) or doubled, and of the 744 confident ones that overlap a next gate without matching
+    it, 726 come from the stride-8 head: neighbouring cells' boxes of one small gate that the plain
+    NMS at 0.5 lets through and that outrank the right one.
+  - `--set widths=[16,32,64,96,128]` (997 s; torch 2.6 against 2.3 ms per frame): 0.973 / 0.771 /
+    0.939, 0.973 / 0.791 / 0.941; refined 0.973 / 0.812 / 0.949, 0.973 / 0.851 / 0.956. More channels
+    do not find or place the small gates better.
+  - `--set p2=true` (1,114 s, the first epochs beside benchmark runs): 0.970 / 0.729 / 0.952, 0.968 /
+    0.748 / 0.964; refined 0.969 / 0.805 / 0.951, 0.972 / 0.810 / 0.963.
+  - `--set mirror=true` (half of each batch mirrored left to right, 964 s): 0.965 / 0.806 / 0.918,
+    0.968 / 0.807 / 0.922; refined 0.965 / 0.854 / 0.926, 0.970 / 0.850 / 0.942. Better next-gate
+    boxes before the refinement, the same after it, and projectiles 0.02 worse.
+
+  So the refinement is worth 0.05-0.08 on the next gate, and what remains to 0.9 is the far gates
+  under 12 px and the boxes' placement. The refinement is an option of the evaluation only: the
+  embedding's geometry (policies.detector.geometry) still takes each class's most confident box, and
+  would take the refined one when the vision chain is retrained on a ranked detector.
