@@ -463,7 +463,7 @@ def found_by_side(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarra
     >= ``iou_thr`` (``named``), and the share that one of any gate class covers (``any_gate``). Where
     ``any_gate`` is high and ``named`` low, the gates of that size are found and misnamed; where both
     are low, they are missed or placed too loosely for the IoU."""
-    gate_ids = [CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]
+    gate_ids = GATE_LABELS
     edges = [0.0, *sides_px, np.inf]
     names = [f"{a:g}-{b:g}" for a, b in zip(edges[:-1], edges[1:])]
     tally = {c: np.zeros((len(names), 3), np.int64) for c in gate_ids}  # n, named, any gate
