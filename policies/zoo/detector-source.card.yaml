@@ -132,3 +132,8 @@ notes: |
   under 12 px and the boxes' placement. The refinement is an option of the evaluation only: the
   embedding's geometry (policies.detector.geometry) still takes each class's most confident box, and
   would take the refined one when the vision chain is retrained on a ranked detector.
+
+  Twice the epochs help where the width, the stride-4 head and the mirroring alone did not: the same
+  with `--set mirror=true` and `--epochs 60` (1,848 s) reads, held out / seed 7, current, next,
+  projectile: 0.974 / 0.830 / 0.926, 0.974 / 0.867 / 0.935; refined 0.976 / 0.865 / 0.940, 0.976 /
+  0.902 / 0.937. It ships as `detector-ranked.pt` with its own card (detector-ranked.md), not flown.

@@ -169,3 +169,51 @@ def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refuse
         make_policy("ddmp", "torch", tmp_path)
     with pytest.raises(ValueError, match="trained on the embedding of detector 0123456789abcdef"):
         export_pipeline("ddmp", tmp_path, tmp_path)
+
+
+def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
+    # detector-ranked (not flown: the candidate for the next vision chain) on frames of two layouts it
+    # never saw, its boxes refined as bench detector's map50_refined; labels in view order, as it learned.
+    import torch
+
+    from policies.detector_train import MIN_CONF, detections, relabel_visible
+    from policies.networks import build_exportable
+    from simbridge.camera import CLASS_NAMES
+    from simbridge.world import PyBulletWorld
+
+    blob = torch.load(_require("detector-ranked.pt"), map_location="cpu", weights_only=True)
+    model = build_exportable("detector", blob).eval()
+    assert model.classes == "ranked"
+    world = WorldConfig().with_projectiles(False)
+    sim = PyBulletWorld(world, RewardConfig.for_phase(2))
+    ctl = ScriptedController(world.airframe)
+    rng = np.random.default_rng(7)
+    frames, labels = [], []
+    try:
+        for seed in (1000, 1001):
+            c, y = layout_course(world, seed)
+            sim.reset(rng, courses=(c[None], y[None]))
+            obs = sim.observe()
+            for k in range(120):
+                if k % 6 == 0:
+                    f = sim.render_frame()
+                    frames.append(f.rgb)
+                    labels.append((f.boxes, relabel_visible(f.classes[None])[0]))
+                obs, _, term, trunc, _ = sim.step(ctl(obs), rng)
+                if term[0] or trunc[0]:
+                    break
+    finally:
+        sim.close()
+    dets = detections(model, np.stack(frames), refine=True)
+    for name, floor in (("gate_current", 0.85), ("gate_next", 0.75)):  # measured: 39 / 40 and 36 / 40
+        cls = CLASS_NAMES.index(name)
+        hits, seen = 0, 0
+        for d, (boxes, classes) in zip(dets, labels):
+            gt = boxes[classes == cls]
+            if not len(gt) or max(gt[0, 2] - gt[0, 0], gt[0, 3] - gt[0, 1]) < 8:
+                continue
+            seen += 1
+            mine = [b for c, s, b in d if c == cls and s > MIN_CONF]
+            hits += bool(mine) and float(_iou(gt[0], np.asarray(mine)).max()) >= 0.5
+        assert seen >= 5, name
+        assert hits / seen >= floor, f"{name}: {hits}/{seen} frames found and named (IoU >= 0.5)"
