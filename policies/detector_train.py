@@ -442,7 +442,7 @@ def found_by_any_gate(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
     """Per gate label class, the fraction of its ground-truth boxes that some confident (> ``MIN_CONF``)
     gate detection covers at IoU >= ``iou_thr``, whatever rank it was given: where a class's AP is low
     but this is high, the gates are found and misnamed (the height ranking), not missed."""
-    gate_ids = [CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]
+    gate_ids = GATE_LABELS
     hit = {c: [0, 0] for c in gate_ids}
     for d, bx, cl in zip(dets, boxes, classes):
         found = [b for c, s, b in d if c in gate_ids and s > MIN_CONF]
