@@ -279,11 +279,6 @@ class VisionPipeline(nn.Module):
         return action, history[:, 1:]
 
 
-def _pipeline_model(policy: str) -> str:
-    """The history model (its checkpoint's name) in a vision policy's pipeline: ``ddm`` or the student."""
-    return PIPELINE_PARTS[pipeline_of(policy)][1]
-
-
 def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> VisionPipeline:
     """The one-module tick of a vision policy (``student-tcn``, ``student-transformer`` or ``ddmp``)
     from the detector's checkpoint and the policy's (the DDMP's: ``ddm.pt``, which holds its head).
@@ -306,7 +301,8 @@ def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> Vision
 
 def load_pipeline(policy: str, zoo: str | Path) -> VisionPipeline:
     """:func:`build_pipeline` from a zoo folder's ``detector.pt`` and the policy's checkpoint."""
-    paths = [Path(zoo) / "detector.pt", Path(zoo) / f"{_pipeline_model(policy)}.pt"]
+    detector_name, model_name = PIPELINE_PARTS[pipeline_of(policy)][:2]  # the DDMP's head lives in ddm.pt
+    paths = [Path(zoo) / f"{detector_name}.pt", Path(zoo) / f"{model_name}.pt"]
     for path in paths:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")

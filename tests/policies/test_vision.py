@@ -23,37 +23,45 @@ def _require(name: str):
     return path
 
 
-def test_detector_finds_the_current_gate_where_ground_truth_says():
+def _scripted_frames(world: WorldConfig, seeds=(1000, 1001), steps: int = 120, every: int = 6) -> list:
+    """Labelled frames (simbridge.world.Frame) of the scripted controller flying the layouts ``seeds``:
+    one every ``every`` control steps, up to ``steps`` steps or the episode's end per layout."""
     from simbridge.world import PyBulletWorld
 
-    _require("detector.onnx")
-    det = load_model("detector", "onnx")
-    world = WorldConfig().with_projectiles(False)
     sim = PyBulletWorld(world, RewardConfig.for_phase(2))
     ctl = ScriptedController(world.airframe)
     rng = np.random.default_rng(7)
-    hits, seen = 0, 0
+    frames = []
     try:
-        for seed in (1000, 1001):
+        for seed in seeds:
             c, y = layout_course(world, seed)
             sim.reset(rng, courses=(c[None], y[None]))
             obs = sim.observe()
-            for k in range(120):
-                if k % 6 == 0:
-                    f = sim.render_frame()
-                    gt = f.boxes[f.classes == 0]
-                    if len(gt) and (gt[0, 2] - gt[0, 0]) >= 8:
-                        emb = det(image=image_tensor(f.rgb))["embedding"][0]
-                        conf, cx, cy, w, h = emb[GEOMETRY_OFFSET:GEOMETRY_OFFSET + 5]  # the current gate
-                        W, H = world.camera.width_px, world.camera.height_px
-                        box = np.array([(cx - w / 2) * W, (cy - h / 2) * H, (cx + w / 2) * W, (cy + h / 2) * H])
-                        seen += 1
-                        hits += conf > 0.3 and _iou(box, gt[:1])[0] >= 0.5
+            for k in range(steps):
+                if k % every == 0:
+                    frames.append(sim.render_frame())
                 obs, _, term, trunc, _ = sim.step(ctl(obs), rng)
                 if term[0] or trunc[0]:
                     break
     finally:
         sim.close()
+    return frames
+
+
+def test_detector_finds_the_current_gate_where_ground_truth_says():
+    _require("detector.onnx")
+    det = load_model("detector", "onnx")
+    world = WorldConfig().with_projectiles(False)
+    hits, seen = 0, 0
+    for f in _scripted_frames(world):
+        gt = f.boxes[f.classes == 0]
+        if len(gt) and (gt[0, 2] - gt[0, 0]) >= 8:
+            emb = det(image=image_tensor(f.rgb))["embedding"][0]
+            conf, cx, cy, w, h = emb[GEOMETRY_OFFSET:GEOMETRY_OFFSET + 5]  # the current gate
+            W, H = world.camera.width_px, world.camera.height_px
+            box = np.array([(cx - w / 2) * W, (cy - h / 2) * H, (cx + w / 2) * W, (cy + h / 2) * H])
+            seen += 1
+            hits += conf > 0.3 and _iou(box, gt[:1])[0] >= 0.5
     assert seen >= 10
     assert hits / seen >= 0.8, f"{hits}/{seen} frames with the current gate found (IoU >= 0.5)"
 
@@ -179,32 +187,13 @@ def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
     from policies.detector_train import MIN_CONF, detections, relabel_visible
     from policies.networks import build_exportable
     from simbridge.camera import CLASS_NAMES
-    from simbridge.world import PyBulletWorld
 
     blob = torch.load(_require("detector-ranked.pt"), map_location="cpu", weights_only=True)
     model = build_exportable("detector", blob).eval()
     assert model.classes == "ranked"
-    world = WorldConfig().with_projectiles(False)
-    sim = PyBulletWorld(world, RewardConfig.for_phase(2))
-    ctl = ScriptedController(world.airframe)
-    rng = np.random.default_rng(7)
-    frames, labels = [], []
-    try:
-        for seed in (1000, 1001):
-            c, y = layout_course(world, seed)
-            sim.reset(rng, courses=(c[None], y[None]))
-            obs = sim.observe()
-            for k in range(120):
-                if k % 6 == 0:
-                    f = sim.render_frame()
-                    frames.append(f.rgb)
-                    labels.append((f.boxes, relabel_visible(f.classes[None])[0]))
-                obs, _, term, trunc, _ = sim.step(ctl(obs), rng)
-                if term[0] or trunc[0]:
-                    break
-    finally:
-        sim.close()
-    dets = detections(model, np.stack(frames), refine=True)
+    frames = _scripted_frames(WorldConfig().with_projectiles(False))
+    labels = [(f.boxes, relabel_visible(f.classes[None])[0]) for f in frames]
+    dets = detections(model, np.stack([f.rgb for f in frames]), refine=True)
     for name, floor in (("gate_current", 0.85), ("gate_next", 0.75)):  # measured: 39 / 40 and 36 / 40
         cls = CLASS_NAMES.index(name)
         hits, seen = 0, 0
