@@ -364,25 +364,50 @@ def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.nda
     return np.clip(box, 0.0, [w, h, w, h]), bh
 
 
+TTA_SHIFT_PX = 4  # detections(tta=True): the shifted views move the frame by half a stride-8 cell
+
+
+def view_cells(model: Detector, images: torch.Tensor, tta: bool = False) -> np.ndarray:
+    """Decoded cells (B, cells, classes, 5) of a batch of frames (B, 3, H, W); with ``tta`` those of four
+    views of each frame side by side (B, 4 x cells, classes, 5), every box mapped back to the frame: the
+    frame, its mirror image, and both moved right and down by ``TTA_SHIFT_PX`` (edge pixels repeated).
+    A small gate falls on other cells in each view, and their boxes' consensus (:func:`fuse`) sits
+    closer to it than one view's best box."""
+    hw = images.shape[-2:]
+    if not tta:
+        return decode(model.heads(images)[0], hw, model.strides).numpy()
+    d = TTA_SHIFT_PX
+    mirrored = images.flip(-1)
+    views = [images, mirrored] + [torch.nn.functional.pad(v, (d, 0, d, 0), mode="replicate")[..., :hw[0], :hw[1]]
+                                  for v in (images, mirrored)]
+    cells = decode(model.heads(torch.cat(views))[0], hw, model.strides).numpy()
+    cells = cells.reshape(len(views), len(images), *cells.shape[1:]).copy()
+    cells[2:, ..., 1] -= d / hw[1]  # undo the shift, then the mirror (the shift was applied after it)
+    cells[2:, ..., 2] -= d / hw[0]
+    cells[1::2, ..., 1] = 1.0 - cells[1::2, ..., 1]
+    return np.concatenate(list(cells), axis=1)
+
+
 def detections(model: Detector, images: np.ndarray, conf: float = 0.05, batch: int = 128,
-               candidates: int | None = None, refine: bool = False) -> list[list[tuple]]:
+               candidates: int | None = None, refine: bool = False, tta: bool = False) -> list[list[tuple]]:
     """Per image, (label class, score, box_px) after NMS per network class. With ``refine``, the NMS
     also suppresses by centres (``REFINE_CENTRE_IOU``) and each kept box becomes the :func:`fuse` of its
-    class's boxes that overlap it (``REFINE_FUSE_IOU``); its score stays its own.
+    class's boxes that overlap it (``REFINE_FUSE_IOU``); its score stays its own. ``tta``: the boxes
+    of four views of each frame (:func:`view_cells`), refined together (``tta`` implies ``refine``).
 
     The ``"ranked"`` design names its gates itself. The ``"visual"`` one's gates are labelled by height
     rank (detector.py); ``candidates``: rank only that many of the most confident gates, as the
     embedding's geometry does (``GATE_CANDIDATES``; it suppresses duplicates at IoU 0.4, this NMS at
     0.5); None ranks every confident gate.
     """
+    refine = refine or tta
     hw = images.shape[1:3]
     ranked = model.classes == "ranked"
     net_classes = range(model.n_classes) if ranked else (GATE, PROJECTILE)
     out: list[list[tuple]] = []
     with torch.inference_mode():
         for s in range(0, len(images), batch):
-            outs, _ = model.heads(to_tensor(images[s:s + batch]))
-            cells = decode(outs, hw, model.strides).numpy()  # (B, cells, C, 5)
+            cells = view_cells(model, to_tensor(images[s:s + batch]), tta)  # (B, cells, C, 5)
             for per in cells:
                 dets = []
                 for c in net_classes:

@@ -81,9 +81,12 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     the boxes refined (``map50_refined``: suppression by centres, then weighted fusion,
     :func:`policies.detector_train.detections`), and the
     frames whose labels the view can not tell (a next gate, no current one:
-    :func:`policies.detector_train.next_without_current`). Latency: one 160×120 frame, batch 1, 1
-    thread, ``n`` calls after a warm-up: the torch module (decode and geometry included) and, when
-    the zoo has it, ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
+    :func:`policies.detector_train.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
+    four views of each frame refined together (mirrored and shifted by half a stride-8 cell:
+    :func:`policies.detector_train.view_cells`). Latency: one 160×120 frame, batch 1, 1 thread, ``n``
+    calls after a warm-up: the torch module (decode and geometry included), ``torch_tta``: the four
+    views' boxes, suppressed and fused (``detections(tta=True)``), and, when the zoo has it,
+    ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
     """
     import torch
 
@@ -134,16 +137,19 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
                                                               dets=detections(model, frames[0], refine=True))),
                        "frames_next_without_current": next_without_current(frames[2])}
         as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
+        with_tta = evaluate_map(model, *frames, dets=detections(model, frames[0], tta=True))
         image = to_tensor(data["images"][idx[:1]])
         with torch.inference_mode():
-            latency = {"torch": call_latency_ms(lambda: model(image), n, warmup=20)}
+            latency = {"torch": call_latency_ms(lambda: model(image), n, warmup=20),
+                       "torch_tta": call_latency_ms(lambda: detections(model, frames[0][:1], tta=True), n, warmup=20)}
     finally:
         torch.set_num_threads(threads)
     if (z / "detector.onnx").is_file():
         from tools.sitl import graph_latency_ms
 
         latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
-    return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded), "diagnostics": diagnostics,
+    return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded), "map50_tta": _rounded(with_tta),
+            "diagnostics": diagnostics,
             "frames": int(len(idx)), "split": "all" if all_frames else "held-out", "labels": cfg.labels,
             "objects": {name: int((data["classes"][idx] == c).sum()) for c, name in enumerate(CLASS_NAMES)},
             "latency_ms": latency, "image_px": f"{data['images'].shape[2]}x{data['images'].shape[1]}",

@@ -15,6 +15,7 @@ from policies.detector_train import (
     found_by_side,
     next_without_current,
     relabel_visible,
+    to_tensor,
 )
 from policies.export import export_module
 from simbridge.camera import CLASS_NAMES
@@ -309,3 +310,41 @@ def test_mirrored_targets_are_the_targets_of_the_mirrored_boxes():
         for a, b in zip(direct, flipped):
             assert (a[:, :, 0] > 0).any()  # every scale has a box here
             np.testing.assert_allclose(b.numpy(), a, atol=1e-5)  # float32 mirrored coordinates
+
+
+class _BrightSpot(torch.nn.Module):
+    """A stand-in detector with a known answer: one confident 8-px box of class 0, at stride 8, centred on
+    the middle of the frame's brightest pixel (its raw outputs inverted from decode's formula)."""
+
+    classes, n_classes, strides = "ranked", 4, (8, 16, 32)
+
+    def heads(self, image: torch.Tensor) -> tuple[list[torch.Tensor], None]:
+        b, _, h, w = image.shape
+        outs = [torch.full((b, self.n_classes, 5, -(-h // s), -(-w // s)), -10.0) for s in self.strides]
+        for i, flat in enumerate(image.sum(1).flatten(1).argmax(1).tolist()):
+            y, x = divmod(flat, w)
+            gx, gy = int(x // 8), int(y // 8)
+            frac = torch.tensor([((x + 0.5) / 8 - gx + 0.5) / 2, ((y + 0.5) / 8 - gy + 0.5) / 2])
+            outs[0][i, 0, 0, gy, gx] = 10.0
+            outs[0][i, 0, 1:3, gy, gx] = torch.log(frac / (1 - frac))
+            outs[0][i, 0, 3:5, gy, gx] = 0.0  # e^0 strides: 8 px
+        return outs, None
+
+
+@pytest.mark.parametrize("xy", [(13, 37), (150, 5), (80, 110)])
+def test_tta_views_map_every_box_back_to_the_frame(xy):
+    from policies.detector_train import TTA_SHIFT_PX, view_cells
+
+    x, y = xy
+    frames = np.zeros((1, 120, 160, 3), np.uint8)
+    frames[0, y, x] = 255
+    plain = view_cells(_BrightSpot(), to_tensor(frames))
+    views = view_cells(_BrightSpot(), to_tensor(frames), tta=True)
+    assert views.shape[1] == 4 * plain.shape[1]
+    confident = views[0, :, 0][views[0, :, 0, 0] > 0.5]
+    assert len(confident) == 4  # one box per view (a spot near the right or bottom edge stays in the shifted views)
+    np.testing.assert_allclose(confident[:, 1:], [[(x + 0.5) / 160, (y + 0.5) / 120, 8 / 160, 8 / 120]] * 4, atol=1e-5)
+    assert TTA_SHIFT_PX < 8  # within one stride-8 cell
+    dets = detections(_BrightSpot(), frames, tta=True)[0]
+    assert len(dets) == 1  # the four views' boxes fuse into one
+    np.testing.assert_allclose(dets[0][2], [x - 3.5, y - 3.5, x + 4.5, y + 4.5], atol=1e-3)

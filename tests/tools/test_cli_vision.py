@@ -81,7 +81,8 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert list(by_side) == ["0-12", "12-24", "24-64", "64-inf"]
     assert sum(b["n"] for b in by_side.values()) == bench["objects"]["gate_current"]
     assert set(bench["diagnostics"]["map30"]) == {"gate_current", "gate_next", "gate_other"}
-    assert set(bench["diagnostics"]["map50_refined"]) == set(bench["map50"])
+    assert set(bench["diagnostics"]["map50_refined"]) == set(bench["map50_tta"]) == set(bench["map50"])
+    assert bench["latency_ms"]["torch_tta"]["p50"] > 0
     assert bench["labels"] == "progress"
     # The other design: the network names the gates, sees the whole frame, learns in-view labels; narrower,
     # half of each batch mirrored.
