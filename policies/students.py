@@ -113,7 +113,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                         init: str | Path | None = None, progress: bool = True,
                         teacher: TeacherPolicy | None = None,
                         init_encoder: str | Path | None = None,
-                        distill_from: str | Path | None = None) -> dict[str, Any]:
+                        distill_from: str | Path | None = None,
+                        source_data: list[str | Path] | None = None) -> dict[str, Any]:
     """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report.
 
     ``init_encoder`` starts the input scaling and the TCN/Transformer encoder from another history
@@ -128,6 +129,9 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     same histories instead of the teacher's labels, so that a smaller model (``cfg.layers``) learns to
     fly as a proven one does. It must be of the same kind and read the same detector's embedding; a
     DDM is distilled through the head its source flies (a ``teacher`` given too must have that head).
+    ``source_data``: distillation across detectors. The same steps as ``data_paths``, in the same order,
+    embedded by the source's detector (``skydodge dataset reembed`` of one set of stored frames): the
+    source reads these and the new model learns its outputs from the embedding of ``data_paths``.
     """
     init_blob = load_checkpoint(init) if init is not None else None
     if init_blob is not None:
@@ -150,15 +154,21 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
+    source_feats = None
+    if source_data:
+        if source is None:
+            raise ValueError("source data are what a distillation's source reads: give distill_from too")
+        source_feats = torch.from_numpy(features(aligned_source_data(data, source_data, source)))
     # A fine-tune reads the embedding its start was trained on: data and model must share the detector.
     detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
                               **({str(init): init_blob.get("detector")} if init_blob is not None else {}),
-                              **({str(distill_from): source.get("detector")} if source is not None else {})})
+                              **({str(distill_from): source.get("detector")}
+                                 if source is not None and source_feats is None else {})})
     feats = torch.from_numpy(features(data))
     if source is None:
         target = torch.from_numpy(data[cfg.target].astype(np.float32))
     else:
-        target = distilled_targets(source, feats, data["episode"])
+        target = distilled_targets(source, feats if source_feats is None else source_feats, data["episode"])
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
     rng = np.random.default_rng(cfg.seed)
     episodes = np.unique(data["episode"])
@@ -244,6 +254,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
         result["init_encoder"] = str(init_encoder)
     if distill_from is not None:
         result["distilled_from"] = str(distill_from)
+        if source_data:
+            result["source_data"] = [str(p) for p in source_data]
         if init_blocks is not None:
             result["init_blocks"] = init_blocks
     meta = {k: v for k, v in result.items() if k != "history"}
@@ -280,6 +292,22 @@ def start_from_blocks(model: HistoryModel, source: dict[str, Any]) -> list[int]:
             state[k] = v
     model.load_state_dict(state)
     return taken
+
+
+def aligned_source_data(data: dict[str, np.ndarray], source_data: list[str | Path],
+                        source: dict[str, Any]) -> dict[str, np.ndarray]:
+    """The datasets ``source_data`` (the source's embedding) after checking that they hold the steps of
+    ``data`` in its order (same states and episodes) and that the source model reads their embedding."""
+    other = load_policy_data(source_data)
+    if len(other["state"]) != len(data["state"]):
+        raise ValueError(f"the source data hold {len(other['state'])} steps, the data {len(data['state'])}: "
+                         "give the same datasets in the same order, re-embedded")
+    if not (np.array_equal(other["episode"], data["episode"]) and np.array_equal(other["state"], data["state"])):
+        raise ValueError("the source data are not the data's steps (states or episodes differ): give the same "
+                         "datasets in the same order, re-embedded")
+    same_detector({"the source data": str(other["detector"]) if "detector" in other else None,
+                   "the distillation's source": source.get("detector")})
+    return other
 
 
 def distilled_targets(source: dict[str, Any], feats: torch.Tensor, episode: np.ndarray) -> torch.Tensor:

@@ -249,7 +249,7 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
 def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
                    overrides: tuple[str, ...], progress: bool, arch: str | None = None,
                    teacher_path: str | None = None, init_encoder: str | None = None,
-                   distill_from: str | None = None) -> None:
+                   distill_from: str | None = None, source_data: tuple[str, ...] = ()) -> None:
     from policies.students import StudentTrainConfig, train_history_model
     from skywire.config import load_config
 
@@ -262,7 +262,8 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
     try:
         res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher,
-                                  init_encoder=init_encoder, distill_from=distill_from)
+                                  init_encoder=init_encoder, distill_from=distill_from,
+                                  source_data=list(source_data))
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _echo_json({k: v for k, v in res.items() if k != "history"})
@@ -280,6 +281,10 @@ _history_options = [
     click.option("--distill-from", type=click.Path(exists=True, dir_okay=False), default=None,
                  help="Learn this trained model's outputs instead of the teacher's labels (a smaller model, "
                       "`--set layers=N`, that flies as a proven one does); a DDM keeps its source's head."),
+    click.option("--source-data", multiple=True, type=click.Path(exists=True, dir_okay=False),
+                 help="With --distill-from, across detectors: the --data steps, in the same order, embedded by "
+                      "the source's detector (`skydodge dataset reembed` of the same stored frames); the source "
+                      "reads these, the new model the --data embedding."),
     click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a StudentTrainConfig field."),
     click.option("--progress/--no-progress", default=True, show_default=True),
 ]
@@ -295,11 +300,11 @@ def _apply(options, f):  # noqa: ANN001, ANN202
 @click.option("--arch", type=click.Choice(["tcn", "transformer"]), required=True)
 @lambda f: _apply(_history_options, f)
 def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: int | None, init: str | None,
-                      init_encoder: str | None, distill_from: str | None, overrides: tuple[str, ...],
-                      progress: bool) -> None:
+                      init_encoder: str | None, distill_from: str | None, source_data: tuple[str, ...],
+                      overrides: tuple[str, ...], progress: bool) -> None:
     """Vision student: k-step history of [state ⊕ embedding] -> action, MSE to the teacher."""
     _train_history(f"student-{arch}", data, out_path, epochs, init, overrides, progress, arch=arch,
-                   init_encoder=init_encoder, distill_from=distill_from)
+                   init_encoder=init_encoder, distill_from=distill_from, source_data=source_data)
 
 
 @train.command("ddm")
@@ -308,11 +313,11 @@ def train_student_cmd(arch: str, data: tuple[str, ...], out_path: str, epochs: i
                    "DDMP's head (default: shipped zoo).")
 @lambda f: _apply(_history_options, f)
 def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str, epochs: int | None,
-                  init: str | None, init_encoder: str | None, distill_from: str | None, overrides: tuple[str, ...],
-                  progress: bool) -> None:
+                  init: str | None, init_encoder: str | None, distill_from: str | None,
+                  source_data: tuple[str, ...], overrides: tuple[str, ...], progress: bool) -> None:
     """Drone Dynamics Module: history -> the teacher's extrinsics z (DDMP = teacher head on it)."""
     _train_history("ddm", data, out_path, epochs, init, overrides, progress, teacher_path=teacher_path,
-                   init_encoder=init_encoder, distill_from=distill_from)
+                   init_encoder=init_encoder, distill_from=distill_from, source_data=source_data)
 
 
 @train.command("soup")

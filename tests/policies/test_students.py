@@ -173,3 +173,41 @@ def test_a_shallower_model_starts_from_evenly_spaced_blocks_of_its_source():
         start_from_blocks(HistoryModel("transformer", 8, 6, layers=3), blob)  # another history length
     with pytest.raises(ValueError, match="cannot start"):
         start_from_blocks(HistoryModel("transformer", 8, 4, layers=8), blob)  # deeper than the source
+
+
+def test_a_ddm_distilled_across_detectors_learns_the_sources_outputs_on_the_sources_embedding(tmp_path, teacher):
+    from policies.students import distilled_targets, features, load_policy_data
+
+    # The same steps embedded by two "detectors": B's embedding is A's with its channels permuted.
+    a = dict(np.load(_dataset(tmp_path / "a.npz", teacher)))
+    perm = np.random.default_rng(3).permutation(128)
+    np.savez(tmp_path / "a.npz", **a, detector=np.array("det-a"))
+    np.savez(tmp_path / "b.npz", **(a | {"embedding": a["embedding"][:, perm]}), detector=np.array("det-b"))
+    src_cfg = StudentTrainConfig(kind="ddm", history=4, epochs=4, batch_size=32, lr=2e-3)
+    train_history_model([tmp_path / "a.npz"], tmp_path / "src.pt", src_cfg, progress=False, teacher=teacher)
+    cfg = StudentTrainConfig(kind="ddm", history=4, layers=2, epochs=12, batch_size=32, lr=2e-3, val_fraction=0.2)
+    with pytest.raises(ValueError, match="det-a"):  # the source does not read B's embedding
+        train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False,
+                            distill_from=tmp_path / "src.pt")
+    res = train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False,
+                              distill_from=tmp_path / "src.pt", source_data=[tmp_path / "a.npz"])
+    assert res["detector"] == "det-b" and res["source_data"] == [str(tmp_path / "a.npz")]
+    model, blob = load_history_model(tmp_path / "x.pt")
+    assert blob["detector"] == "det-b"
+    da, db = load_policy_data([tmp_path / "a.npz"]), load_policy_data([tmp_path / "b.npz"])
+    src_blob = torch.load(tmp_path / "src.pt", weights_only=True)
+    on_a = distilled_targets(src_blob, torch.from_numpy(features(da)), da["episode"])  # what it should learn
+    on_b = distilled_targets(src_blob, torch.from_numpy(features(db)), db["episode"])  # the source misread
+    learned = distilled_targets(blob, torch.from_numpy(features(db)), db["episode"])
+    assert float(((learned - on_a) ** 2).mean()) < 0.25 * float(((on_b - on_a) ** 2).mean())
+    # Source data that are not the data's steps, or not the source's embedding, are refused.
+    np.savez(tmp_path / "c.npz", **(a | {"state": a["state"] + 1.0}), detector=np.array("det-a"))
+    with pytest.raises(ValueError, match="not the data's steps"):
+        train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False,
+                            distill_from=tmp_path / "src.pt", source_data=[tmp_path / "c.npz"])
+    with pytest.raises(ValueError, match="det-"):
+        train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False,
+                            distill_from=tmp_path / "src.pt", source_data=[tmp_path / "b.npz"])
+    with pytest.raises(ValueError, match="give distill_from"):
+        train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False, teacher=teacher,
+                            source_data=[tmp_path / "a.npz"])

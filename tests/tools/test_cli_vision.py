@@ -127,6 +127,15 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
         assert json.loads(r.output)["samples"] > 0
     assert torch.load(tmp_path / "m.pt", weights_only=True)["detector"] == fingerprint(
         build_exportable("detector", torch.load(tmp_path / "d.pt", weights_only=True)))
+    # Distilled across detectors: m.pt reads p.npz (d.pt's embedding), the new DDM the same steps re-embedded
+    # by the ranked detector (p2.npz); without the source's own embedding of them it is refused.
+    distil = ["train", "ddm", "--distill-from", str(tmp_path / "m.pt"), "--data", str(tmp_path / "p2.npz"),
+              "--out", str(tmp_path / "x.pt"), "--epochs", "1", "--no-progress"]
+    r = CliRunner().invoke(main, distil)
+    assert r.exit_code != 0 and "embeddings of different detectors" in r.output
+    r = CliRunner().invoke(main, [*distil, "--source-data", str(tmp_path / "p.npz")])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["detector"] == str(np.load(tmp_path / "p2.npz")["detector"])
     # train dagger checks before it flies: this DDM and --detector disagree.
     r = CliRunner().invoke(main, ["train", "dagger", "--ddm", str(tmp_path / "m.pt"), "--out", str(tmp_path / "dg"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", ranked, "--no-progress"])
