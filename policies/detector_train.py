@@ -467,10 +467,9 @@ def found_by_any_gate(dets: list[list[tuple]], boxes: np.ndarray, classes: np.nd
     """Per gate label class, the fraction of its ground-truth boxes that some confident (> ``MIN_CONF``)
     gate detection covers at IoU >= ``iou_thr``, whatever rank it was given: where a class's AP is low
     but this is high, the gates are found and misnamed (the height ranking), not missed."""
-    gate_ids = GATE_LABELS
-    hit = {c: [0, 0] for c in gate_ids}
+    hit = {c: [0, 0] for c in GATE_LABELS}
     for d, bx, cl in zip(dets, boxes, classes):
-        found = [b for c, s, b in d if c in gate_ids and s > MIN_CONF]
+        found = [b for c, s, b in d if c in GATE_LABELS and s > MIN_CONF]
         for b, c in zip(bx, cl):
             if int(c) in hit:
                 hit[int(c)][1] += 1
@@ -488,12 +487,11 @@ def found_by_side(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarra
     >= ``iou_thr`` (``named``), and the share that one of any gate class covers (``any_gate``). Where
     ``any_gate`` is high and ``named`` low, the gates of that size are found and misnamed; where both
     are low, they are missed or placed too loosely for the IoU."""
-    gate_ids = GATE_LABELS
     edges = [0.0, *sides_px, np.inf]
     names = [f"{a:g}-{b:g}" for a, b in zip(edges[:-1], edges[1:])]
-    tally = {c: np.zeros((len(names), 3), np.int64) for c in gate_ids}  # n, named, any gate
+    tally = {c: np.zeros((len(names), 3), np.int64) for c in GATE_LABELS}  # n, named, any gate
     for d, bx, cl in zip(dets, boxes, classes):
-        confident = [(c, b) for c, s, b in d if c in gate_ids and s > MIN_CONF]
+        confident = [(c, b) for c, s, b in d if c in GATE_LABELS and s > MIN_CONF]
         for b, c in zip(bx, cl):
             if int(c) not in tally:
                 continue

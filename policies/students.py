@@ -154,21 +154,21 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
-    source_feats = None
-    if source_data:
-        if source is None:
-            raise ValueError("source data are what a distillation's source reads: give distill_from too")
-        source_feats = torch.from_numpy(features(aligned_source_data(data, source_data, source)))
-    # A fine-tune reads the embedding its start was trained on: data and model must share the detector.
+    if source_data and source is None:
+        raise ValueError("source data are what a distillation's source reads: give distill_from too")
+    # A fine-tune reads the embedding its start was trained on: data and model must share the detector
+    # (and so must a distillation's source, unless it reads its own embedding of the steps, source_data).
     detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
                               **({str(init): init_blob.get("detector")} if init_blob is not None else {}),
                               **({str(distill_from): source.get("detector")}
-                                 if source is not None and source_feats is None else {})})
+                                 if source is not None and not source_data else {})})
     feats = torch.from_numpy(features(data))
     if source is None:
         target = torch.from_numpy(data[cfg.target].astype(np.float32))
     else:
-        target = distilled_targets(source, feats if source_feats is None else source_feats, data["episode"])
+        source_feats = torch.from_numpy(features(aligned_source_data(data, source_data, source))) \
+            if source_data else feats
+        target = distilled_targets(source, source_feats, data["episode"])
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
     rng = np.random.default_rng(cfg.seed)
     episodes = np.unique(data["episode"])
@@ -299,12 +299,10 @@ def aligned_source_data(data: dict[str, np.ndarray], source_data: list[str | Pat
     """The datasets ``source_data`` (the source's embedding) after checking that they hold the steps of
     ``data`` in its order (same states and episodes) and that the source model reads their embedding."""
     other = load_policy_data(source_data)
-    if len(other["state"]) != len(data["state"]):
-        raise ValueError(f"the source data hold {len(other['state'])} steps, the data {len(data['state'])}: "
-                         "give the same datasets in the same order, re-embedded")
     if not (np.array_equal(other["episode"], data["episode"]) and np.array_equal(other["state"], data["state"])):
-        raise ValueError("the source data are not the data's steps (states or episodes differ): give the same "
-                         "datasets in the same order, re-embedded")
+        raise ValueError(f"the source data are not the data's steps ({len(other['state'])} steps against "
+                         f"{len(data['state'])}, or their states or episodes differ): give the same datasets "
+                         "in the same order, re-embedded")
     same_detector({"the source data": str(other["detector"]) if "detector" in other else None,
                    "the distillation's source": source.get("detector")})
     return other
