@@ -30,6 +30,13 @@ Classes, two designs (``Detector(classes=...)``):
 Either way the output classes are gate_current, gate_next, projectile, gate_other
 (:data:`simbridge.camera.CLASS_NAMES`).
 
+An embedding branch (``embed_classes="visual"``): a second set of heads at strides 8, 16 and 32 on the
+same feature maps (a 3×3 or 1×1 conv block, ``embed_kernel``, then the usual hidden and prediction
+convs, with the classes ``embed_classes`` names), which makes the embedding while the first heads make
+the boxes. A detector that names its gates well (``"ranked"``) can so carry another detector's
+embedding, which policies were trained on: :mod:`policies.detector_distill` trains only the branch to
+reproduce it.
+
 Embedding (128 values, what a student or the DDM sees instead of the privileged vector):
 
 - 108 = the stride-16 head's hidden feature maps (27 channels) average-pooled to a 2×2 grid, L2-normalised
@@ -73,8 +80,9 @@ SUPPRESS_IOU = 0.4
 PROJECTILE_SLOTS = 2  # projectiles in the geometry; at most GATE_CANDIDATES (one loop serves both)
 
 
-def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+def _conv(cin: int, cout: int, stride: int, kernel: int = 3) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(cin, cout, kernel, stride, kernel // 2, bias=False), nn.BatchNorm2d(cout),
+                         nn.ReLU(inplace=True))
 
 
 class Detector(nn.Module):
@@ -83,14 +91,18 @@ class Detector(nn.Module):
     ``classes``: ``"visual"`` (gate, projectile; current and next by height) or ``"ranked"`` (the
     network names current, next and other gates); ``context``: the heads see the frame's mean feature;
     ``fpn``: a top-down path brings each coarser map to the finer one below it; ``p2``: a fourth head
-    at stride 4 (``strides``: the heads' strides, finest first).
+    at stride 4 (``strides``: the heads' strides, finest first); ``embed_classes``: the classes of an
+    embedding branch (module docstring), None for none (the boxes' heads make the embedding);
+    ``embed_kernel``: the size of its first conv (3, or 1 for a per-cell map, a third of the cost).
     """
 
     def __init__(self, classes: str = "visual", context: bool = False, fpn: bool = False,
-                 widths: tuple[int, ...] = WIDTHS, p2: bool = False) -> None:
+                 widths: tuple[int, ...] = WIDTHS, p2: bool = False, embed_classes: str | None = None,
+                 embed_kernel: int = 3) -> None:
         super().__init__()
-        if classes not in NET_CLASSES:
-            raise ValueError(f"classes must be one of {tuple(NET_CLASSES)}, got {classes!r}")
+        for name in (classes, embed_classes or classes):
+            if name not in NET_CLASSES:
+                raise ValueError(f"classes and embed_classes must be one of {tuple(NET_CLASSES)}, got {name!r}")
         widths = tuple(int(w) for w in widths)
         if len(widths) != len(WIDTHS) or min(widths) < 1:
             raise ValueError(f"widths: {len(WIDTHS)} positive channel counts, one per conv block, got {widths}")
@@ -111,13 +123,23 @@ class Detector(nn.Module):
         self.top_down = nn.ModuleList(top_down) if fpn else None
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in self.strides])
         self.embed_scale = self.strides.index(16)  # the head whose hidden maps the embedding pools
+        if embed_kernel not in (1, 3):
+            raise ValueError(f"embed_kernel must be 1 or 3, got {embed_kernel}")
+        self.embed_classes, self.embed_kernel = embed_classes, embed_kernel
+        self.embed_hidden = self.embed_pred = None
+        if embed_classes is not None:
+            self.embed_hidden = nn.ModuleList([
+                nn.Sequential(_conv(c, c, 1, embed_kernel), nn.Conv2d(c, HIDDEN, 1), nn.ReLU(inplace=True))
+                for c in (w8, w16, w32)])
+            self.embed_pred = nn.ModuleList([nn.Conv2d(HIDDEN, len(NET_CLASSES[embed_classes]) * 5, 1)
+                                             for _ in STRIDES])
         # A fixed pooling window (the stride-16 map is 8 x 10): the same sums as an adaptive pool, and
         # its export does not need the map's size (which a top-down path's resize leaves unknown).
         self.pool = nn.AvgPool2d(tuple(n // p for n, p in zip(feature_hw(16), EMBED_POOL)))
 
-    def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
-        """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps (the
-        embedding's), or with ``all_hidden`` the list of every scale's."""
+    def features(self, image: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor | None]:
+        """The maps the heads read, finest first (one per stride of ``strides``), and the frame's mean
+        stride-32 feature (None without ``context``)."""
         f4 = self.c2(self.c1(image))
         f8 = self.c3(f4)
         f16 = self.c4(f8)
@@ -128,8 +150,11 @@ class Detector(nn.Module):
             if self.p2:
                 f4 = f4 + nn.functional.interpolate(self.top_down[2](f8), size=feature_hw(4), mode="nearest")
         frame = f32.mean(dim=(2, 3)) if self.ctx is not None else None
+        return ([f4] if self.p2 else []) + [f8, f16, f32], frame
+
+    def _heads(self, feats: list[torch.Tensor], frame: torch.Tensor | None) -> tuple[list[torch.Tensor], list]:
         outs, hidden = [], []
-        for i, f in enumerate(((f4,) if self.p2 else ()) + (f8, f16, f32)):
+        for i, f in enumerate(feats):
             conv, relu = self.hidden[i]
             pre = conv(f)
             if frame is not None:
@@ -138,14 +163,63 @@ class Detector(nn.Module):
             p = self.pred[i](h)
             outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))
             hidden.append(h)
+        return outs, hidden
+
+    def _branch(self, feats: list[torch.Tensor]) -> tuple[list[torch.Tensor], list]:
+        """The embedding branch's raw predictions and hidden maps on the stride-8, -16 and -32 maps."""
+        outs, hidden = [], []
+        n = len(NET_CLASSES[self.embed_classes])
+        for f, hid, pred in zip(feats[-len(STRIDES):], self.embed_hidden, self.embed_pred):
+            h = hid(f)
+            p = pred(h)
+            outs.append(p.reshape(p.shape[0], n, 5, p.shape[2], p.shape[3]))
+            hidden.append(h)
+        return outs, hidden
+
+    def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
+        """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps, or with
+        ``all_hidden`` the list of every scale's. The boxes' heads (for the embedding's:
+        :meth:`embedding_heads`)."""
+        outs, hidden = self._heads(*self.features(image))
         return outs, hidden if all_hidden else hidden[self.embed_scale]
 
+    def embedding_heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
+        """As :meth:`heads`, for the heads whose hidden maps and boxes make the embedding: the branch's
+        (strides ``STRIDES``, classes ``embed_classes``) if it has one, else the same as :meth:`heads`."""
+        if self.embed_hidden is None:
+            return self.heads(image, all_hidden)
+        outs, hidden = self._branch(self.features(image)[0])
+        return outs, hidden if all_hidden else hidden[STRIDES.index(16)]
+
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        outs, hid16 = self.heads(image)
+        feats, frame = self.features(image)
+        outs, hidden = self._heads(feats, frame)
         boxes = decode(outs, image.shape[-2:], self.strides)
+        if self.embed_hidden is None:
+            embed_boxes, hid16, classes = boxes, hidden[self.embed_scale], self.classes
+        else:
+            e_outs, e_hidden = self._branch(feats)
+            embed_boxes, hid16 = decode(e_outs, image.shape[-2:], STRIDES), e_hidden[STRIDES.index(16)]
+            classes = self.embed_classes
         pooled = torch.flatten(self.pool(hid16), 1)
         pooled = pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6)
-        return boxes, torch.cat([pooled, geometry(boxes, self.classes)], dim=1)
+        return boxes, torch.cat([pooled, geometry(embed_boxes, classes)], dim=1)
+
+
+class EmbeddingHeads(nn.Module):
+    """A detector's embedding heads seen as a detector of their own (``classes``, ``n_classes``,
+    ``strides`` and ``heads``): what :func:`policies.detector_train.detections` reads to score the boxes
+    the embedding's geometry is made of. The same as the detector itself where it has no branch."""
+
+    def __init__(self, det: Detector) -> None:
+        super().__init__()
+        self.det = det
+        self.classes = det.embed_classes or det.classes
+        self.n_classes = len(NET_CLASSES[self.classes])
+        self.strides = STRIDES if det.embed_classes else det.strides
+
+    def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
+        return self.det.embedding_heads(image, all_hidden)
 
 
 def fingerprint(det: nn.Module) -> str:

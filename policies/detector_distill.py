@@ -21,13 +21,13 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from policies.detector import GEOMETRY_DIM, Detector, decode, fingerprint
+from policies.detector import GEOMETRY_DIM, STRIDES, Detector, EmbeddingHeads, decode, fingerprint
 from policies.detector_train import (
     evaluate_map,
     fit_on_frames,
@@ -54,6 +54,8 @@ class DetectorDistillConfig(BaseModel):
     seed: int = 0
     torch_threads: int = Field(2, ge=1)
     augment: bool = True
+    embed_kernel: Literal[1, 3] = Field(3, description="with --onto: the size of the embedding branch's first "
+                                        "conv (policies.detector.Detector)")
 
 
 def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tuple[torch.Tensor, dict[str, float]]:
@@ -61,8 +63,8 @@ def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tu
     with torch.no_grad():
         t_raw, t_hid = source.heads(image, all_hidden=True)  # raw predictions, hidden maps per scale
         t_box = decode(t_raw, image.shape[-2:], source.strides)
-    s_raw, s_hid = student.heads(image, all_hidden=True)
-    s_box = decode(s_raw, image.shape[-2:], student.strides)
+    s_raw, s_hid = student.embedding_heads(image, all_hidden=True)
+    s_box = decode(s_raw, image.shape[-2:], EmbeddingHeads(student).strides)
     hidden = torch.zeros(())
     logits = torch.zeros(())
     cells = torch.zeros(())
@@ -114,10 +116,37 @@ def embedding_agreement(source: Detector, student: Detector, images: np.ndarray,
             "box_abs": round(float(np.abs(ga[..., 1:] - gb[..., 1:])[both].mean()), 4) if both.any() else None}
 
 
+def branch_student(source: Detector, onto_blob: dict, embed_kernel: int = 3) -> tuple[Detector, dict]:
+    """``onto_blob``'s detector (a checkpoint) with an embedding branch of ``source``'s classes whose
+    prediction convs are ``source``'s: everything but the branch's hidden convs frozen, so its boxes stay
+    exactly what they were. Returns it and its design (the checkpoint's ``model``)."""
+    from policies.networks import build_exportable
+
+    if source.strides != STRIDES:
+        raise ValueError(f"--onto: the source's heads must be at strides {STRIDES}, not {source.strides}")
+    onto = build_exportable("detector", onto_blob)
+    if onto.embed_classes is not None:
+        raise ValueError("--onto: that detector has an embedding branch already")
+    design = dict(onto_blob.get("model", {})) | {"embed_classes": source.classes, "embed_kernel": embed_kernel}
+    student = Detector(**design)
+    missing, unexpected = student.load_state_dict(onto.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("embed_") for k in missing):
+        raise ValueError(f"--onto: weights that do not fit: missing {missing}, unexpected {unexpected}")
+    student.embed_pred.load_state_dict(source.pred.state_dict())
+    for name, p in student.named_parameters():
+        p.requires_grad_(name.startswith("embed_hidden."))
+    return student, design
+
+
 def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: str | Path, cfg: DetectorDistillConfig,
-                     progress: bool = True) -> dict[str, Any]:
+                     progress: bool = True, onto_path: str | Path | None = None) -> dict[str, Any]:
     """Train a ``cfg.widths`` student of the detector at ``source_path`` on the frames of ``data_dir``;
-    writes the checkpoint and ``<out>.json`` (the report: agreement and mAP on the held-out frames)."""
+    writes the checkpoint and ``<out>.json`` (the report: agreement and mAP on the held-out frames).
+
+    ``onto_path``: a trained detector instead: it keeps its weights and boxes (frozen) and gains an
+    embedding branch (:func:`branch_student`) that learns to make the source's embedding from its
+    feature maps (its first conv ``cfg.embed_kernel`` wide); ``cfg.widths`` is unused. Its mAP is
+    then scored on its own labels."""
     from policies.networks import build_exportable
 
     torch.manual_seed(cfg.seed)
@@ -126,10 +155,16 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     source = build_exportable("detector", blob).eval()
     for p in source.parameters():
         p.requires_grad_(False)
-    student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths, p2=source.p2)
-    student.pred.load_state_dict(source.pred.state_dict())  # the same box read-out of the same hidden maps
-    for p in student.pred.parameters():
-        p.requires_grad_(False)
+    onto_blob = None if onto_path is None else torch.load(onto_path, map_location="cpu", weights_only=True)
+    if onto_blob is None:
+        student = Detector(source.classes, source.context, source.fpn, widths=cfg.widths, p2=source.p2)
+        student.pred.load_state_dict(source.pred.state_dict())  # the same box read-out of the same hidden maps
+        for p in student.pred.parameters():
+            p.requires_grad_(False)
+        design = {"classes": source.classes, "context": source.context, "fpn": source.fpn,
+                  "widths": list(cfg.widths)} | ({"p2": True} if source.p2 else {})
+    else:
+        student, design = branch_student(source, onto_blob, cfg.embed_kernel)
     data = load_frames(data_dir)
     rng = np.random.default_rng(cfg.seed)
     val, tr = split_frames(len(data["images"]), cfg.val_fraction, rng)
@@ -137,24 +172,26 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     history = fit_on_frames(student, data["images"], tr, lambda img, _: distill_loss(student, source, img), cfg, rng,
                             "detector distillation", progress)
     student.eval()
-    # The source's labels, this split: `skydodge bench detector` scores it on frames it never trained on.
-    train_cfg = dict(blob.get("train_config", {})) | {"val_fraction": cfg.val_fraction, "seed": cfg.seed}
-    classes = data["classes"][val]
-    if train_cfg.get("labels") == "visible":
-        classes = relabel_visible(classes)
-    result = {"source": {"file": str(source_path), "fingerprint": fingerprint(source)}, "widths": list(cfg.widths),
-              "frames": int(len(data["images"])), "train_frames": int(len(tr)), "val_frames": int(len(val)),
-              "epochs": cfg.epochs, "wall_s": round(time.time() - t0, 1),
-              "agreement": embedding_agreement(source, student, data["images"][val]),
-              "map50": evaluate_map(student, data["images"][val], data["boxes"][val], classes),
-              "map50_source": evaluate_map(source, data["images"][val], data["boxes"][val], classes),
-              "history": history}
-    design = {"classes": source.classes, "context": source.context, "fpn": source.fpn, "widths": list(cfg.widths)} | (
-        {"p2": True} if source.p2 else {})
+    # Labels as each detector was trained, this split: `skydodge bench detector` scores it on frames it
+    # never trained on.
+    source_cfg = dict(blob.get("train_config", {}))
+    train_cfg = dict((onto_blob or blob).get("train_config", {})) | {"val_fraction": cfg.val_fraction,
+                                                                      "seed": cfg.seed}
+
+    def labels(c: dict) -> np.ndarray:
+        return relabel_visible(data["classes"][val]) if c.get("labels") == "visible" else data["classes"][val]
+
+    result = {"source": {"file": str(source_path), "fingerprint": fingerprint(source)}}
+    result |= {"onto": str(onto_path)} if onto_path else {"widths": list(cfg.widths)}
+    result |= {"frames": int(len(data["images"])), "train_frames": int(len(tr)), "val_frames": int(len(val)),
+               "epochs": cfg.epochs, "wall_s": round(time.time() - t0, 1),
+               "agreement": embedding_agreement(source, student, data["images"][val]),
+               "map50": evaluate_map(student, data["images"][val], data["boxes"][val], labels(train_cfg)),
+               "map50_source": evaluate_map(source, data["images"][val], data["boxes"][val], labels(source_cfg)),
+               "history": history}
     torch.save({"kind": "detector", "state_dict": student.state_dict(), "model": design,
                 "embeds_as": fingerprint(source), "train_config": train_cfg,
                 "distill_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
     return result
-

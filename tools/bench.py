@@ -74,12 +74,13 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     ``map50``: the gates as the detector names them; for the "visual" design every confident gate
     ranked by height (current, next, other), and ``map50_embedding_rule`` ranks only the three most
     confident, as the embedding's geometry does (:func:`policies.detector.geometry`); a "ranked"
-    detector names its gates itself, so the two agree. ``diagnostics``: the share of each gate
-    class's boxes that some confident gate box finds whatever its name (found but misnamed vs
-    missed), the same by box size (``found_by_side_px``: :func:`policies.detector_train.found_by_side`),
-    the gates' AP at IoU 0.3 (``map30``: how much of the AP@0.5 is lost to loose boxes), the AP@0.5 with
-    the boxes refined (``map50_refined``: suppression by centres, then weighted fusion,
-    :func:`policies.detector_train.detections`), and the
+    detector names its gates itself, so the two agree. A detector with an embedding branch: there
+    ``map50_embedding_rule`` scores the branch's boxes, the ones its embedding is made of.
+    ``diagnostics``: the share of each gate class's boxes that some confident gate box finds whatever
+    its name (found but misnamed vs missed), the same by box size (``found_by_side_px``:
+    :func:`policies.detector_train.found_by_side`), the gates' AP at IoU 0.3 (``map30``: how much of
+    the AP@0.5 is lost to loose boxes), the AP@0.5 with the boxes refined (``map50_refined``:
+    suppression by centres, then weighted fusion, :func:`policies.detector_train.detections`), and the
     frames whose labels the view can not tell (a next gate, no current one:
     :func:`policies.detector_train.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
     four views of each frame refined together (mirrored and shifted by half a stride-8 cell:
@@ -92,7 +93,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
 
     from companion.runtime import default_zoo
     from companion.telemetry import call_latency_ms
-    from policies.detector import GATE_CANDIDATES
+    from policies.detector import GATE_CANDIDATES, EmbeddingHeads
     from policies.detector_train import (
         GATE_LABELS,
         DetectorTrainConfig,
@@ -136,7 +137,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
                        "map50_refined": _rounded(evaluate_map(model, *frames,
                                                               dets=detections(model, frames[0], refine=True))),
                        "frames_next_without_current": next_without_current(frames[2])}
-        as_embedded = evaluate_map(model, *frames, candidates=GATE_CANDIDATES)
+        as_embedded = evaluate_map(EmbeddingHeads(model), *frames, candidates=GATE_CANDIDATES)
         with_tta = evaluate_map(model, *frames, dets=detections(model, frames[0], tta=True))
         image = to_tensor(data["images"][idx[:1]])
         with torch.inference_mode():

@@ -226,19 +226,27 @@ def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progr
 @click.option("--distill-from", "distill_from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="A detector .pt: train a narrower one that makes its embedding (policies.detector_distill), "
                    "which the vision policies trained on it then fly.")
+@click.option("--onto", "onto", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="With --distill-from: a trained detector .pt that keeps its weights and boxes and gains an "
+                   "embedding branch, trained alone to make the --distill-from detector's embedding from its "
+                   "feature maps (the boxes of one detector, the embedding the policies were trained on).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrides: tuple[str, ...],
-                       distill_from: str | None, progress: bool) -> None:
+                       distill_from: str | None, onto: str | None, progress: bool) -> None:
     """Train the one-stage detector from scratch (reports mAP@0.5 per class on a held-out split), or
-    with --distill-from a smaller one that reproduces a trained detector's embedding."""
+    with --distill-from a smaller one that reproduces a trained detector's embedding (with --onto:
+    an embedding branch on another detector)."""
     from skywire.config import load_config
 
     overrides = overrides + ((f"epochs={epochs}",) if epochs else ())
+    if onto and not distill_from:
+        raise click.BadParameter("needs --distill-from (the detector whose embedding the branch learns)",
+                                 param_hint="--onto")
     if distill_from:
         from policies.detector_distill import DetectorDistillConfig, distill_detector
 
         res = distill_detector(data_dir, distill_from, out_path, load_config(DetectorDistillConfig, None, overrides),
-                               progress=progress)
+                               progress=progress, onto_path=onto)
     else:
         from policies.detector_train import DetectorTrainConfig, train_detector
 

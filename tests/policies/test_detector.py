@@ -227,12 +227,13 @@ def test_the_stride_4_head_takes_the_smallest_boxes_and_leaves_the_embedding_its
         build_targets(b, c, (120, 160), "ranked", (8, 16))
 
 
-@pytest.mark.parametrize("classes,context,fpn,p2", [("visual", False, False, False), ("ranked", True, True, False),
-                                                    ("ranked", True, True, True)])
-def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2):
+@pytest.mark.parametrize("classes,context,fpn,p2,embed_classes", [
+    ("visual", False, False, False, None), ("ranked", True, True, False, None), ("ranked", True, True, True, None),
+    ("ranked", True, True, False, "visual")])
+def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2, embed_classes):
     torch.manual_seed(0)
-    card = export_module(Detector(classes, context, fpn, p2=p2).eval(), "detector", tmp_path,
-                         {"image": (3, 120, 160)}, parity_batch=4)
+    card = export_module(Detector(classes, context, fpn, p2=p2, embed_classes=embed_classes).eval(), "detector",
+                         tmp_path, {"image": (3, 120, 160)}, parity_batch=4)
     assert card["parity"]["max_abs_diff"] <= 1e-5
     assert [o["name"] for o in card["outputs"]] == ["detections", "embedding"]
 

@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from policies.detector import WIDTHS, Detector, fingerprint, weights_hash
-from policies.detector_distill import distill_loss, embedding_agreement
+from policies.detector import WIDTHS, Detector, EmbeddingHeads, decode, fingerprint, geometry, weights_hash
+from policies.detector_distill import DetectorDistillConfig, branch_student, distill_loss, embedding_agreement
+from policies.detector_train import fit_on_frames
 from policies.networks import build_exportable
 
 NARROW = (4, 8, 8, 16, 16)
@@ -78,3 +79,58 @@ def test_a_distilled_detector_carries_its_sources_fingerprint():
     assert weights_hash(loaded) != weights_hash(source)
     plain = build_exportable("detector", {"state_dict": source.state_dict()})
     assert fingerprint(plain) == weights_hash(source)
+
+
+def _blob(det: Detector, **model) -> dict:
+    return {"kind": "detector", "state_dict": det.state_dict(), "model": {"widths": list(det.widths)} | model}
+
+
+def test_an_embedding_branch_learns_the_sources_embedding_and_leaves_the_boxes_alone():
+    torch.manual_seed(0)
+    source = Detector(widths=NARROW).eval()
+    design = {"classes": "ranked", "context": True, "fpn": True}
+    onto = Detector(**design, widths=NARROW)
+    images = _images(8)
+    img = torch.from_numpy(images).permute(0, 3, 1, 2).float() / 255.0
+    onto.train()
+    onto(img)  # batch statistics of its own, which the branch's training must not move
+    onto.eval()
+    student, branch_design = branch_student(source, _blob(onto, **design))
+    assert student.embed_classes == "visual" and EmbeddingHeads(student).strides == (8, 16, 32)
+    trained = {n for n, p in student.named_parameters() if p.requires_grad}
+    assert trained and all(n.startswith("embed_hidden.") for n in trained)
+    before = embedding_agreement(source, student.eval(), images)["pooled_cosine"]["mean"]
+    cfg = DetectorDistillConfig(epochs=15, batch_size=4, lr=1e-2, augment=False)
+    history = fit_on_frames(student, images, np.arange(8), lambda x, _: distill_loss(student, source, x), cfg,
+                            np.random.default_rng(0), "branch", progress=False)
+    assert history[-1]["loss"] < 0.5 * history[0]["loss"]
+    student.eval()
+    after = embedding_agreement(source, student, images)["pooled_cosine"]["mean"]
+    assert after > before
+    with torch.no_grad():
+        boxes, emb = student(img)
+        torch.testing.assert_close(boxes, onto(img)[0], rtol=0, atol=0)  # the boxes are the ranked detector's
+        raw, hid16 = student.embedding_heads(img)
+        torch.testing.assert_close(emb[:, -20:], geometry(decode(raw, (120, 160)), "visual"))
+        pooled = torch.flatten(student.pool(hid16), 1)
+        torch.testing.assert_close(emb[:, :-20], pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6))
+    for k, v in onto.state_dict().items():
+        assert torch.equal(v, student.state_dict()[k]), k
+    assert branch_design == {"widths": list(NARROW), **design, "embed_classes": "visual", "embed_kernel": 3}
+    loaded = build_exportable("detector", _blob(student, **branch_design))
+    with torch.no_grad():
+        torch.testing.assert_close(loaded.eval()(img)[1], emb)
+
+
+def test_a_branch_is_refused_where_it_can_not_fit():
+    torch.manual_seed(0)
+    onto = Detector("ranked", widths=NARROW)
+    with pytest.raises(ValueError, match="strides"):
+        branch_student(Detector(widths=NARROW, p2=True), _blob(onto, classes="ranked"))
+    twice = Detector("ranked", widths=NARROW, embed_classes="visual")
+    with pytest.raises(ValueError, match="branch already"):
+        branch_student(Detector(widths=NARROW), _blob(twice, classes="ranked", embed_classes="visual"))
+    with pytest.raises(ValueError, match="embed_classes"):
+        Detector(embed_classes="both")
+    with pytest.raises(ValueError, match="embed_kernel"):
+        Detector(embed_classes="visual", embed_kernel=2)

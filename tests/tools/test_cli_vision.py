@@ -149,6 +149,18 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert rep["widths"] == [4, 8, 8, 16, 16]
     assert set(rep["agreement"]["slot_agreement"]) >= {"gate_current", "all_slots"}
     assert rep["source"]["fingerprint"] == torch.load(tmp_path / "m.pt", weights_only=True)["detector"]
+    # Or an embedding branch on the ranked detector: its boxes, d.pt's embedding.
+    branch = ["train", "detector", "--data", str(tmp_path / "f"), "--out", str(tmp_path / "b.pt"), "--onto", ranked,
+              "--epochs", "1", "--set", "batch_size=4", "--no-progress"]
+    r = CliRunner().invoke(main, branch)
+    assert r.exit_code != 0 and "needs --distill-from" in r.output
+    r = CliRunner().invoke(main, [*branch, "--distill-from", str(tmp_path / "d.pt")])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["onto"] == ranked and rep["source"]["fingerprint"] == fingerprint(
+        build_exportable("detector", torch.load(tmp_path / "d.pt", weights_only=True)))
+    blob = torch.load(tmp_path / "b.pt", weights_only=True)
+    assert blob["model"]["embed_classes"] == "visual" and blob["train_config"]["labels"] == "visible"
     r = CliRunner().invoke(main, ["dataset", "policy", "--steps", "20", "--out", str(tmp_path / "ps.npz"),
                                   "--teacher", str(teacher_zoo / "teacher.pt"), "--detector", str(tmp_path / "s.pt"),
                                   "--no-progress"])
