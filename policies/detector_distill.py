@@ -14,6 +14,9 @@ is a large error for a small box, which image fractions hide). The checkpoint re
 ``embeds_as``, the source's fingerprint (:func:`policies.detector.fingerprint`): the runtimes and
 the training tools take it for the source's embedding. How closely it makes it is measured on held-out frames
 (:func:`embedding_agreement`) and, what matters, by flying the policies on it (the detector card).
+
+The student may instead be another trained detector with an embedding branch (:func:`branch_student`):
+the same loss then trains only the branch, on that detector's frozen feature maps.
 """
 
 from __future__ import annotations
