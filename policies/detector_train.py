@@ -254,8 +254,8 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
     """The detectors' training loop: AdamW and a one-cycle schedule over ``cfg.epochs`` passes of
     ``train_idx`` in shuffled batches of ``cfg.batch_size`` (frames photometrically jittered when
     ``cfg.augment``); ``batch_loss(images, indices)`` returns the loss and its parts. Trains the
-    parameters that require grad (batch norms whose parameters do not stay in eval mode: their running
-    statistics stay too); returns per epoch the mean loss and parts."""
+    parameters that require grad; batch norms whose parameters are all frozen stay in eval mode, so
+    their running statistics stay too. Returns per epoch the mean loss and parts."""
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(train_idx) // cfg.batch_size)
