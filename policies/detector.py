@@ -103,6 +103,8 @@ class Detector(nn.Module):
         for name in (classes, embed_classes or classes):
             if name not in NET_CLASSES:
                 raise ValueError(f"classes and embed_classes must be one of {tuple(NET_CLASSES)}, got {name!r}")
+        if embed_kernel not in (1, 3):
+            raise ValueError(f"embed_kernel must be 1 or 3, got {embed_kernel}")
         widths = tuple(int(w) for w in widths)
         if len(widths) != len(WIDTHS) or min(widths) < 1:
             raise ValueError(f"widths: {len(WIDTHS)} positive channel counts, one per conv block, got {widths}")
@@ -123,9 +125,8 @@ class Detector(nn.Module):
         self.top_down = nn.ModuleList(top_down) if fpn else None
         self.pred = nn.ModuleList([nn.Conv2d(HIDDEN, self.n_classes * 5, 1) for _ in self.strides])
         self.embed_scale = self.strides.index(16)  # the head whose hidden maps the embedding pools
-        if embed_kernel not in (1, 3):
-            raise ValueError(f"embed_kernel must be 1 or 3, got {embed_kernel}")
         self.embed_classes, self.embed_kernel = embed_classes, embed_kernel
+        self.embed_strides = STRIDES if embed_classes else self.strides  # those of the embedding's heads
         self.embed_hidden = self.embed_pred = None
         if embed_classes is not None:
             self.embed_hidden = nn.ModuleList([
@@ -152,29 +153,25 @@ class Detector(nn.Module):
         frame = f32.mean(dim=(2, 3)) if self.ctx is not None else None
         return ([f4] if self.p2 else []) + [f8, f16, f32], frame
 
+    @staticmethod
+    def _predict(preds: nn.ModuleList, hidden: list[torch.Tensor]) -> tuple[list[torch.Tensor], list]:
+        """Each scale's raw predictions (B, classes, 5, h, w) from its hidden maps, and the hidden maps."""
+        outs = [pred(h) for pred, h in zip(preds, hidden)]
+        return [p.reshape(p.shape[0], -1, 5, p.shape[2], p.shape[3]) for p in outs], hidden
+
     def _heads(self, feats: list[torch.Tensor], frame: torch.Tensor | None) -> tuple[list[torch.Tensor], list]:
-        outs, hidden = [], []
+        hidden = []
         for i, f in enumerate(feats):
             conv, relu = self.hidden[i]
             pre = conv(f)
             if frame is not None:
                 pre = pre + self.ctx[i](frame)[:, :, None, None]
-            h = relu(pre)
-            p = self.pred[i](h)
-            outs.append(p.reshape(p.shape[0], self.n_classes, 5, p.shape[2], p.shape[3]))
-            hidden.append(h)
-        return outs, hidden
+            hidden.append(relu(pre))
+        return self._predict(self.pred, hidden)
 
     def _branch(self, feats: list[torch.Tensor]) -> tuple[list[torch.Tensor], list]:
         """The embedding branch's raw predictions and hidden maps on the stride-8, -16 and -32 maps."""
-        outs, hidden = [], []
-        n = len(NET_CLASSES[self.embed_classes])
-        for f, hid, pred in zip(feats[-len(STRIDES):], self.embed_hidden, self.embed_pred):
-            h = hid(f)
-            p = pred(h)
-            outs.append(p.reshape(p.shape[0], n, 5, p.shape[2], p.shape[3]))
-            hidden.append(h)
-        return outs, hidden
+        return self._predict(self.embed_pred, [hid(f) for f, hid in zip(feats[-len(STRIDES):], self.embed_hidden)])
 
     def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
         """Raw predictions per scale (B, classes, 5, h, w) and the stride-16 hidden maps, or with
@@ -189,7 +186,7 @@ class Detector(nn.Module):
         if self.embed_hidden is None:
             return self.heads(image, all_hidden)
         outs, hidden = self._branch(self.features(image)[0])
-        return outs, hidden if all_hidden else hidden[STRIDES.index(16)]
+        return outs, hidden if all_hidden else hidden[self.embed_strides.index(16)]
 
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         feats, frame = self.features(image)
@@ -199,7 +196,8 @@ class Detector(nn.Module):
             embed_boxes, hid16, classes = boxes, hidden[self.embed_scale], self.classes
         else:
             e_outs, e_hidden = self._branch(feats)
-            embed_boxes, hid16 = decode(e_outs, image.shape[-2:], STRIDES), e_hidden[STRIDES.index(16)]
+            embed_boxes = decode(e_outs, image.shape[-2:], self.embed_strides)
+            hid16 = e_hidden[self.embed_strides.index(16)]
             classes = self.embed_classes
         pooled = torch.flatten(self.pool(hid16), 1)
         pooled = pooled / (pooled.norm(dim=1, keepdim=True) + 1e-6)
@@ -216,7 +214,7 @@ class EmbeddingHeads(nn.Module):
         self.det = det
         self.classes = det.embed_classes or det.classes
         self.n_classes = len(NET_CLASSES[self.classes])
-        self.strides = STRIDES if det.embed_classes else det.strides
+        self.strides = det.embed_strides
 
     def heads(self, image: torch.Tensor, all_hidden: bool = False) -> tuple[list[torch.Tensor], Any]:
         return self.det.embedding_heads(image, all_hidden)

@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
-from policies.detector import GEOMETRY_DIM, STRIDES, Detector, EmbeddingHeads, decode, fingerprint
+from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
 from policies.detector_train import (
     evaluate_map,
     fit_on_frames,
@@ -67,7 +67,7 @@ def distill_loss(student: Detector, source: Detector, image: torch.Tensor) -> tu
         t_raw, t_hid = source.heads(image, all_hidden=True)  # raw predictions, hidden maps per scale
         t_box = decode(t_raw, image.shape[-2:], source.strides)
     s_raw, s_hid = student.embedding_heads(image, all_hidden=True)
-    s_box = decode(s_raw, image.shape[-2:], EmbeddingHeads(student).strides)
+    s_box = decode(s_raw, image.shape[-2:], student.embed_strides)
     hidden = torch.zeros(())
     logits = torch.zeros(())
     cells = torch.zeros(())
