@@ -172,8 +172,8 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     rng = np.random.default_rng(cfg.seed)
     val, tr = split_frames(len(data["images"]), cfg.val_fraction, rng)
     t0 = time.time()
-    history = fit_on_frames(student, data["images"], tr, lambda img, _: distill_loss(student, source, img), cfg, rng,
-                            "detector distillation", progress)
+    history, _ = fit_on_frames(student, data["images"], tr, lambda img, _: distill_loss(student, source, img), cfg,
+                               rng, "detector distillation", progress)
     student.eval()
     # Labels as each detector was trained, this split: `skydodge bench detector` scores it on frames it
     # never trained on.

@@ -67,6 +67,10 @@ class DetectorTrainConfig(BaseModel):
     labels: Literal["progress", "visible"] = Field(
         "progress", description="which gates are current and next: by course progress, as rendered, or the "
                                 "first and second gates in view (see relabel_visible)")
+    shift_px: int = Field(0, ge=0, le=32, description="shift each training frame by up to this many pixels "
+                          "across (three quarters of it down or up), its boxes with it (shift_frames); 0: off")
+    ema: float = Field(0.0, ge=0.0, lt=1.0, description="keep an exponential moving average of the weights with "
+                       "this decay (ramped in over the first steps, as YOLOv5) and save it; 0: off")
 
 
 def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
@@ -204,6 +208,39 @@ def mirror_targets(targets: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shifts_px: np.ndarray,
+                 mirror: np.ndarray, visible: bool, min_box_px: float = 2.0,
+                 ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
+    """Frames (B, 3, H, W) mirrored left to right where ``mirror`` (B,) and moved by ``shifts_px``
+    (B, 2) integer (dx, dy) pixels, the uncovered border filled with its edge pixels; their boxes
+    (B, M, 4) moved with them and cut at the image border (a box touching the border that the shift
+    uncovers reaches it still, over its repeated edge pixels). A box left narrower or shorter than
+    ``min_box_px`` (the renderer's rule, :class:`simbridge.config.CameraConfig`) is dropped (class -1),
+    and with ``visible`` the gates are named again in view order (:func:`relabel_visible`), since a gate
+    shifted out of view is no longer the first one in it. ``classes`` are by course progress."""
+    b, _, h, w = img.shape
+    pad = int(np.abs(shifts_px).max(initial=0))
+    img = torch.where(torch.from_numpy(mirror)[:, None, None, None], img.flip(-1), img)
+    if pad:
+        padded = torch.nn.functional.pad(img, (pad, pad, pad, pad), mode="replicate")
+        img = torch.stack([padded[i, :, pad - dy:pad - dy + h, pad - dx:pad - dx + w]
+                           for i, (dx, dy) in enumerate(shifts_px.astype(int))])
+    boxes = boxes.copy()
+    boxes[mirror] = np.stack([w - boxes[mirror][..., 2], boxes[mirror][..., 1], w - boxes[mirror][..., 0],
+                              boxes[mirror][..., 3]], axis=-1)
+    # A box at the border the shift uncovers stays at it: the fill repeats its edge pixels there.
+    dx, dy = (shifts_px[:, None, i].astype(boxes.dtype) for i in (0, 1))
+    at = [boxes[..., 0] <= 0, boxes[..., 1] <= 0, boxes[..., 2] >= w, boxes[..., 3] >= h]
+    boxes += np.concatenate([shifts_px, shifts_px], axis=1)[:, None, :].astype(boxes.dtype)
+    for k, (edge, grow) in enumerate(zip(at, (dx > 0, dy > 0, dx < 0, dy < 0))):
+        boxes[..., k] = np.where(edge & grow, (0, 0, w, h)[k], boxes[..., k])
+    boxes[..., 0::2] = boxes[..., 0::2].clip(0, w)
+    boxes[..., 1::2] = boxes[..., 1::2].clip(0, h)
+    gone = (boxes[..., 2] - boxes[..., 0] < min_box_px) | (boxes[..., 3] - boxes[..., 1] < min_box_px)
+    classes = np.where(gone, -1, classes)
+    return img, boxes, relabel_visible(classes) if visible else classes
+
+
 def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
 
@@ -217,15 +254,28 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     rng = np.random.default_rng(cfg.seed)
     val, tr = split_frames(n, cfg.val_fraction, rng)
     hw = data["images"].shape[1:3]
+    progress_classes = data["classes"]
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
     model = Detector(cfg.classes, cfg.context, cfg.fpn, widths=cfg.widths, p2=cfg.p2)
-    targets = build_targets(data["boxes"], data["classes"], hw, cfg.classes, model.strides)
+    # Shifted frames need their targets built batch by batch; otherwise they are built once.
+    targets = None if cfg.shift_px else build_targets(data["boxes"], data["classes"], hw, cfg.classes,
+                                                      model.strides)
     t0 = time.time()
 
     flip_gen = torch.Generator().manual_seed(cfg.seed + 1)
+    shift_rng = np.random.default_rng(cfg.seed + 2)
 
     def batch_loss(img: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
+        if targets is None:
+            mirror = shift_rng.random(len(idx)) < 0.5 if cfg.mirror else np.zeros(len(idx), bool)
+            limit = np.array([cfg.shift_px, (3 * cfg.shift_px) // 4])
+            shifts = shift_rng.integers(-limit, limit + 1, size=(len(idx), 2))
+            img, boxes, classes = shift_frames(img, data["boxes"][idx], progress_classes[idx], shifts, mirror,
+                                               cfg.labels == "visible")
+            tgt = [torch.from_numpy(t) for t in build_targets(boxes, classes, hw, cfg.classes, model.strides)]
+            outs, _ = model.heads(img)
+            return detector_loss(outs, tgt, cfg.iou_objectness)
         tgt = [torch.from_numpy(t[idx]) for t in targets]
         if cfg.mirror:  # half the frames mirrored left to right, their targets with them
             m = torch.rand(len(idx), generator=flip_gen) < 0.5
@@ -234,11 +284,16 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
         outs, _ = model.heads(img)
         return detector_loss(outs, tgt, cfg.iou_objectness)
 
-    history = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
+    history, averaged = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
     model.eval()
-    metrics = evaluate_map(model, data["images"][val], data["boxes"][val], data["classes"][val])
+    held_out = data["images"][val], data["boxes"][val], data["classes"][val]
+    extra = {}
+    if averaged is not None:  # the averaged weights are the ones saved; the last ones' score for comparison
+        extra["map50_last_weights"] = evaluate_map(model, *held_out)
+        model.load_state_dict(averaged)
+    metrics = evaluate_map(model, *held_out)
     result = {"frames": n, "train_frames": len(tr), "val_frames": len(val), "epochs": cfg.epochs,
-              "wall_s": round(time.time() - t0, 1), "map50": metrics, "history": history}
+              "wall_s": round(time.time() - t0, 1), "map50": metrics} | extra | {"history": history}
     design = ({"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
               | ({"widths": list(cfg.widths)} if cfg.widths != WIDTHS else {}))
     torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
@@ -250,12 +305,16 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
 
 def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndarray,
                   batch_loss: Callable[[torch.Tensor, np.ndarray], tuple[torch.Tensor, dict[str, float]]],
-                  cfg: Any, rng: np.random.Generator, desc: str, progress: bool = True) -> list[dict[str, float]]:
+                  cfg: Any, rng: np.random.Generator, desc: str, progress: bool = True,
+                  ) -> tuple[list[dict[str, float]], dict[str, torch.Tensor] | None]:
     """The detectors' training loop: AdamW and a one-cycle schedule over ``cfg.epochs`` passes of
     ``train_idx`` in shuffled batches of ``cfg.batch_size`` (frames photometrically jittered when
     ``cfg.augment``); ``batch_loss(images, indices)`` returns the loss and its parts. Trains the
     parameters that require grad; batch norms whose parameters are all frozen stay in eval mode, so
-    their running statistics stay too. Returns per epoch the mean loss and parts."""
+    their running statistics stay too. Returns per epoch the mean loss and parts, and with
+    ``cfg.ema`` > 0 (a config without the field: 0) the moving average of the model's state (weights
+    and batch-norm statistics, decay ``ema * (1 - exp(-step / 2000))``), else None; the model keeps
+    its last weights."""
     params = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = -(-len(train_idx) // cfg.batch_size)
@@ -270,6 +329,9 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
     history = []
     frozen_norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
                     and not any(p.requires_grad for p in m.parameters())]
+    ema = float(getattr(cfg, "ema", 0.0))
+    averaged = {k: v.detach().clone() for k, v in model.state_dict().items()} if ema > 0 else None
+    updates = 0
     for epoch in range(cfg.epochs):
         model.train()
         for m in frozen_norms:  # frozen layers keep their statistics too
@@ -286,6 +348,15 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
             loss.backward()
             opt.step()
             sched.step()
+            updates += 1
+            if averaged is not None:
+                decay = ema * (1.0 - np.exp(-updates / 2000.0))
+                with torch.no_grad():
+                    for k, v in model.state_dict().items():
+                        if v.dtype.is_floating_point:
+                            averaged[k].mul_(decay).add_(v.detach(), alpha=1.0 - decay)
+                        else:
+                            averaged[k].copy_(v)
             losses.append(float(loss.detach()))
             parts.append(part)
             if bar is not None:
@@ -297,7 +368,7 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
                  time.time() - t0)
     if bar is not None:
         bar.close()
-    return history
+    return history, averaged
 
 
 # --- evaluation -----------------------------------------------------------------------------------------

@@ -313,6 +313,56 @@ def test_mirrored_targets_are_the_targets_of_the_mirrored_boxes():
             np.testing.assert_allclose(b.numpy(), a, atol=1e-5)  # float32 mirrored coordinates
 
 
+@pytest.mark.parametrize("shift, mirror", [((5, -3), False), ((-12, 9), True), ((-7, 4), False), ((3, 0), True)])
+def test_shifted_frames_keep_their_boxes_on_their_pixels(shift, mirror):
+    from policies.detector_train import shift_frames
+
+    img = torch.zeros(1, 3, 120, 160)
+    boxes = np.array([[[150, 20, 160, 40], [10, 60, 30, 70], [80, 100, 96, 120]]], np.float32)
+    for value, (x0, y0, x1, y1) in zip((1.0, 0.5, 0.25), boxes[0].astype(int)):  # the first and last at a border
+        img[0, :, y0:y1, x0:x1] = value
+    classes = np.array([[CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]], np.int8)
+    out, moved, named = shift_frames(img, boxes, classes, np.array([shift]), np.array([mirror]), visible=True)
+    shown = []
+    for j, value in enumerate((1.0, 0.5, 0.25)):
+        ys, xs = np.nonzero(np.isclose(out[0, 0].numpy(), value))
+        if xs.size < 4:  # shifted out of view (or a sliver under 2 px)
+            assert named[0, j] == -1
+            continue
+        np.testing.assert_array_equal(moved[0, j], [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1])
+        shown.append(j)
+    in_view_order = [CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]
+    assert [named[0, j] for j in shown] == in_view_order[:len(shown)]  # named again in view order
+    if mirror and shift[0] <= -10:
+        assert shown == [1, 2]  # the gate at the right border went out at the left one
+
+
+def test_averaged_weights_follow_the_decay_of_each_step():
+    from policies.detector_train import DetectorTrainConfig, fit_on_frames
+
+    model = torch.nn.Linear(2, 1)
+    seen = []
+
+    def batch_loss(img, idx):
+        seen.append({k: v.detach().clone() for k, v in model.state_dict().items()})
+        return (model(img.mean(dim=(2, 3))[:, :2]) ** 2).mean(), {}
+
+    images = np.random.default_rng(0).integers(0, 255, (8, 4, 4, 3), dtype=np.uint8)
+    cfg = DetectorTrainConfig(epochs=3, batch_size=4, lr=0.1, augment=False, ema=0.9)
+    history, averaged = fit_on_frames(model, images, np.arange(8), batch_loss, cfg, np.random.default_rng(0),
+                                      "ema", progress=False)
+    expected = {k: v.clone() for k, v in seen[0].items()}
+    for step, state in enumerate(seen[1:] + [model.state_dict()], start=1):  # the weights after each step
+        decay = 0.9 * (1 - np.exp(-step / 2000))
+        expected = {k: decay * expected[k] + (1 - decay) * state[k] for k in expected}
+    assert len(history) == 3 and len(seen) == 6
+    for k in expected:
+        torch.testing.assert_close(averaged[k], expected[k])
+        assert not torch.equal(averaged[k], model.state_dict()[k])  # the model keeps its last weights
+    assert fit_on_frames(model, images, np.arange(8), batch_loss, cfg.model_copy(update={"ema": 0.0}),
+                         np.random.default_rng(0), "no ema", progress=False)[1] is None
+
+
 class _BrightSpot(torch.nn.Module):
     """A stand-in detector with a known answer: one confident 8-px box of class 0, at stride 8, centred on
     the middle of the frame's brightest pixel (its raw outputs inverted from decode's formula)."""

@@ -101,8 +101,8 @@ def test_an_embedding_branch_learns_the_sources_embedding_and_leaves_the_boxes_a
     assert trained and all(n.startswith("embed_hidden.") for n in trained)
     before = embedding_agreement(source, student.eval(), images)["pooled_cosine"]["mean"]
     cfg = DetectorDistillConfig(epochs=15, batch_size=4, lr=1e-2, augment=False)
-    history = fit_on_frames(student, images, np.arange(8), lambda x, _: distill_loss(student, source, x), cfg,
-                            np.random.default_rng(0), "branch", progress=False)
+    history, _ = fit_on_frames(student, images, np.arange(8), lambda x, _: distill_loss(student, source, x), cfg,
+                               np.random.default_rng(0), "branch", progress=False)
     assert history[-1]["loss"] < 0.5 * history[0]["loss"]
     student.eval()
     after = embedding_agreement(source, student, images)["pooled_cosine"]["mean"]

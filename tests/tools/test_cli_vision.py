@@ -85,12 +85,15 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert bench["latency_ms"]["torch_tta"]["p50"] > 0
     assert bench["labels"] == "progress"
     # The other design: the network names the gates, sees the whole frame, learns in-view labels; narrower,
-    # half of each batch mirrored.
+    # half of each batch mirrored, the frames shifted, the weights averaged.
     r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out",
                                   str(tmp_path / "z" / "detector.pt"), "--epochs", "1", "--set", "batch_size=4",
                                   "--set", "classes=ranked", "--set", "context=true", "--set", "labels=visible",
-                                  "--set", "widths=[8,8,16,16,24]", "--set", "mirror=true", "--no-progress"])
+                                  "--set", "widths=[8,8,16,16,24]", "--set", "mirror=true", "--set", "shift_px=8",
+                                  "--set", "ema=0.99", "--no-progress"])
     assert r.exit_code == 0, r.output
+    report = json.loads(r.output)  # the averaged weights are saved, the last ones scored beside them
+    assert set(report["map50_last_weights"]) == set(report["map50"])
     narrow = build_exportable("detector", torch.load(tmp_path / "z" / "detector.pt", weights_only=True))
     assert narrow.widths == (8, 8, 16, 16, 24) and narrow.c5[1][0].out_channels == 24
     r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
