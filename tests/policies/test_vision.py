@@ -194,7 +194,7 @@ def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
     frames = _scripted_frames(WorldConfig().with_projectiles(False))
     labels = [(f.boxes, relabel_visible(f.classes[None])[0]) for f in frames]
     dets = detections(model, np.stack([f.rgb for f in frames]), refine=True)
-    for name, floor in (("gate_current", 0.85), ("gate_next", 0.75)):  # measured: 39 / 40 and 36 / 40
+    for name, floor in (("gate_current", 0.85), ("gate_next", 0.75)):  # measured: 39 / 40 and 39 / 40
         cls = CLASS_NAMES.index(name)
         hits, seen = 0, 0
         for d, (boxes, classes) in zip(dets, labels):
