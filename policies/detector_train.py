@@ -218,7 +218,7 @@ def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shif
     ``min_box_px`` (the renderer's rule, :class:`simbridge.config.CameraConfig`) is dropped (class -1),
     and with ``visible`` the gates are named again in view order (:func:`relabel_visible`), since a gate
     shifted out of view is no longer the first one in it. ``classes`` are by course progress."""
-    b, _, h, w = img.shape
+    h, w = img.shape[-2:]
     pad = int(np.abs(shifts_px).max(initial=0))
     img = torch.where(torch.from_numpy(mirror)[:, None, None, None], img.flip(-1), img)
     if pad:
