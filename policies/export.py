@@ -13,6 +13,11 @@
   names and shapes, the parity numbers, the source checkpoint's hash, and where clipping lives:
   **not in the graph** — the graph returns the raw action mean, the runtimes clip to [-1, 1].
 
+The graph is written under a temporary name and takes its own only once every check has passed, so
+a graph that fails one never lies where the runtimes load it, and the graph and card from before
+stay as they were. A failed parity check still leaves its report: ``<name>.rejected.card.json`` and
+``.md``.
+
 Adding a network is one line in :data:`INPUT_SHAPES` (per-sample shapes of its inputs) once
 ``build_exportable`` knows its name. The TorchScript exporter is used (the dynamo exporter needs
 onnxscript, which is not a dependency); PyTorch's fused multi-head-attention fast path is switched
@@ -149,7 +154,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
         raise ValueError(f"{name}: input shapes given for {sorted(input_shapes)}, expected {list(in_names)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    onnx_path = out_dir / f"{name}.onnx"
+    onnx_path, final_path = out_dir / f"{name}.onnx.partial", out_dir / f"{name}.onnx"
     module = module.eval()
     rng = np.random.default_rng(seed)
     example = random_inputs(input_shapes, 2, rng)
@@ -161,26 +166,28 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
         torch.onnx.export(module, tuple(torch.from_numpy(example[n]) for n in in_names), str(onnx_path),
                           input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
                           dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
-    model = onnx.load(str(onnx_path))
-    try:
-        onnx.checker.check_model(model, full_check=True)
-    except onnx.checker.ValidationError as exc:
-        raise ExportError(f"{name}: onnx.checker failed: {exc}") from None
-    opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
-    if opsets.get("ai.onnx") != ONNX_OPSET:
-        raise ExportError(f"{name}: exported opset {opsets} != {ONNX_OPSET}")
+    with _removed_on_failure(onnx_path):
+        model = onnx.load(str(onnx_path))
+        try:
+            onnx.checker.check_model(model, full_check=True)
+        except onnx.checker.ValidationError as exc:
+            raise ExportError(f"{name}: onnx.checker failed: {exc}") from None
+        opsets = {o.domain or "ai.onnx": o.version for o in model.opset_import}
+        if opsets.get("ai.onnx") != ONNX_OPSET:
+            raise ExportError(f"{name}: exported opset {opsets} != {ONNX_OPSET}")
 
-    sess = _session(onnx_path)
-    if tuple(i.name for i in sess.get_inputs()) != in_names or tuple(o.name for o in sess.get_outputs()) != out_names:
-        raise ExportError(f"{name}: graph I/O names differ from {IO_NAMES[name]}")
-    with _no_fused_attention():
-        diffs, out_shapes, ties = _parity(name, lambda feed: _torch_outputs(module, feed, in_names),
-                                          lambda feed: sess.run(list(out_names), feed), out_names, input_shapes,
-                                          (1, parity_batch), rng, "torch", tol, _has_argmax(model.graph))
+        sess = _session(onnx_path)
+        if (tuple(i.name for i in sess.get_inputs()) != in_names
+                or tuple(o.name for o in sess.get_outputs()) != out_names):
+            raise ExportError(f"{name}: graph I/O names differ from {IO_NAMES[name]}")
+        with _no_fused_attention():
+            diffs, out_shapes, ties = _parity(name, lambda feed: _torch_outputs(module, feed, in_names),
+                                              lambda feed: sess.run(list(out_names), feed), out_names, input_shapes,
+                                              (1, parity_batch), rng, "torch", tol, _has_argmax(model.graph))
     max_diff = max(diffs.values())
     card = {
         "name": name,
-        "file": onnx_path.name,
+        "file": final_path.name,
         "onnx_sha256": _sha256(onnx_path),
         "opset": ONNX_OPSET,
         "exporter": f"torch.onnx (TorchScript) {torch.__version__}",
@@ -194,8 +201,8 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                    "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     } | dict(extra_card or {})
-    log.info("exported %s: opset %d, max abs diff %.2e", onnx_path, ONNX_OPSET, max_diff)
-    return _write_card(card, out_dir / name, "torch vs onnxruntime")
+    log.info("exported %s: opset %d, max abs diff %.2e", final_path, ONNX_OPSET, max_diff)
+    return _write_card(card, out_dir / name, "torch vs onnxruntime", onnx_path, final_path)
 
 
 def _session(path: Path) -> Any:
@@ -252,13 +259,33 @@ def _parity(name: str, reference: Callable[[dict], list], candidate: Callable[[d
     return diffs, shapes, ties
 
 
-def _write_card(card: dict[str, Any], stem: Path, what: str) -> dict[str, Any]:
-    """``<stem>.card.json`` and ``.card.md``; then fail if the card's parity is over its tolerance."""
-    stem.with_name(stem.name + ".card.json").write_text(json.dumps(card, indent=1))
-    stem.with_name(stem.name + ".card.md").write_text(_card_md(card))
+@contextlib.contextmanager
+def _removed_on_failure(partial: Path):
+    """The checks of a graph written under a temporary name: it goes if one of them fails."""
+    try:
+        yield
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
+
+
+def _write_card(card: dict[str, Any], stem: Path, what: str, partial: Path, final: Path) -> dict[str, Any]:
+    """The checked graph ``partial`` becomes ``final`` with its card, ``<stem>.card.json`` and
+    ``.card.md``, if its parity is within its tolerance. Else the graph goes, its card is written as
+    ``<stem>.rejected.card.*``, ``final`` and its card stay as they were, and this fails."""
     p = card["parity"]
+    rejected = stem.with_name(stem.name + ".rejected")
+    cards = [rejected] if not p["passed"] else [stem]
+    for c in cards:
+        c.with_name(c.name + ".card.json").write_text(json.dumps(card, indent=1))
+        c.with_name(c.name + ".card.md").write_text(_card_md(card))
     if not p["passed"]:
-        raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > {p['tolerance']:g}")
+        partial.unlink(missing_ok=True)
+        raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > {p['tolerance']:g}; "
+                          f"{final.name} not written (report: {rejected.name}.card.md)")
+    partial.replace(final)
+    for suffix in (".card.json", ".card.md"):  # an earlier refusal's report no longer holds
+        rejected.with_name(rejected.name + suffix).unlink(missing_ok=True)
     return card
 
 
@@ -339,7 +366,7 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
 
     out_dir = Path(out_dir)
     tol = tol if tol is not None else INT8_PIPELINE_TOL if name in PIPELINE_PARTS else INT8_TOL
-    src, dst = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx"
+    src, dst, final = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx.partial", out_dir / f"{name}.int8.onnx"
     graph = onnx.load(str(src)).graph
     # A pipeline quantises its history model only (the torch exporter names its nodes /model/…): the
     # same MatMuls as that model's own int8 graph; its detector and head stay float as they do there.
@@ -350,34 +377,35 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
                for m in ((n.name, f"{n.name}_MatMul") if n.op_type == "Gemm" else (n.name,))]
     if not matmuls:
         raise ExportError(f"{name}: no MatMul or Gemm to quantise")
-    root, hint = logging.getLogger(), _DropMessage("Please consider to run pre-processing")
-    root.addFilter(hint)  # the quantiser's advice for image models, logged on the root logger
-    try:
-        # reduce_range: 7-bit weights. On x86 without VNNI (AVX2, AVX-512F) onnxruntime multiplies u8
-        # activations by s8 weights with a saturating 16-bit add (vpmaddubsw), which full-range weights
-        # overflow: the graph then depends on the CPU (an AVX2-only machine flew it at 1.8 gates of 4).
-        quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
-                         nodes_to_exclude=matmuls[:1] + outside)
-    finally:
-        root.removeFilter(hint)
-    quantised = onnx.load(str(dst))
-    n_int8 = sum(n.op_type == "MatMulInteger" for n in quantised.graph.node)
-    try:
-        onnx.checker.check_model(quantised, full_check=True)
-    except onnx.checker.ValidationError as exc:
-        raise ExportError(f"{name}: onnx.checker failed on the int8 graph: {exc}") from None
-    ref, got = _session(src), _session(dst)
-    out_names = IO_NAMES[name][1]
-    diffs, _, ties = _parity(name, lambda feed: ref.run(list(out_names), feed),
-                             lambda feed: got.run(list(out_names), feed), out_names, input_shapes, (1, parity_batch),
-                             np.random.default_rng(seed), "the float graph", tol,
-                             # the detector runs as the same float ops in both: no ties to set aside, and a
-                             # saturating int8 graph exceeds the tolerance on only 1-5 % of the samples
-                             ties_allowed=False)
+    with _removed_on_failure(dst):
+        root, hint = logging.getLogger(), _DropMessage("Please consider to run pre-processing")
+        root.addFilter(hint)  # the quantiser's advice for image models, logged on the root logger
+        try:
+            # reduce_range: 7-bit weights. On x86 without VNNI (AVX2, AVX-512F) onnxruntime multiplies u8
+            # activations by s8 weights with a saturating 16-bit add (vpmaddubsw), which full-range weights
+            # overflow: the graph then depends on the CPU (an AVX2-only machine flew it at 1.8 gates of 4).
+            quantize_dynamic(str(src), str(dst), weight_type=QuantType.QInt8, per_channel=True, reduce_range=True,
+                             nodes_to_exclude=matmuls[:1] + outside)
+        finally:
+            root.removeFilter(hint)
+        quantised = onnx.load(str(dst))
+        n_int8 = sum(n.op_type == "MatMulInteger" for n in quantised.graph.node)
+        try:
+            onnx.checker.check_model(quantised, full_check=True)
+        except onnx.checker.ValidationError as exc:
+            raise ExportError(f"{name}: onnx.checker failed on the int8 graph: {exc}") from None
+        ref, got = _session(src), _session(dst)
+        out_names = IO_NAMES[name][1]
+        diffs, _, ties = _parity(name, lambda feed: ref.run(list(out_names), feed),
+                                 lambda feed: got.run(list(out_names), feed), out_names, input_shapes,
+                                 (1, parity_batch), np.random.default_rng(seed), "the float graph", tol,
+                                 # the detector runs as the same float ops in both: no ties to set aside, and a
+                                 # saturating int8 graph exceeds the tolerance on only 1-5 % of the samples
+                                 ties_allowed=False)
     max_diff = max(diffs.values())
     card = {
         "name": f"{name}.int8",
-        "file": dst.name,
+        "file": final.name,
         "onnx_sha256": _sha256(dst),
         "opset": ONNX_OPSET,
         "exporter": f"onnxruntime.quantization.quantize_dynamic {ort.__version__} of {src.name}",
@@ -393,8 +421,8 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
                    "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     }
-    log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", dst, n_int8, max_diff)
-    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph")
+    log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", final, n_int8, max_diff)
+    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph", dst, final)
 
 
 def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:

@@ -67,9 +67,25 @@ def test_transformer_student_exports_with_parity(tmp_path, encoder):
     assert card["inputs"][0]["name"] == "history" and card["outputs"][0]["shape"] == ["batch", 4]
 
 
-def test_parity_failure_is_an_error(teacher_zoo, tmp_path):
-    with pytest.raises(ExportError, match="max abs diff"):
+def test_parity_failure_is_an_error_and_leaves_no_graph_to_fly(teacher_zoo, tmp_path):
+    with pytest.raises(ExportError, match="max abs diff .* teacher.onnx not written"):
         export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["teacher.rejected.card.json", "teacher.rejected.card.md"]
+    assert not json.loads((tmp_path / "teacher.rejected.card.json").read_text())["parity"]["passed"]
+    # A good graph, then a refused one: the good one and its card stay as they were.
+    export_model("teacher", teacher_zoo / "teacher.pt", tmp_path)
+    assert not (tmp_path / "teacher.rejected.card.json").exists()  # the refusal's report no longer holds
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    with pytest.raises(ExportError, match="teacher.onnx not written"):
+        export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
+    assert {n: (tmp_path / n).read_bytes() for n in before} == before
+    from policies.export import INPUT_SHAPES, quantize_int8
+
+    with pytest.raises(ExportError, match="int8 vs float graph max abs diff .* teacher.int8.onnx not written"):
+        quantize_int8("teacher", tmp_path, INPUT_SHAPES["teacher"], tol=-1.0)
+    assert not list(tmp_path.glob("teacher.int8.onnx*")) and (tmp_path / "teacher.int8.rejected.card.md").is_file()
+    assert quantize_int8("teacher", tmp_path, INPUT_SHAPES["teacher"], tol=1.0)["parity"]["passed"]
+    assert (tmp_path / "teacher.int8.onnx").is_file() and not list(tmp_path.glob("*.partial"))
 
 
 def test_unknown_names_are_rejected(tmp_path):
