@@ -159,14 +159,14 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
     rng = np.random.default_rng(seed)
     example = random_inputs(input_shapes, 2, rng)
     dynamic = {n: {0: "batch"} for n in in_names + out_names}
-    with _no_fused_attention(), warnings.catch_warnings():
-        # The TorchScript exporter announces its deprecation; it is the one that needs no onnxscript.
-        warnings.filterwarnings("ignore", category=DeprecationWarning)
-        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
-        torch.onnx.export(module, tuple(torch.from_numpy(example[n]) for n in in_names), str(onnx_path),
-                          input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
-                          dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
     with _removed_on_failure(onnx_path):
+        with _no_fused_attention(), warnings.catch_warnings():
+            # The TorchScript exporter announces its deprecation; it is the one that needs no onnxscript.
+            warnings.filterwarnings("ignore", category=DeprecationWarning)
+            warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
+            torch.onnx.export(module, tuple(torch.from_numpy(example[n]) for n in in_names), str(onnx_path),
+                              input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
+                              dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
         model = onnx.load(str(onnx_path))
         try:
             onnx.checker.check_model(model, full_check=True)
@@ -275,10 +275,9 @@ def _write_card(card: dict[str, Any], stem: Path, what: str, partial: Path, fina
     ``<stem>.rejected.card.*``, ``final`` and its card stay as they were, and this fails."""
     p = card["parity"]
     rejected = stem.with_name(stem.name + ".rejected")
-    cards = [rejected] if not p["passed"] else [stem]
-    for c in cards:
-        c.with_name(c.name + ".card.json").write_text(json.dumps(card, indent=1))
-        c.with_name(c.name + ".card.md").write_text(_card_md(card))
+    written = stem if p["passed"] else rejected
+    written.with_name(written.name + ".card.json").write_text(json.dumps(card, indent=1))
+    written.with_name(written.name + ".card.md").write_text(_card_md(card))
     if not p["passed"]:
         partial.unlink(missing_ok=True)
         raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > {p['tolerance']:g}; "
