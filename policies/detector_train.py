@@ -330,7 +330,8 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
     frozen_norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)
                     and not any(p.requires_grad for p in m.parameters())]
     ema = float(getattr(cfg, "ema", 0.0))
-    averaged = {k: v.detach().clone() for k, v in model.state_dict().items()} if ema > 0 else None
+    live = model.state_dict()  # its tensors share the parameters' and buffers' storage: updated in place
+    averaged = {k: v.clone() for k, v in live.items()} if ema > 0 else None
     updates = 0
     for epoch in range(cfg.epochs):
         model.train()
@@ -352,9 +353,9 @@ def fit_on_frames(model: torch.nn.Module, images: np.ndarray, train_idx: np.ndar
             if averaged is not None:
                 decay = ema * (1.0 - np.exp(-updates / 2000.0))
                 with torch.no_grad():
-                    for k, v in model.state_dict().items():
+                    for k, v in live.items():
                         if v.dtype.is_floating_point:
-                            averaged[k].mul_(decay).add_(v.detach(), alpha=1.0 - decay)
+                            averaged[k].mul_(decay).add_(v, alpha=1.0 - decay)
                         else:
                             averaged[k].copy_(v)
             losses.append(float(loss.detach()))
