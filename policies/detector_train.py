@@ -69,6 +69,9 @@ class DetectorTrainConfig(BaseModel):
                                 "first and second gates in view (see relabel_visible)")
     shift_px: int = Field(0, ge=0, le=32, description="shift each training frame by up to this many pixels "
                           "across (three quarters of it down or up), its boxes with it (shift_frames); 0: off")
+    zoom: float = Field(0.0, ge=0.0, le=1.0, description="scale each training frame (before its shift) about "
+                        "its centre by a factor between 1 / (1 + zoom) and 1 + zoom (log-uniform), its boxes "
+                        "with it (shift_frames); 0: off")
     ema: float = Field(0.0, ge=0.0, lt=1.0, description="keep an exponential moving average of the weights with "
                        "this decay (ramped in over the first steps, as YOLOv5) and save it; 0: off")
 
@@ -209,7 +212,7 @@ def mirror_targets(targets: torch.Tensor) -> torch.Tensor:
 
 
 def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shifts_px: np.ndarray,
-                 mirror: np.ndarray, visible: bool, min_box_px: float = 2.0,
+                 mirror: np.ndarray, visible: bool, min_box_px: float = 2.0, scales: np.ndarray | None = None,
                  ) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Frames (B, 3, H, W) mirrored left to right where ``mirror`` (B,) and moved by ``shifts_px``
     (B, 2) integer (dx, dy) pixels, the uncovered border filled with its edge pixels; their boxes
@@ -217,11 +220,27 @@ def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shif
     uncovers reaches it still, over its repeated edge pixels). A box left narrower or shorter than
     ``min_box_px`` (the renderer's rule, :class:`simbridge.config.CameraConfig`) is dropped (class -1),
     and with ``visible`` the gates are named again in view order (:func:`relabel_visible`), since a gate
-    shifted out of view is no longer the first one in it. ``classes`` are by course progress."""
+    shifted out of view is no longer the first one in it. ``classes`` are by course progress.
+
+    ``scales`` (B,), if given: each frame is also scaled by its factor about the image centre before
+    the shift (a factor above 1 zooms in), resampled bilinearly with the same edge fill; a point at
+    ``x`` px goes to ``(x - W/2) · scale + W/2 + dx``. Without it the frames are moved by whole pixels
+    only, exactly (no resampling)."""
     h, w = img.shape[-2:]
     pad = int(np.abs(shifts_px).max(initial=0))
     img = torch.where(torch.from_numpy(mirror)[:, None, None, None], img.flip(-1), img)
-    if pad:
+    s = np.ones(len(img)) if scales is None else np.asarray(scales, np.float64)
+    if scales is not None:
+        # affine_grid maps each output pixel to the input (coordinates in [-1, 1], pixel centres).
+        theta = np.zeros((len(img), 2, 3))
+        theta[:, 0, 0] = theta[:, 1, 1] = 1.0 / s
+        theta[:, 0, 2] = -2.0 * shifts_px[:, 0] / (w * s)
+        theta[:, 1, 2] = -2.0 * shifts_px[:, 1] / (h * s)
+        grid = torch.nn.functional.affine_grid(torch.from_numpy(theta).to(img.dtype), list(img.shape),
+                                               align_corners=False)
+        img = torch.nn.functional.grid_sample(img, grid, mode="bilinear", padding_mode="border",
+                                              align_corners=False)
+    elif pad:
         padded = torch.nn.functional.pad(img, (pad, pad, pad, pad), mode="replicate")
         img = torch.stack([padded[i, :, pad - dy:pad - dy + h, pad - dx:pad - dx + w]
                            for i, (dx, dy) in enumerate(shifts_px.astype(int))])
@@ -229,11 +248,16 @@ def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shif
     boxes[mirror] = np.stack([w - boxes[mirror][..., 2], boxes[mirror][..., 1], w - boxes[mirror][..., 0],
                               boxes[mirror][..., 3]], axis=-1)
     # A box at the border the shift uncovers stays at it: the fill repeats its edge pixels there.
-    dx, dy = (shifts_px[:, None, i].astype(boxes.dtype) for i in (0, 1))
     at = [boxes[..., 0] <= 0, boxes[..., 1] <= 0, boxes[..., 2] >= w, boxes[..., 3] >= h]
-    boxes += np.concatenate([shifts_px, shifts_px], axis=1)[:, None, :].astype(boxes.dtype)
-    for k, (edge, grow) in enumerate(zip(at, (dx > 0, dy > 0, dx < 0, dy < 0))):
-        boxes[..., k] = np.where(edge & grow, (0, 0, w, h)[k], boxes[..., k])
+    centre = np.array([w, h, w, h]) / 2.0
+    boxes = ((boxes - centre) * s[:, None, None] + centre
+             + np.concatenate([shifts_px, shifts_px], axis=1)[:, None, :]).astype(boxes.dtype)
+    # where the image's own edges land: inside the frame, the border beyond them is edge fill
+    edges = (centre - centre * s[:, None] + np.concatenate([shifts_px, shifts_px], axis=1)
+             + np.array([0.0, 0.0, w, h]) * s[:, None])
+    grow = [edges[:, 0] > 0, edges[:, 1] > 0, edges[:, 2] < w, edges[:, 3] < h]
+    for k, (edge, uncovered) in enumerate(zip(at, grow)):
+        boxes[..., k] = np.where(edge & uncovered[:, None], (0, 0, w, h)[k], boxes[..., k])
     boxes[..., 0::2] = boxes[..., 0::2].clip(0, w)
     boxes[..., 1::2] = boxes[..., 1::2].clip(0, h)
     gone = (boxes[..., 2] - boxes[..., 0] < min_box_px) | (boxes[..., 3] - boxes[..., 1] < min_box_px)
@@ -258,8 +282,8 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
     model = Detector(cfg.classes, cfg.context, cfg.fpn, widths=cfg.widths, p2=cfg.p2)
-    # Shifted frames need their targets built batch by batch; otherwise they are built once.
-    targets = None if cfg.shift_px else build_targets(data["boxes"], data["classes"], hw, cfg.classes,
+    # Shifted or scaled frames need their targets built batch by batch; otherwise they are built once.
+    targets = None if cfg.shift_px or cfg.zoom else build_targets(data["boxes"], data["classes"], hw, cfg.classes,
                                                       model.strides)
     t0 = time.time()
 
@@ -271,8 +295,9 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
             mirror = shift_rng.random(len(idx)) < 0.5 if cfg.mirror else np.zeros(len(idx), bool)
             limit = np.array([cfg.shift_px, (3 * cfg.shift_px) // 4])
             shifts = shift_rng.integers(-limit, limit + 1, size=(len(idx), 2))
+            scales = np.exp(shift_rng.uniform(-1, 1, len(idx)) * np.log1p(cfg.zoom)) if cfg.zoom else None
             img, boxes, classes = shift_frames(img, data["boxes"][idx], progress_classes[idx], shifts, mirror,
-                                               cfg.labels == "visible")
+                                               cfg.labels == "visible", scales=scales)
             tgt = [torch.from_numpy(t) for t in build_targets(boxes, classes, hw, cfg.classes, model.strides)]
             outs, _ = model.heads(img)
             return detector_loss(outs, tgt, cfg.iou_objectness)

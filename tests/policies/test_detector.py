@@ -337,6 +337,44 @@ def test_shifted_frames_keep_their_boxes_on_their_pixels(shift, mirror):
         assert shown == [1, 2]  # the gate at the right border went out at the left one
 
 
+@pytest.mark.parametrize("scale, shift, mirror", [(1.25, (4, -3), False), (0.8, (-6, 5), True), (1.0, (7, 2), False),
+                                                   (0.7, (0, 0), False)])
+def test_scaled_frames_keep_their_boxes_on_their_pixels(scale, shift, mirror):
+    from policies.detector_train import shift_frames
+
+    # One box per channel (so resampling blur of one cannot touch another); the first and last at a border.
+    img = torch.zeros(1, 3, 120, 160)
+    boxes = np.array([[[130, 20, 160, 44], [30, 50, 62, 74], [72, 96, 104, 120]]], np.float32)
+    for c, (x0, y0, x1, y1) in enumerate(boxes[0].astype(int)):
+        img[0, c, y0:y1, x0:x1] = 1.0
+    classes = np.array([[CLASS_NAMES.index(n) for n in ("gate_current", "gate_next", "gate_other")]], np.int8)
+    out, moved, named = shift_frames(img, boxes, classes, np.array([shift]), np.array([mirror]), visible=True,
+                                     scales=np.array([scale]))
+    assert out.shape == img.shape
+    for c in range(3):
+        ys, xs = np.nonzero(out[0, c].numpy() > 0.5)  # the box's pixels, blurred edges at half height
+        assert named[0, c] >= 0 and xs.size
+        # within a pixel of the moved box (bilinear edges), and the border boxes still reach their border
+        np.testing.assert_allclose(moved[0, c], [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1], atol=1.0)
+    if scale < 1:  # zoomed out: the border beyond the image's own edges is fill, the border boxes reach it
+        assert moved[0, 0, 0 if mirror else 2] == (0 if mirror else 160) and moved[0, 2, 3] == 120
+
+
+def test_scale_one_resamples_to_the_whole_pixel_shift():
+    from policies.detector_train import shift_frames
+
+    gen = torch.Generator().manual_seed(3)
+    img = torch.rand(2, 3, 120, 160, generator=gen)
+    boxes = np.array([[[10, 10, 40, 30]], [[0, 50, 20, 80]]], np.float32)
+    classes = np.array([[CLASS_NAMES.index("gate_current")]] * 2, np.int8)
+    shifts, mirror = np.array([[5, -3], [-8, 6]]), np.array([False, True])
+    whole = shift_frames(img, boxes, classes, shifts, mirror, visible=True)
+    resampled = shift_frames(img, boxes, classes, shifts, mirror, visible=True, scales=np.ones(2))
+    np.testing.assert_allclose(resampled[0].numpy(), whole[0].numpy(), atol=1e-4)  # float32 grid
+    np.testing.assert_array_equal(resampled[1], whole[1])
+    np.testing.assert_array_equal(resampled[2], whole[2])
+
+
 def test_averaged_weights_follow_the_decay_of_each_step():
     from policies.detector_train import DetectorTrainConfig, fit_on_frames
 
