@@ -230,9 +230,11 @@ def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progr
               help="With --distill-from: a trained detector .pt that keeps its weights and boxes and gains an "
                    "embedding branch, trained alone to make the --distill-from detector's embedding from its "
                    "feature maps (the boxes of one detector, the embedding the policies were trained on).")
+@click.option("--init", "init", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Start from this detector's weights (same design and held-out split) instead of from scratch.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrides: tuple[str, ...],
-                       distill_from: str | None, onto: str | None, progress: bool) -> None:
+                       distill_from: str | None, onto: str | None, init: str | None, progress: bool) -> None:
     """Train the one-stage detector from scratch (reports mAP@0.5 per class on a held-out split), or
     with --distill-from a smaller one that reproduces a trained detector's embedding (with --onto:
     an embedding branch on another detector)."""
@@ -242,6 +244,9 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
     if onto and not distill_from:
         raise click.BadParameter("needs --distill-from (the detector whose embedding the branch learns)",
                                  param_hint="--onto")
+    if init and distill_from:
+        raise click.BadParameter("not with --distill-from (a distilled detector starts from its source's "
+                                 "layers or --onto's)", param_hint="--init")
     if distill_from:
         from policies.detector_distill import DetectorDistillConfig, distill_detector
 
@@ -250,7 +255,13 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
     else:
         from policies.detector_train import DetectorTrainConfig, train_detector
 
-        res = train_detector(data_dir, out_path, load_config(DetectorTrainConfig, None, overrides), progress=progress)
+        cfg = load_config(DetectorTrainConfig, None, overrides)
+        try:
+            res = train_detector(data_dir, out_path, cfg, progress=progress, init_path=init)
+        except ValueError as exc:
+            if init is None:
+                raise
+            raise click.BadParameter(str(exc), param_hint="--init") from exc
     _echo_json({k: v for k, v in res.items() if k != "history"})
 
 

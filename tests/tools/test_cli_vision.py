@@ -96,6 +96,17 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert set(report["map50_last_weights"]) == set(report["map50"])
     narrow = build_exportable("detector", torch.load(tmp_path / "z" / "detector.pt", weights_only=True))
     assert narrow.widths == (8, 8, 16, 16, 24) and narrow.c5[1][0].out_channels == 24
+    # Going on from those weights: the same design and held-out split, or a clear refusal.
+    design = ["--set", "classes=ranked", "--set", "context=true", "--set", "widths=[8,8,16,16,24]"]
+    tune = ["train", "detector", "--data", str(tmp_path / "f"), "--epochs", "1", "--set", "batch_size=4",
+            "--init", str(tmp_path / "z" / "detector.pt"), "--no-progress"]
+    r = CliRunner().invoke(main, [*tune, *design, "--out", str(tmp_path / "tuned.pt")])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.output)["init"] == str(tmp_path / "z" / "detector.pt")
+    r = CliRunner().invoke(main, [*tune, "--out", str(tmp_path / "bad.pt")])
+    assert r.exit_code != 0 and "not a detector of this design" in r.output
+    r = CliRunner().invoke(main, [*tune, *design, "--set", "seed=1", "--out", str(tmp_path / "bad.pt")])
+    assert r.exit_code != 0 and "held-out" in r.output and not (tmp_path / "bad.pt").exists()
     r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
                                   "--all-frames", "--json"])
     assert r.exit_code == 0, r.output
