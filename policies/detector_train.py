@@ -269,10 +269,35 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0)
 
 
+class InitMismatch(ValueError):
+    """A detector to start from that is not of the run's design, or was trained on its held-out frames."""
+
+
+def _design(cfg: DetectorTrainConfig) -> dict[str, Any]:
+    """The checkpoint's ``model`` entry: the arguments :func:`policies.networks.build_exportable` rebuilds it with."""
+    return ({"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
+            | ({"widths": list(cfg.widths)} if cfg.widths != WIDTHS else {}))
+
+
+def _init_weights(init_path: str | Path, cfg: DetectorTrainConfig) -> dict[str, torch.Tensor]:
+    ckpt = torch.load(init_path, map_location="cpu", weights_only=True)
+    if ckpt.get("kind") != "detector" or ckpt.get("model") != _design(cfg):
+        raise InitMismatch(f"{init_path}: not a detector of this design ({ckpt.get('model')} against "
+                           f"{_design(cfg)}); set the same classes, context, fpn, p2 and widths")
+    was = ckpt.get("train_config", {})
+    if (was.get("seed"), was.get("val_fraction")) != (cfg.seed, cfg.val_fraction):
+        raise InitMismatch(f"{init_path} was trained with seed {was.get('seed')} and val_fraction "
+                           f"{was.get('val_fraction')}: its training frames would not be this run's held-out "
+                           f"ones (seed {cfg.seed}, val_fraction {cfg.val_fraction})")
+    return ckpt["state_dict"]
+
+
 def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrainConfig,
                    progress: bool = True, init_path: str | Path | None = None) -> dict[str, Any]:
     """Train a detector on the frames in ``data_dir`` (from scratch, or from the weights of the detector
-    at ``init_path``: the same design, trained with the same held-out split) and save it."""
+    at ``init_path``: the same design, trained with the same held-out split, else :class:`InitMismatch`)
+    and save it."""
+    init = None if init_path is None else _init_weights(init_path, cfg)
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_frames(data_dir)
@@ -284,19 +309,8 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     if cfg.labels == "visible":
         data["classes"] = relabel_visible(data["classes"])
     model = Detector(cfg.classes, cfg.context, cfg.fpn, widths=cfg.widths, p2=cfg.p2)
-    design = ({"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
-              | ({"widths": list(cfg.widths)} if cfg.widths != WIDTHS else {}))
-    if init_path is not None:
-        ckpt = torch.load(init_path, map_location="cpu", weights_only=True)
-        if ckpt.get("kind") != "detector" or ckpt.get("model") != design:
-            raise ValueError(f"{init_path}: not a detector of this design ({ckpt.get('model')} against {design}); "
-                             "set the same classes, context, fpn, p2 and widths")
-        was = ckpt.get("train_config", {})
-        if (was.get("seed"), was.get("val_fraction")) != (cfg.seed, cfg.val_fraction):
-            raise ValueError(f"{init_path} was trained with seed {was.get('seed')} and val_fraction "
-                             f"{was.get('val_fraction')}: its training frames would not be this run's held-out "
-                             f"ones (seed {cfg.seed}, val_fraction {cfg.val_fraction})")
-        model.load_state_dict(ckpt["state_dict"])
+    if init is not None:
+        model.load_state_dict(init)
     # Shifted or scaled frames need their targets built batch by batch; otherwise they are built once.
     targets = None if cfg.shift_px or cfg.zoom else build_targets(data["boxes"], data["classes"], hw, cfg.classes,
                                                       model.strides)
@@ -336,7 +350,7 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
               "wall_s": round(time.time() - t0, 1), "map50": metrics} | extra | {"history": history}
     if init_path is not None:
         result["init"] = str(init_path)
-    torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": design,
+    torch.save({"kind": "detector", "state_dict": model.state_dict(), "model": _design(cfg),
                 "train_config": cfg.model_dump(mode="json"),
                 "meta": {k: v for k, v in result.items() if k != "history"}}, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))

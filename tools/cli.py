@@ -253,14 +253,12 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
         res = distill_detector(data_dir, distill_from, out_path, load_config(DetectorDistillConfig, None, overrides),
                                progress=progress, onto_path=onto)
     else:
-        from policies.detector_train import DetectorTrainConfig, train_detector
+        from policies.detector_train import DetectorTrainConfig, InitMismatch, train_detector
 
-        cfg = load_config(DetectorTrainConfig, None, overrides)
         try:
-            res = train_detector(data_dir, out_path, cfg, progress=progress, init_path=init)
-        except ValueError as exc:
-            if init is None:
-                raise
+            res = train_detector(data_dir, out_path, load_config(DetectorTrainConfig, None, overrides),
+                                 progress=progress, init_path=init)
+        except InitMismatch as exc:
             raise click.BadParameter(str(exc), param_hint="--init") from exc
     _echo_json({k: v for k, v in res.items() if k != "history"})
 
