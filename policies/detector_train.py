@@ -249,12 +249,10 @@ def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shif
                               boxes[mirror][..., 3]], axis=-1)
     # A box at the border the shift uncovers stays at it: the fill repeats its edge pixels there.
     at = [boxes[..., 0] <= 0, boxes[..., 1] <= 0, boxes[..., 2] >= w, boxes[..., 3] >= h]
-    centre = np.array([w, h, w, h]) / 2.0
-    boxes = ((boxes - centre) * s[:, None, None] + centre
-             + np.concatenate([shifts_px, shifts_px], axis=1)[:, None, :]).astype(boxes.dtype)
+    centre, offset = np.array([w, h, w, h]) / 2.0, np.concatenate([shifts_px, shifts_px], axis=1)
+    boxes = ((boxes - centre) * s[:, None, None] + centre + offset[:, None, :]).astype(boxes.dtype)
     # where the image's own edges land: inside the frame, the border beyond them is edge fill
-    edges = (centre - centre * s[:, None] + np.concatenate([shifts_px, shifts_px], axis=1)
-             + np.array([0.0, 0.0, w, h]) * s[:, None])
+    edges = (np.array([0.0, 0.0, w, h]) - centre) * s[:, None] + centre + offset
     grow = [edges[:, 0] > 0, edges[:, 1] > 0, edges[:, 2] < w, edges[:, 3] < h]
     for k, (edge, uncovered) in enumerate(zip(at, grow)):
         boxes[..., k] = np.where(edge & uncovered[:, None], (0, 0, w, h)[k], boxes[..., k])
@@ -280,10 +278,10 @@ def _design(cfg: DetectorTrainConfig) -> dict[str, Any]:
 
 
 def _init_weights(init_path: str | Path, cfg: DetectorTrainConfig) -> dict[str, torch.Tensor]:
-    ckpt = torch.load(init_path, map_location="cpu", weights_only=True)
-    if ckpt.get("kind") != "detector" or ckpt.get("model") != _design(cfg):
+    ckpt, design = torch.load(init_path, map_location="cpu", weights_only=True), _design(cfg)
+    if ckpt.get("kind") != "detector" or ckpt.get("model") != design:
         raise InitMismatch(f"{init_path}: not a detector of this design ({ckpt.get('model')} against "
-                           f"{_design(cfg)}); set the same classes, context, fpn, p2 and widths")
+                           f"{design}); set the same classes, context, fpn, p2 and widths")
     was = ckpt.get("train_config", {})
     if (was.get("seed"), was.get("val_fraction")) != (cfg.seed, cfg.val_fraction):
         raise InitMismatch(f"{init_path} was trained with seed {was.get('seed')} and val_fraction "

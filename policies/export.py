@@ -154,7 +154,8 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
         raise ValueError(f"{name}: input shapes given for {sorted(input_shapes)}, expected {list(in_names)}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    onnx_path, final_path = out_dir / f"{name}.onnx.partial", out_dir / f"{name}.onnx"
+    final_path = out_dir / f"{name}.onnx"
+    onnx_path = _partial(final_path)
     module = module.eval()
     rng = np.random.default_rng(seed)
     example = random_inputs(input_shapes, 2, rng)
@@ -202,7 +203,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     } | dict(extra_card or {})
     log.info("exported %s: opset %d, max abs diff %.2e", final_path, ONNX_OPSET, max_diff)
-    return _write_card(card, out_dir / name, "torch vs onnxruntime", onnx_path, final_path)
+    return _write_card(card, out_dir / name, "torch vs onnxruntime", final_path)
 
 
 def _session(path: Path) -> Any:
@@ -259,6 +260,11 @@ def _parity(name: str, reference: Callable[[dict], list], candidate: Callable[[d
     return diffs, shapes, ties
 
 
+def _partial(final: Path) -> Path:
+    """Where a graph is written until its checks pass (then it is renamed to ``final``)."""
+    return final.with_name(final.name + ".partial")
+
+
 @contextlib.contextmanager
 def _removed_on_failure(partial: Path):
     """The checks of a graph written under a temporary name: it goes if one of them fails."""
@@ -269,20 +275,20 @@ def _removed_on_failure(partial: Path):
         raise
 
 
-def _write_card(card: dict[str, Any], stem: Path, what: str, partial: Path, final: Path) -> dict[str, Any]:
-    """The checked graph ``partial`` becomes ``final`` with its card, ``<stem>.card.json`` and
-    ``.card.md``, if its parity is within its tolerance. Else the graph goes, its card is written as
+def _write_card(card: dict[str, Any], stem: Path, what: str, final: Path) -> dict[str, Any]:
+    """The checked graph (at ``_partial(final)``) becomes ``final`` with its card, ``<stem>.card.json``
+    and ``.card.md``, if its parity is within its tolerance. Else the graph goes, its card is written as
     ``<stem>.rejected.card.*``, ``final`` and its card stay as they were, and this fails."""
     p = card["parity"]
     rejected = stem.with_name(stem.name + ".rejected")
     written = stem if p["passed"] else rejected
     written.with_name(written.name + ".card.json").write_text(json.dumps(card, indent=1))
     written.with_name(written.name + ".card.md").write_text(_card_md(card))
-    if not p["passed"]:
-        partial.unlink(missing_ok=True)
-        raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > {p['tolerance']:g}; "
-                          f"{final.name} not written (report: {rejected.name}.card.md)")
-    partial.replace(final)
+    with _removed_on_failure(_partial(final)):
+        if not p["passed"]:
+            raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > "
+                              f"{p['tolerance']:g}; {final.name} not written (report: {rejected.name}.card.md)")
+    _partial(final).replace(final)
     for suffix in (".card.json", ".card.md"):  # an earlier refusal's report no longer holds
         rejected.with_name(rejected.name + suffix).unlink(missing_ok=True)
     return card
@@ -365,7 +371,8 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
 
     out_dir = Path(out_dir)
     tol = tol if tol is not None else INT8_PIPELINE_TOL if name in PIPELINE_PARTS else INT8_TOL
-    src, dst, final = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx.partial", out_dir / f"{name}.int8.onnx"
+    src, final = out_dir / f"{name}.onnx", out_dir / f"{name}.int8.onnx"
+    dst = _partial(final)
     graph = onnx.load(str(src)).graph
     # A pipeline quantises its history model only (the torch exporter names its nodes /model/…): the
     # same MatMuls as that model's own int8 graph; its detector and head stay float as they do there.
@@ -421,7 +428,7 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     }
     log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", final, n_int8, max_diff)
-    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph", dst, final)
+    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph", final)
 
 
 def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
