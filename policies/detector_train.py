@@ -74,6 +74,12 @@ class DetectorTrainConfig(BaseModel):
                         "with it (shift_frames); 0: off")
     ema: float = Field(0.0, ge=0.0, lt=1.0, description="keep an exponential moving average of the weights with "
                        "this decay (ramped in over the first steps, as YOLOv5) and save it; 0: off")
+    small_box_weight: float = Field(0.0, ge=0.0, le=10.0, description="weigh a box's loss terms (its objectness "
+                                    "at its positive cells and its GIoU) by 1 + this × (1 - side / 24 px), "
+                                    "clamped at 1 from 24 px up (small_box_weights): far gates count more; 0: off")
+    clip_boxes: bool = Field(False, description="the box loss compares the predicted box clipped to the image, "
+                             "as the evaluation does (boxes_px), so a box cut by the frame edge is free beyond "
+                             "it and only its edges in view are learned")
 
 
 def load_frames(data_dir: str | Path) -> dict[str, np.ndarray]:
@@ -162,32 +168,75 @@ def _cells_to_boxes(p: torch.Tensor) -> torch.Tensor:
 
 
 OBJ_WEIGHT = 0.02  # objectness BCE is summed over every cell and class; boxes are averaged over positives
+SMALL_BOX_PX = 24.0  # small_box_weights: boxes from this side up weigh 1 (the stride-8 head's largest)
 
 
-def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor],
-                  iou_objectness: bool = False) -> tuple[torch.Tensor, dict[str, float]]:
+def small_box_weights(target_cells: torch.Tensor, stride: int, weight: float) -> torch.Tensor:
+    """Loss weight of positive cells (k, 5) [_, tx, ty, log w, log h] (cell units, ``stride`` px a cell):
+    1 + ``weight`` × (1 - side / :data:`SMALL_BOX_PX`), clamped at 1, where side is the box's larger one in
+    pixels. A 6 px gate with weight 2 counts 2.5 times a 30 px one."""
+    side_px = torch.exp(target_cells[:, 3:5].max(dim=1).values) * stride
+    return 1.0 + weight * (1.0 - side_px / SMALL_BOX_PX).clamp(min=0.0)
+
+
+def clip_cells(boxes: torch.Tensor, cells_xy: torch.Tensor, size_cells: tuple[float, float]) -> torch.Tensor:
+    """(k, 4) (cx, cy, w, h) boxes in cell units, relative to their cells' corners ``cells_xy`` (k, 2)
+    (column, row), -> the same boxes in the frame's cell coordinates, clipped to the frame of
+    ``size_cells`` (width, height), as (cx, cy, w, h). An edge beyond the frame has no gradient."""
+    centre = boxes[:, :2] + cells_xy
+    size = torch.tensor(size_cells, dtype=boxes.dtype)
+    lo = torch.maximum(centre - boxes[:, 2:] / 2, torch.zeros(()))
+    hi = torch.minimum(centre + boxes[:, 2:] / 2, size)
+    return torch.cat([(lo + hi) / 2, (hi - lo).clamp(min=1e-6)], dim=1)
+
+
+def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor], iou_objectness: bool = False,
+                  small_box_weight: float = 0.0, strides: tuple[int, ...] = STRIDES,
+                  clip_hw: tuple[int, int] | None = None) -> tuple[torch.Tensor, dict[str, float]]:
     """Objectness BCE (all cells) + (1 - GIoU) of decoded boxes at positive cells.
 
     ``iou_objectness``: a positive cell's objectness target is its box's GIoU with the ground truth
     (detached, clamped at 0; YOLOv5-style) instead of 1, so a confident box is also a well-placed one.
+    ``small_box_weight`` > 0: a positive cell's objectness and box terms are weighted by
+    :func:`small_box_weights` (``strides``: the heads', in the order of ``outs``); the box term is then
+    the weighted mean over positives. ``clip_hw`` (the frame's height, width in pixels): the predicted
+    boxes are clipped to the frame (:func:`clip_cells`) before their GIoU with the ground truth (which
+    is clipped already), as :func:`boxes_px` clips them for the evaluation.
     """
+    if len(strides) != len(outs):
+        raise ValueError(f"{len(outs)} head outputs but {len(strides)} strides")
     obj_loss = torch.zeros(())
-    box_terms = []
-    for p, t in zip(outs, targets):
+    box_terms, box_weights = [], []
+    for p, t, stride in zip(outs, targets, strides):
         pos = t[:, :, 0] > 0.5
-        obj_target = t[:, :, 0]
+        obj_target, obj_weight = t[:, :, 0], None
         if pos.any():
             pp, tt = p.permute(0, 1, 3, 4, 2)[pos], t.permute(0, 1, 3, 4, 2)[pos]
             pred = torch.cat([pp[:, :1], torch.sigmoid(pp[:, 1:3]), pp[:, 3:5]], dim=1)
-            giou = _giou(_cells_to_boxes(pred), _cells_to_boxes(tt))
+            pred_box, true_box = _cells_to_boxes(pred), _cells_to_boxes(tt)
+            if clip_hw is not None:
+                cells_xy = pos.nonzero()[:, [3, 2]].to(pred_box.dtype)  # (column, row) of each positive cell
+                size_cells = (clip_hw[1] / stride, clip_hw[0] / stride)
+                pred_box = clip_cells(pred_box, cells_xy, size_cells)
+                true_box = clip_cells(true_box, cells_xy, size_cells)
+            giou = _giou(pred_box, true_box)
+            w = small_box_weights(tt, stride, small_box_weight) if small_box_weight else torch.ones_like(giou)
             box_terms.append(1.0 - giou)
+            box_weights.append(w)
             if iou_objectness:
                 obj_target = obj_target.clone()
                 obj_target[pos] = giou.detach().clamp(min=0.0)
+            if small_box_weight:
+                obj_weight = torch.ones_like(obj_target)
+                obj_weight[pos] = w
         obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
-            p[:, :, 0], obj_target, pos_weight=torch.tensor(5.0), reduction="sum")
+            p[:, :, 0], obj_target, weight=obj_weight, pos_weight=torch.tensor(5.0), reduction="sum")
     b = outs[0].shape[0]
-    box_loss = torch.cat(box_terms).mean() if box_terms else torch.zeros(())
+    if box_terms:
+        w = torch.cat(box_weights)
+        box_loss = (torch.cat(box_terms) * w).sum() / w.sum()
+    else:
+        box_loss = torch.zeros(())
     total = OBJ_WEIGHT * obj_loss / b + box_loss
     return total, {"obj": float(obj_loss.detach()) / b, "box": float(box_loss.detach())}
 
@@ -327,14 +376,16 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
                                                cfg.labels == "visible", scales=scales)
             tgt = [torch.from_numpy(t) for t in build_targets(boxes, classes, hw, cfg.classes, model.strides)]
             outs, _ = model.heads(img)
-            return detector_loss(outs, tgt, cfg.iou_objectness)
+            return detector_loss(outs, tgt, cfg.iou_objectness, cfg.small_box_weight, model.strides,
+                                 hw if cfg.clip_boxes else None)
         tgt = [torch.from_numpy(t[idx]) for t in targets]
         if cfg.mirror:  # half the frames mirrored left to right, their targets with them
             m = torch.rand(len(idx), generator=flip_gen) < 0.5
             img = torch.where(m[:, None, None, None], img.flip(-1), img)
             tgt = [torch.where(m[:, None, None, None, None], mirror_targets(t), t) for t in tgt]
         outs, _ = model.heads(img)
-        return detector_loss(outs, tgt, cfg.iou_objectness)
+        return detector_loss(outs, tgt, cfg.iou_objectness, cfg.small_box_weight, model.strides,
+                             hw if cfg.clip_boxes else None)
 
     history, averaged = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
     model.eval()

@@ -9,6 +9,7 @@ from policies.detector_train import (
     average_precision,
     boxes_px,
     build_targets,
+    clip_cells,
     detections,
     detector_loss,
     found_by_any_gate,
@@ -81,6 +82,60 @@ def test_objectness_target_of_a_misplaced_box(iou_objectness):
     loss.backward()
     grad = outs[1].grad[0, GATE, 0, 4, 4]  # the gate's centre cell (70, 70) / 16
     assert (grad > 0) if iou_objectness else (grad < 0)
+
+
+def test_small_box_weight_scales_a_small_boxs_objectness_only():
+    # A 6 px gate (stride-8 head) and a 40 px one (stride 16). With weight 2 the small one's positive cells
+    # pull 1 + 2 (1 - 6 / 24) = 2.5 times as hard on their objectness; the large one's and every negative
+    # cell's pull is unchanged.
+    boxes = np.array([[[50.0, 50.0, 56.0, 56.0], [80.0, 40.0, 120.0, 80.0]]], np.float32)
+    targets = [torch.from_numpy(t) for t in build_targets(boxes, np.zeros((1, 2), np.int8), (120, 160))]
+    grads = []
+    for weight in (0.0, 2.0):
+        outs = [torch.zeros(t.shape, requires_grad=True) for t in targets]
+        loss, _ = detector_loss(outs, targets, small_box_weight=weight)
+        loss.backward()
+        grads.append([o.grad[:, :, 0] for o in outs])
+    for scale, (plain, weighted, t) in enumerate(zip(*grads, targets)):
+        pos = t[:, :, 0] > 0.5
+        assert bool(pos.any()) == (scale < 2)  # nothing at stride 32
+        ratio = 2.5 if scale == 0 else 1.0
+        torch.testing.assert_close(weighted[pos], plain[pos] * ratio)
+        torch.testing.assert_close(weighted[~pos], plain[~pos])
+    with pytest.raises(ValueError, match="strides"):
+        detector_loss([torch.zeros(t.shape) for t in targets], targets, strides=(8, 16))
+
+
+def test_clip_cells_cuts_boxes_at_the_frame():
+    # Cell (19, 2) of a 20 x 15 cell frame: a box centred 1 cell right of the cell's corner, 2 cells wide,
+    # spans columns 19..21 and is cut at 20; one inside the frame is unchanged.
+    boxes = torch.tensor([[1.0, 0.5, 2.0, 1.0], [0.5, 0.5, 1.0, 1.0]])
+    clipped = clip_cells(boxes, torch.tensor([[19.0, 2.0], [3.0, 4.0]]), (20.0, 15.0))
+    torch.testing.assert_close(clipped, torch.tensor([[19.5, 2.5, 1.0, 1.0], [3.5, 4.5, 1.0, 1.0]]))
+
+
+def test_clipped_box_loss_ignores_what_lies_beyond_the_frame():
+    # A gate cut by the right edge (x 150..160 px). Every positive cell predicts it exactly, except the
+    # column-19 ones, whose boxes reach on to x = 170 px: past the edge. Clipped as the evaluation clips,
+    # they are exact too; unclipped, their GIoU is 0.5.
+    boxes = np.array([[[150.0, 50.0, 160.0, 60.0]]], np.float32)
+    t, *coarser = build_targets(boxes, np.zeros((1, 1), np.int8), (120, 160))
+    raw = np.zeros_like(t)
+    raw[:, :, 1:3] = np.log(t[:, :, 1:3] / (1 - t[:, :, 1:3]) + 1e-12)
+    raw[:, :, 3:5] = t[:, :, 3:5]
+    pos = np.argwhere(t[0, GATE, 0] > 0.5)
+    assert {int(j) for _, j in pos} == {18, 19}
+    for k, j in pos[pos[:, 1] == 19]:
+        cx = t[0, GATE, 1, k, j] * 2 - 0.5 + 5 / 8  # 5 px right, 10 px wider: x0 stays at 150
+        raw[0, GATE, 1, k, j] = np.log((cx + 0.5) / 2 / (1 - (cx + 0.5) / 2))
+        raw[0, GATE, 3, k, j] = np.log(20 / 8)
+    targets = [torch.from_numpy(x) for x in (t, *coarser)]
+    outs = [torch.from_numpy(raw)] + [torch.zeros(x.shape) for x in coarser]
+    _, clipped = detector_loss(outs, targets, clip_hw=(120, 160))
+    _, plain = detector_loss(outs, targets)
+    n19 = int((pos[:, 1] == 19).sum())
+    assert clipped["box"] == pytest.approx(0.0, abs=1e-4)
+    assert plain["box"] == pytest.approx(0.5 * n19 / len(pos), abs=1e-3)
 
 
 def test_loss_is_finite_and_decreases_on_one_batch():

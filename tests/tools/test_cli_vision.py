@@ -85,12 +85,14 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     assert bench["latency_ms"]["torch_tta"]["p50"] > 0
     assert bench["labels"] == "progress"
     # The other design: the network names the gates, sees the whole frame, learns in-view labels; narrower,
-    # half of each batch mirrored, the frames scaled and shifted, the weights averaged.
+    # half of each batch mirrored, the frames scaled and shifted, the weights averaged, small boxes weighed
+    # more and the predicted boxes clipped to the frame in the loss.
     r = CliRunner().invoke(main, ["train", "detector", "--data", str(tmp_path / "f"), "--out",
                                   str(tmp_path / "z" / "detector.pt"), "--epochs", "1", "--set", "batch_size=4",
                                   "--set", "classes=ranked", "--set", "context=true", "--set", "labels=visible",
                                   "--set", "widths=[8,8,16,16,24]", "--set", "mirror=true", "--set", "shift_px=8",
-                                  "--set", "zoom=0.25", "--set", "ema=0.99", "--no-progress"])
+                                  "--set", "zoom=0.25", "--set", "ema=0.99", "--set", "small_box_weight=2",
+                                  "--set", "clip_boxes=true", "--no-progress"])
     assert r.exit_code == 0, r.output
     report = json.loads(r.output)  # the averaged weights are saved, the last ones scored beside them
     assert set(report["map50_last_weights"]) == set(report["map50"])
