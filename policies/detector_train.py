@@ -669,17 +669,36 @@ def found_by_side(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarra
     are low, they are missed or placed too loosely for the IoU."""
     edges = [0.0, *sides_px, np.inf]
     names = [f"{a:g}-{b:g}" for a, b in zip(edges[:-1], edges[1:])]
+    return _found_by(dets, boxes, classes, names, iou_thr,
+                     lambda b: int(np.searchsorted(sides_px, max(b[2] - b[0], b[3] - b[1]), side="right")))
+
+
+def found_at_edge(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int],
+                  iou_thr: float = 0.5) -> dict[str, dict]:
+    """As :func:`found_by_side`, with the gates split into those whose box reaches the frame's edge
+    (``at_edge``: cut by it, within half a pixel of an image border of ``hw``) and the others (``inside``)."""
+    h, w = hw
+
+    def at_edge(b: np.ndarray) -> int:
+        return int(b[0] <= 0.5 or b[1] <= 0.5 or b[2] >= w - 0.5 or b[3] >= h - 0.5)
+
+    return _found_by(dets, boxes, classes, ["inside", "at_edge"], iou_thr, at_edge)
+
+
+def _found_by(dets: list[list[tuple]], boxes: np.ndarray, classes: np.ndarray, names: list[str], iou_thr: float,
+              bucket: Callable[[np.ndarray], int]) -> dict[str, dict]:
+    """Per gate label class and bucket (``bucket``: a ground-truth box -> its index in ``names``): the
+    count, and the shares found and named, and found as any gate (see :func:`found_by_side`)."""
     tally = {c: np.zeros((len(names), 3), np.int64) for c in GATE_LABELS}  # n, named, any gate
     for d, bx, cl in zip(dets, boxes, classes):
         confident = [(c, b) for c, s, b in d if c in GATE_LABELS and s > MIN_CONF]
         for b, c in zip(bx, cl):
             if int(c) not in tally:
                 continue
-            k = int(np.searchsorted(sides_px, max(b[2] - b[0], b[3] - b[1]), side="right"))
             iou = _iou(b, np.asarray([db for _, db in confident])) if confident else np.zeros(0)
             named = [i for i, (dc, _) in enumerate(confident) if dc == int(c)]
-            tally[int(c)][k] += [1, bool(named) and float(iou[named].max()) >= iou_thr,
-                                 bool(confident) and float(iou.max()) >= iou_thr]
+            tally[int(c)][bucket(b)] += [1, bool(named) and float(iou[named].max()) >= iou_thr,
+                                         bool(confident) and float(iou.max()) >= iou_thr]
     return {CLASS_NAMES[c]: {name: {"n": int(n), "named": round(h / n, 4) if n else None,
                                     "any_gate": round(a / n, 4) if n else None}
                              for name, (n, h, a) in zip(names, t)}

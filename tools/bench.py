@@ -100,6 +100,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         average_precision,
         detections,
         evaluate_map,
+        found_at_edge,
         found_by_any_gate,
         found_by_side,
         load_frames,
@@ -132,6 +133,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         map50 = evaluate_map(model, *frames, dets=dets)
         diagnostics = {"found_by_any_gate_box": _rounded(found_by_any_gate(dets, *frames[1:])),
                        "found_by_side_px": found_by_side(dets, *frames[1:]),
+                       "found_at_edge": found_at_edge(dets, *frames[1:], frames[0].shape[1:3]),
                        "map30": _rounded({CLASS_NAMES[c]: average_precision(dets, *frames[1:], c, iou_thr=0.3)
                                           for c in GATE_LABELS}),
                        "map50_refined": _rounded(evaluate_map(model, *frames,

@@ -12,6 +12,7 @@ from policies.detector_train import (
     clip_cells,
     detections,
     detector_loss,
+    found_at_edge,
     found_by_any_gate,
     found_by_side,
     next_without_current,
@@ -320,6 +321,20 @@ def test_found_by_side_buckets_boxes_by_their_longest_side_and_tells_named_from_
     assert res["gate_next"]["12-24"] == {"n": 1, "named": 0.0, "any_gate": 0.0}  # only an unconfident box
     assert res["gate_next"]["24-64"] == {"n": 1, "named": 1.0, "any_gate": 1.0}
     assert res["gate_other"]["64-inf"] == {"n": 0, "named": None, "any_gate": None}
+
+
+def test_found_at_edge_tells_gates_cut_by_the_frame_from_those_inside():
+    cur, nxt = (CLASS_NAMES.index(n) for n in ("gate_current", "gate_next"))
+    # A current gate cut by the left edge, found; next gates: one cut by the bottom edge (3 px of it show),
+    # missed, one inside found and named, one touching the right edge found but named current.
+    gt = np.array([[[0, 20, 40, 60], [70, 117, 82, 120], [60, 40, 70, 50], [150, 10, 160, 20]]], np.float32)
+    cls = np.array([[cur, nxt, nxt, nxt]], np.int8)
+    dets = [[(cur, 0.9, gt[0, 0]), (nxt, 0.8, gt[0, 2]), (cur, 0.7, gt[0, 3])]]
+    res = found_at_edge(dets, gt, cls, (120, 160))
+    assert res["gate_current"] == {"inside": {"n": 0, "named": None, "any_gate": None},
+                                   "at_edge": {"n": 1, "named": 1.0, "any_gate": 1.0}}
+    assert res["gate_next"]["inside"] == {"n": 1, "named": 1.0, "any_gate": 1.0}
+    assert res["gate_next"]["at_edge"] == {"n": 2, "named": 0.0, "any_gate": 0.5}
 
 
 def test_fuse_moves_a_kept_box_to_the_weighted_mean_of_its_overlapping_neighbours():

@@ -80,6 +80,9 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     by_side = bench["diagnostics"]["found_by_side_px"]["gate_current"]
     assert list(by_side) == ["0-12", "12-24", "24-64", "64-inf"]
     assert sum(b["n"] for b in by_side.values()) == bench["objects"]["gate_current"]
+    by_edge = bench["diagnostics"]["found_at_edge"]["gate_current"]
+    assert list(by_edge) == ["inside", "at_edge"] and sum(b["n"] for b in by_edge.values()) == sum(
+        b["n"] for b in by_side.values())
     assert set(bench["diagnostics"]["map30"]) == {"gate_current", "gate_next", "gate_other"}
     assert set(bench["diagnostics"]["map50_refined"]) == set(bench["map50_tta"]) == set(bench["map50"])
     assert bench["latency_ms"]["torch_tta"]["p50"] > 0
