@@ -220,23 +220,22 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor], iou_obj
                 pred_box = clip_cells(pred_box, cells_xy, size_cells)
                 true_box = clip_cells(true_box, cells_xy, size_cells)
             giou = _giou(pred_box, true_box)
-            w = small_box_weights(tt, stride, small_box_weight) if small_box_weight else torch.ones_like(giou)
             box_terms.append(1.0 - giou)
-            box_weights.append(w)
             if iou_objectness:
                 obj_target = obj_target.clone()
                 obj_target[pos] = giou.detach().clamp(min=0.0)
             if small_box_weight:
+                box_weights.append(small_box_weights(tt, stride, small_box_weight))
                 obj_weight = torch.ones_like(obj_target)
-                obj_weight[pos] = w
+                obj_weight[pos] = box_weights[-1]
         obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
             p[:, :, 0], obj_target, weight=obj_weight, pos_weight=torch.tensor(5.0), reduction="sum")
     b = outs[0].shape[0]
-    if box_terms:
+    if box_weights:  # the weighted mean; unweighted, the plain one (the earlier recipes' exact loss)
         w = torch.cat(box_weights)
         box_loss = (torch.cat(box_terms) * w).sum() / w.sum()
     else:
-        box_loss = torch.zeros(())
+        box_loss = torch.cat(box_terms).mean() if box_terms else torch.zeros(())
     total = OBJ_WEIGHT * obj_loss / b + box_loss
     return total, {"obj": float(obj_loss.detach()) / b, "box": float(box_loss.detach())}
 
