@@ -171,11 +171,11 @@ OBJ_WEIGHT = 0.02  # objectness BCE is summed over every cell and class; boxes a
 SMALL_BOX_PX = 24.0  # small_box_weights: boxes from this side up weigh 1 (the stride-8 head's largest)
 
 
-def small_box_weights(target_cells: torch.Tensor, stride: int, weight: float) -> torch.Tensor:
-    """Loss weight of positive cells (k, 5) [_, tx, ty, log w, log h] (cell units, ``stride`` px a cell):
+def small_box_weights(true_boxes: torch.Tensor, stride: int, weight: float) -> torch.Tensor:
+    """Loss weight of positive cells' ground-truth boxes (k, 4) (cx, cy, w, h in cells of ``stride`` px):
     1 + ``weight`` × (1 - side / :data:`SMALL_BOX_PX`), clamped at 1, where side is the box's larger one in
     pixels. A 6 px gate with weight 2 counts 2.5 times a 30 px one."""
-    side_px = torch.exp(target_cells[:, 3:5].max(dim=1).values) * stride
+    side_px = true_boxes[:, 2:].max(dim=1).values * stride
     return 1.0 + weight * (1.0 - side_px / SMALL_BOX_PX).clamp(min=0.0)
 
 
@@ -225,7 +225,7 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor], iou_obj
                 obj_target = obj_target.clone()
                 obj_target[pos] = giou.detach().clamp(min=0.0)
             if small_box_weight:
-                box_weights.append(small_box_weights(tt, stride, small_box_weight))
+                box_weights.append(small_box_weights(_cells_to_boxes(tt), stride, small_box_weight))
                 obj_weight = torch.ones_like(obj_target)
                 obj_weight[pos] = box_weights[-1]
         obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
@@ -365,6 +365,10 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
     flip_gen = torch.Generator().manual_seed(cfg.seed + 1)
     shift_rng = np.random.default_rng(cfg.seed + 2)
 
+    def loss(outs: list[torch.Tensor], tgt: list[torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        return detector_loss(outs, tgt, cfg.iou_objectness, cfg.small_box_weight, model.strides,
+                             hw if cfg.clip_boxes else None)
+
     def batch_loss(img: torch.Tensor, idx: np.ndarray) -> tuple[torch.Tensor, dict[str, float]]:
         if targets is None:
             mirror = shift_rng.random(len(idx)) < 0.5 if cfg.mirror else np.zeros(len(idx), bool)
@@ -374,17 +378,13 @@ def train_detector(data_dir: str | Path, out_path: str | Path, cfg: DetectorTrai
             img, boxes, classes = shift_frames(img, data["boxes"][idx], progress_classes[idx], shifts, mirror,
                                                cfg.labels == "visible", scales=scales)
             tgt = [torch.from_numpy(t) for t in build_targets(boxes, classes, hw, cfg.classes, model.strides)]
-            outs, _ = model.heads(img)
-            return detector_loss(outs, tgt, cfg.iou_objectness, cfg.small_box_weight, model.strides,
-                                 hw if cfg.clip_boxes else None)
+            return loss(model.heads(img)[0], tgt)
         tgt = [torch.from_numpy(t[idx]) for t in targets]
         if cfg.mirror:  # half the frames mirrored left to right, their targets with them
             m = torch.rand(len(idx), generator=flip_gen) < 0.5
             img = torch.where(m[:, None, None, None], img.flip(-1), img)
             tgt = [torch.where(m[:, None, None, None, None], mirror_targets(t), t) for t in tgt]
-        outs, _ = model.heads(img)
-        return detector_loss(outs, tgt, cfg.iou_objectness, cfg.small_box_weight, model.strides,
-                             hw if cfg.clip_boxes else None)
+        return loss(model.heads(img)[0], tgt)
 
     history, averaged = fit_on_frames(model, data["images"], tr, batch_loss, cfg, rng, "detector", progress)
     model.eval()
