@@ -34,7 +34,7 @@ lint: setup
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
 
-# Retrain every shipped model from scratch (about 7 h on 2 CPU cores), export, score, write cards.
+# Retrain every shipped model from scratch (about 10 h on 2 CPU cores), export, score, write cards.
 .PHONY: train-teacher train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train teacher --out runs/teacher --seed 0
@@ -49,6 +49,9 @@ DAGGER_DATA = $(VISION_DATA) $(foreach r,1 2 3,--data runs/dagger/policy_$(r).np
 DDM_SOUP = runs/vision/ddm_ft3.pt runs/dagger_big/ddm_1.pt runs/vision/ddm_ft4.pt
 ALL_DATA = $(DAGGER_DATA) --data runs/dagger_big/policy_1.npz
 FLOWN_DATA = $(foreach d,dagger_soup dagger_soup2 student3 student4,--data runs/$(d)/policy_1.npz)
+# The ranked detector's recipe (detector.md) and the data of the chain distilled onto it: each step as both detectors see it
+RANKED = --set classes=ranked --set context=true --set fpn=true --set labels=visible --set iou_objectness=true --set mirror=true --set shift_px=12 --set ema=0.999
+CHAIN2_DATA = --data runs/chain2/ranked_clip_1.npz --data runs/chain2/dagger_xc/policy_1.npz --source-data runs/chain/ddmp_flown/policy_1.npz --source-data runs/chain2/dagger_xc/policy_1.old.npz
 train-vision: setup
 	$(BIN)/skydodge train vision --out runs/vision --teacher $(VISION_TEACHER)
 	for m in detector ddm student-tcn student-transformer; do cp runs/vision/$$m.pt policies/zoo/$$m.pt; done
@@ -95,7 +98,27 @@ train-vision: setup
 	$(BIN)/skydodge dataset detector --frames 16000 --seed 0 --out runs/vision/detector_frames16k
 	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --distill-from policies/zoo/detector-source.pt --out runs/vision/detector_small.pt
 	cp runs/vision/detector_small.pt policies/zoo/detector.pt && cp runs/vision/detector_small.json policies/zoo/detector.report.json
-	for p in ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
+	# That chain is v1: kept in policies/zoo/v1 as the source of the shipped one, distilled onto the ranked detector
+	mkdir -p policies/zoo/v1 && for m in detector ddm student-tcn student-transformer; do cp policies/zoo/$$m.pt policies/zoo/v1/$$m.pt; done
+	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --epochs 60 $(RANKED) --out runs/shift60/detector.pt
+	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --epochs 20 $(RANKED) --set lr=5e-4 --set clip_boxes=true --init runs/shift60/detector.pt --out runs/clip_tune/detector.pt
+	cp runs/clip_tune/detector.pt policies/zoo/detector.pt && cp runs/clip_tune/detector.json policies/zoo/detector.report.json
+	$(BIN)/skydodge train dagger --ddm policies/zoo/v1/ddm.pt --detector policies/zoo/v1/detector.pt --set rounds=1 --set steps=300000 --set epochs=1 --set store_frames=true --set seed=5000 --out runs/chain/ddmp_flown
+	$(BIN)/skydodge dataset reembed --data runs/chain/ddmp_flown/policy_1.npz --detector policies/zoo/detector.pt --out runs/chain2/ranked_clip_1.npz
+	$(BIN)/skydodge train ddm --distill-from policies/zoo/v1/ddm.pt --source-data runs/chain/ddmp_flown/policy_1.npz --data runs/chain2/ranked_clip_1.npz --init-encoder policies/zoo/v1/ddm.pt --set layers=4 --epochs 6 --set lr=3e-4 --set action_weight=3 --out runs/chain2/ddm_xc.pt
+	$(BIN)/skydodge train dagger --ddm runs/chain2/ddm_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=150000 --set epochs=1 --set store_frames=true --set seed=5200 --out runs/chain2/dagger_xc
+	$(BIN)/skydodge dataset reembed --data runs/chain2/dagger_xc/policy_1.npz --detector policies/zoo/v1/detector.pt --out runs/chain2/dagger_xc/policy_1.old.npz
+	$(BIN)/skydodge train ddm --distill-from policies/zoo/v1/ddm.pt $(CHAIN2_DATA) --init runs/chain2/ddm_xc.pt --epochs 4 --set lr=1.5e-4 --set action_weight=3 --out runs/chain2/ddm_xc2.pt
+	cp runs/chain2/ddm_xc2.pt policies/zoo/ddm.pt && cp runs/chain2/ddm_xc2.json policies/zoo/ddm.report.json
+	$(BIN)/skydodge train student --arch transformer --distill-from policies/zoo/v1/student-transformer.pt $(CHAIN2_DATA) --init policies/zoo/v1/student-transformer.pt --epochs 4 --set lr=3e-4 --out runs/chain2/st_xc.pt
+	cp runs/chain2/st_xc.pt policies/zoo/student-transformer.pt && cp runs/chain2/st_xc.json policies/zoo/student-transformer.report.json
+	$(BIN)/skydodge train student --arch tcn --distill-from policies/zoo/v1/student-tcn.pt $(CHAIN2_DATA) --init policies/zoo/v1/student-tcn.pt --epochs 4 --set lr=3e-4 --out runs/chain2/tcn_xc.pt
+	# ... which flies one DAgger round (the teacher's action on half the steps) for its data, read by both detectors
+	$(BIN)/skydodge train dagger --student runs/chain2/tcn_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=60000 --set beta=0.5 --set epochs=1 --set store_frames=true --set seed=5300 --out runs/chain2/dagger_tcn
+	$(BIN)/skydodge dataset reembed --data runs/chain2/dagger_tcn/policy_1.npz --detector policies/zoo/v1/detector.pt --out runs/chain2/dagger_tcn/policy_1.old.npz
+	$(BIN)/skydodge train student --arch tcn --distill-from policies/zoo/v1/student-tcn.pt $(CHAIN2_DATA) --data runs/chain2/dagger_tcn/policy_1.npz --source-data runs/chain2/dagger_tcn/policy_1.old.npz --init runs/chain2/tcn_xc.pt --epochs 4 --set lr=3e-4 --out runs/chain2/tcn_xd.pt
+	cp runs/chain2/tcn_xd.pt policies/zoo/student-tcn.pt && cp runs/chain2/tcn_xd.json policies/zoo/student-tcn.report.json
+	for p in detector ddmp student-tcn student-transformer; do $(BIN)/skydodge export --policy $$p --out policies/zoo; done
 
 zoo-eval: setup
 	for p in teacher ddmp student-transformer student-tcn; do r=$$( [ $$p = teacher ] && echo torch || echo onnx ); \

@@ -1,4 +1,4 @@
-title: "detector-source — the trained detector (compact one-stage, YOLO-style, anchor-free; 128-d embedding) whose embedding the vision policies learned; the onboard detector is distilled from it (detector.md)"
+title: "detector-source — the trained detector (compact one-stage, YOLO-style, anchor-free; 128-d embedding) whose embedding v1's vision policies learned; v1's onboard detector is distilled from it (v1/detector.md); the shipped vision policies read the ranked detector's (detector.md)"
 summary: |
   Five stride-2 conv blocks (16, 32, 48, 64, 96 channels, BatchNorm, ReLU) on the 160×120 RGB
   frame; heads at strides 8, 16 and 32 (boxes up to 24 px, up to 64 px, larger) predict per cell and
@@ -11,7 +11,7 @@ summary: |
 commands:
   - "skydodge train vision --out runs/vision --teacher runs/teacher/teacher.pt   # step 1-2: frames, detector"
   - "skydodge train detector --data runs/vision/detector_frames --out runs/vision/detector.pt --epochs 30   # the same step alone"
-  - "cp runs/vision/detector.pt policies/zoo/detector-source.pt   # shipped as detector.pt until the distilled one (detector.md)"
+  - "cp runs/vision/detector.pt policies/zoo/detector-source.pt   # shipped as detector.pt until the distilled one (v1/detector.md)"
   - "skydodge dataset detector --frames 2000 --seed 7 --teacher runs/teacher/teacher.pt --out runs/detector_test   # frames it never saw, for the second benchmark"
   - "skydodge bench detector --data runs/vision/detector_frames --json > policies/zoo/detector-source.bench.json   # mAP on the held-out split, latency"
   - "skydodge bench detector --data runs/detector_test --all-frames --json > policies/zoo/detector-source.bench_seed7.json"

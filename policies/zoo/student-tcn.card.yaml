@@ -1,27 +1,28 @@
-title: "student-tcn — vision student (TCN on 12 steps of [s_t ⊕ embedding], newest step ⊕ mean, MLP head → 4 rotor commands)"
+title: "student-tcn — vision student on the onboard detector's embedding (TCN on 12 steps of [s_t ⊕ embedding], newest step ⊕ mean, MLP head → 4 rotor commands), distilled across detectors from v1's"
 summary: |
   The runtimes fly it with the detector as one graph, student-tcn-pipeline.onnx
-  (`skydodge export --policy student-tcn`), which flies the very episodes the two graphs flew (its
-  eval JSONs here came out the same to the last digit when rerun on it, 2026-12-16).
-  Imitates the teacher's action directly from the last k = 12 control steps of the drone state and
-  the frozen detector's 128-d frame embedding (camera and IMU only): three dilated causal 1-D
-  convolutions, the newest step's encoding beside the mean over the 12 (readout last+mean), MLP head.
-  Trained by MSE to the teacher's action on the steps the DDMP soups and the student Transformer
-  flew, every step labelled by the teacher, then four DAgger rounds of its own.
+  (`skydodge export --policy student-tcn`). Outputs the rotor commands directly from the last k = 12
+  control steps of the drone state and the onboard detector's 128-d frame embedding (detector.md: the
+  ranked detector; camera and IMU only): three dilated causal 1-D convolutions, the newest step's
+  encoding beside the mean over the 12 (readout last+mean), MLP head. It was distilled across
+  detectors from the TCN shipped before it (v1/student-tcn.pt, v1/student-tcn.md: imitation of the
+  teacher's actions and four DAgger rounds of its own, reading detector-source's embedding): on the
+  same stored camera frames it reads the ranked detector's embedding and learns the action v1's TCN
+  outputs reading v1's detector. Its start is v1's weights (`--init`); the data are the DDM's (ddm.md)
+  and one DAgger round the TCN flew itself: distilled on the DDM's data alone it flew 0.05 gates.
 commands:
-  - "skydodge train dagger --student runs/student3/ddm_1.pt --teacher runs/teacher/teacher.pt --data runs/dagger_soup2/policy_1.npz --set rounds=1 --set steps=150000 --set epochs=3 --set lr=1.25e-4 --set seed=900 --out runs/student4   # data: 150,000 steps the student Transformer flew (student-transformer.md)"
-  - "skydodge train student --arch tcn --data runs/dagger_soup/policy_1.npz --data runs/dagger_soup2/policy_1.npz --data runs/student3/policy_1.npz --data runs/student4/policy_1.npz --epochs 3 --set lr=1e-3 --set readout=last+mean --out runs/tcn2/student-tcn.pt"
-  - "skydodge train dagger --student runs/tcn2/student-tcn.pt --teacher runs/teacher/teacher.pt <the same 4 --data> --set rounds=1 --set steps=100000 --set beta=0.5 --set epochs=3 --set lr=2.5e-4 --set seed=1100 --out runs/tcn3"
-  - "skydodge train dagger --student runs/tcn3/ddm_1.pt --teacher runs/teacher/teacher.pt <the same 4 --data> --data runs/tcn3/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.25 --set epochs=3 --set lr=2.5e-4 --set seed=1200 --out runs/tcn4"
-  - "skydodge train dagger --student runs/tcn4/ddm_1.pt --teacher runs/teacher/teacher.pt <the same 4 --data> --data runs/tcn3/policy_1.npz --data runs/tcn4/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1300 --out runs/tcn5"
-  - "skydodge train dagger --student runs/tcn5/ddm_1.pt --teacher runs/teacher/teacher.pt <the same 4 --data> --data runs/tcn3/policy_1.npz --data runs/tcn4/policy_1.npz --data runs/tcn5/policy_1.npz --set rounds=1 --set steps=100000 --set beta=0.0 --set epochs=3 --set lr=2.5e-4 --set seed=1400 --out runs/tcn6"
-  - "cp runs/tcn6/ddm_1.pt policies/zoo/student-tcn.pt && skydodge export --policy student-tcn --out policies/zoo   # make train-vision runs all of these"
-data: "750,000 steps flown by the DDMP's first and second soups and by the student Transformer's second and third rounds (ddm.md, student-transformer.md; 300,000 + 150,000 + 150,000 + 150,000), then 4 DAgger rounds × 100,000 steps flown by the TCN itself with the teacher's action flown on 50 %, 25 %, 0 %, 0 % of the steps (its own episodes passed 0.89, 0.61, 1.19, 2.50 gates; runs/tcnN/policy_1.json): 1,150,000 steps in all, every step labelled by the curriculum teacher; 5 % of episodes held out"
-wall_time: "210 s (first fit, 3 epochs on 750,000 steps), then per DAgger round ≈ 7-11 min rendering with 2 worker processes + 296-769 s of training (3 epochs on all the data so far; the 769 s shared the machine with a test run); ≈ 55 min in all on 2 CPU cores, after the data of the DDM and the student Transformer"
+  - "# the data: ddm.md (runs/chain/ddmp_flown, runs/chain2/ranked_clip_1.npz, runs/chain2/dagger_xc, each step as both detectors see it); v1's TCN: v1/student-tcn.md"
+  - "skydodge train student --arch tcn --distill-from policies/zoo/v1/student-tcn.pt --data runs/chain2/ranked_clip_1.npz --data runs/chain2/dagger_xc/policy_1.npz --source-data runs/chain/ddmp_flown/policy_1.npz --source-data runs/chain2/dagger_xc/policy_1.old.npz --init policies/zoo/v1/student-tcn.pt --epochs 4 --set lr=3e-4 --out runs/chain2/tcn_xc.pt"
+  - "skydodge train dagger --student runs/chain2/tcn_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=60000 --set beta=0.5 --set epochs=1 --set store_frames=true --set seed=5300 --out runs/chain2/dagger_tcn   # it flies 60,000 steps, the teacher's action on half of them; only its data are used"
+  - "skydodge dataset reembed --data runs/chain2/dagger_tcn/policy_1.npz --detector policies/zoo/v1/detector.pt --out runs/chain2/dagger_tcn/policy_1.old.npz   # those steps as v1's detector sees them"
+  - "skydodge train student --arch tcn --distill-from policies/zoo/v1/student-tcn.pt --data runs/chain2/ranked_clip_1.npz --data runs/chain2/dagger_xc/policy_1.npz --data runs/chain2/dagger_tcn/policy_1.npz --source-data runs/chain/ddmp_flown/policy_1.npz --source-data runs/chain2/dagger_xc/policy_1.old.npz --source-data runs/chain2/dagger_tcn/policy_1.old.npz --init runs/chain2/tcn_xc.pt --epochs 4 --set lr=3e-4 --out runs/chain2/tcn_xd.pt"
+  - "cp runs/chain2/tcn_xd.pt policies/zoo/student-tcn.pt && cp runs/chain2/tcn_xd.json policies/zoo/student-tcn.report.json && skydodge export --policy student-tcn --out policies/zoo"
+data: "the DDM's 450,000 steps (ddm.md: 300,000 flown by v1's DDMP, 150,000 by the first cross-detector DDM) and 60,000 flown by tcn_xc itself with the teacher's action flown on half of them (1,842 episodes, 0.27 gates each; runs/chain2/dagger_tcn/policy_1.json), each step embedded by both detectors; the targets are v1's TCN's actions, not the teacher's; 5 % of episodes held out"
+wall_time: "tcn_xc 347 s (4 epochs on 450,000 steps), its DAgger round 8 min of flying and 1 min of re-embedding, tcn_xd 431 s (4 epochs on 510,000) on 2 CPU cores, after the DDM's data (ddm.md)"
 facts:
-  - "AdamW, weight decay 1e-2, batch 512; first fit lr 1e-3, the DAgger fine-tunes lr 2.5e-4, lr ×0.5 every epoch"
-  - "validation action MSE 0.039 after the first fit, then 0.039, 0.040, 0.040, 0.050 after the rounds (each on its own, larger data; student-tcn.report.json is the last)"
-  - "choosing (seeds 1000-1019, then 2000-2019, with / without projectiles, `skydodge eval --policy student-tcn --runtime onnx --zoo Z --seed-base B [--no-projectiles] --json` on a copy Z of the zoo): the first fit 0.04 / 0.03 (it hit the gate frames: 299 of 405 episodes); after round 1 0.79 / 0.76; round 2 1.27 / 1.08; round 3 2.75 / 2.12 and 2.55 / 2.37; round 4 (shipped) 2.72 / 2.40 and 2.70 / 2.24"
+  - "AdamW, weight decay 1e-2, lr 3e-4 halving every epoch, batch 512; loss = MSE to v1's TCN's action"
+  - "validation action MSE to v1's TCN: tcn_xc 0.0062 (on the DDM's data), tcn_xd 0.0040 (with its own round; student-tcn.report.json); v1's own error to the teacher's action was 0.050"
+  - "what the DAgger round did (protocol seeds, with projectiles, `skydodge eval --policy student-tcn --runtime onnx --zoo Z --projectiles --json` on a copy Z of the zoo holding each): tcn_xc 0.05 gates (287 of 313 episodes flew past the first gate), the same distillation from scratch at lr 1e-3 (`--set readout=last+mean --set lr=1e-3` without --init, `--out runs/chain2/tcn_xs.pt`, 420 s) 0.01; after the round 2.85. The TCN learned on another pilot's flights fails at once, as v1's first fit did (0.04 gates, v1/student-tcn.md). A likely reason, not measured: its newest-step readout sees the previous action in s_t, which on another pilot's flights is that pilot's"
 eval_command: |
   Measured with `skydodge eval --policy student-tcn --layouts 20 --seconds 30 --seed-base 0 [--no-projectiles] --json`
   (PyBullet engine with the camera, onnxruntime; paper: TCN 0.2 gates, Transformer 1.1 / 1.3).
@@ -31,4 +32,5 @@ evals:
 reports:
   "Training report (student-tcn.report.json)": student-tcn.report.json
 notes: |
-  The TCN trained before (the pipeline's `skydodge train vision` step: 4 epochs at lr 1e-4 halving every epoch on the pipeline's 290,000 steps, mean readout) crashed on take-off in every episode (validation action MSE 0.25, 0.00 gates). What changed: a tenfold learning rate (validation MSE 0.039 in 3 epochs), data flown by good vision pilots, the newest step beside the mean, and above all DAgger rounds of its own: from scratch it reached the gates and hit their frames; each round it flew taught it the corrections (0.04 → 0.79 → 1.27 → 2.75 → 2.72 gates on seeds 1000-1019). The paper's TCN passed 0.2 gates. On the protocol it flies 3.34 / 3.04 gates on the onboard detector (detector.md), 2.77 / 2.68 on detector-source, the one it was trained on. Most of its lost episodes miss a gate (flies past it) or hit a gate frame.
+  One DAgger round, chosen as the first try that flew: v1's TCN flew four rounds of its own. More
+  rounds were not tried (the paper's TCN: 0.2 gates; no target is set for the TCN).

@@ -67,8 +67,9 @@ def test_detector_finds_the_current_gate_where_ground_truth_says():
 
 
 # Floors sit below what the shipped models measure on these 3 layouts (seed base 100, no
-# projectiles, onnx): DDMP 3.76 gates, student-transformer 4.57, student-tcn 2.83 (the paper's TCN
-# passed 0.2 gates; the TCN shipped before its DAgger rounds, 0.0).
+# projectiles, onnx): DDMP 3.87 gates (int8 4.29), student-transformer 4.62 (int8 4.62), student-tcn
+# 3.11 (the paper's TCN passed 0.2 gates; distilled without its own DAgger round, the TCN flew 0.05 on
+# the protocol).
 FLOORS = {"ddmp": 3.0, "student-transformer": 3.5, "student-tcn": 2.0}
 
 
@@ -180,7 +181,7 @@ def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refuse
 
 
 def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
-    # detector-ranked (not flown: the candidate for the next vision chain) on frames of two layouts it
+    # The onboard detector (the ranked design) on frames of two layouts it
     # never saw, its boxes refined as bench detector's map50_refined; labels in view order, as it learned.
     import torch
 
@@ -188,7 +189,7 @@ def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
     from policies.networks import build_exportable
     from simbridge.camera import CLASS_NAMES
 
-    blob = torch.load(_require("detector-ranked.pt"), map_location="cpu", weights_only=True)
+    blob = torch.load(_require("detector.pt"), map_location="cpu", weights_only=True)
     model = build_exportable("detector", blob).eval()
     assert model.classes == "ranked"
     frames = _scripted_frames(WorldConfig().with_projectiles(False))
