@@ -167,7 +167,11 @@ def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projectio
     tol = INT8_PIPELINE_TOL if name in PIPELINE_PARTS else INT8_TOL
     assert card["parity"]["passed"] and 0.0 < card["parity"]["max_abs_diff"] <= tol  # quantised, and close
     graph = onnx.load(str(tmp_path / f"{name}.int8.onnx")).graph
-    first = next(n for n in graph.node if n.op_type in ("MatMul", "MatMulInteger", "Gemm"))
+    # The history model's first MatMul (a pipeline's detector may hold MatMuls of its own before it:
+    # the ranked detector's context layer) is its input projection, and stays float.
+    within = "/model/" if name in PIPELINE_PARTS else ""
+    first = next(n for n in graph.node
+                 if n.op_type in ("MatMul", "MatMulInteger", "Gemm") and n.name.startswith(within))
     assert first.op_type == "MatMul" and card["quantisation"]["float"] == [first.name]
     # A pipeline's detector and head stay float: only its history model (/model/…) is quantised.
     assert not any(n.op_type in ("ConvInteger", "DynamicQuantizeLinear", "MatMulInteger")
