@@ -8,7 +8,7 @@ summary: |
   ddm-head.onnx. The runtimes fly detector, DDM and head as one graph, ddmp-pipeline.onnx
   (`skydodge export --policy ddmp`; int8: ddmp-pipeline.int8.onnx).
   It was not trained on the teacher's z but distilled across detectors from the DDM shipped before
-  it (v1/ddm.pt, v1/ddm.md: trained on 1.0M teacher-labelled steps read through detector-source's
+  it (v1/ddm.pt, v1/ddm.md: trained on teacher-labelled steps read through detector-source's
   embedding, then distilled to 4 layers): on the same stored camera frames, this DDM reads the ranked
   detector's embedding and learns what v1's DDM outputs reading its own detector's (v1/detector.pt),
   ẑ and, 3× weighted, the head's action on (s, ẑ). The data are 300,000 steps flown by v1's DDMP
