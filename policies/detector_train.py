@@ -213,7 +213,8 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor], iou_obj
         if pos.any():
             pp, tt = p.permute(0, 1, 3, 4, 2)[pos], t.permute(0, 1, 3, 4, 2)[pos]
             pred = torch.cat([pp[:, :1], torch.sigmoid(pp[:, 1:3]), pp[:, 3:5]], dim=1)
-            pred_box, true_box = _cells_to_boxes(pred), _cells_to_boxes(tt)
+            pred_box, true_cells = _cells_to_boxes(pred), _cells_to_boxes(tt)
+            true_box = true_cells
             if clip_hw is not None:
                 cells_xy = pos.nonzero()[:, [3, 2]].to(pred_box.dtype)  # (column, row) of each positive cell
                 size_cells = (clip_hw[1] / stride, clip_hw[0] / stride)
@@ -225,7 +226,7 @@ def detector_loss(outs: list[torch.Tensor], targets: list[torch.Tensor], iou_obj
                 obj_target = obj_target.clone()
                 obj_target[pos] = giou.detach().clamp(min=0.0)
             if small_box_weight:
-                box_weights.append(small_box_weights(_cells_to_boxes(tt), stride, small_box_weight))
+                box_weights.append(small_box_weights(true_cells, stride, small_box_weight))
                 obj_weight = torch.ones_like(obj_target)
                 obj_weight[pos] = box_weights[-1]
         obj_loss = obj_loss + torch.nn.functional.binary_cross_entropy_with_logits(
