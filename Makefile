@@ -103,10 +103,10 @@ train-vision: setup
 	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --epochs 60 $(RANKED) --out runs/shift60/detector.pt
 	$(BIN)/skydodge train detector --data runs/vision/detector_frames16k --epochs 20 $(RANKED) --set lr=5e-4 --set clip_boxes=true --init runs/shift60/detector.pt --out runs/clip_tune/detector.pt
 	cp runs/clip_tune/detector.pt policies/zoo/detector.pt && cp runs/clip_tune/detector.json policies/zoo/detector.report.json
-	$(BIN)/skydodge train dagger --ddm policies/zoo/v1/ddm.pt --detector policies/zoo/v1/detector.pt --set rounds=1 --set steps=300000 --set epochs=1 --set store_frames=true --set seed=5000 --out runs/chain/ddmp_flown
+	$(BIN)/skydodge train dagger --ddm policies/zoo/v1/ddm.pt --detector policies/zoo/v1/detector.pt --set rounds=1 --set steps=300000 --set epochs=0 --set store_frames=true --set seed=5000 --out runs/chain/ddmp_flown
 	$(BIN)/skydodge dataset reembed --data runs/chain/ddmp_flown/policy_1.npz --detector policies/zoo/detector.pt --out runs/chain2/ranked_clip_1.npz
 	$(BIN)/skydodge train ddm --distill-from policies/zoo/v1/ddm.pt --source-data runs/chain/ddmp_flown/policy_1.npz --data runs/chain2/ranked_clip_1.npz --init-encoder policies/zoo/v1/ddm.pt --set layers=4 --epochs 6 --set lr=3e-4 --set action_weight=3 --out runs/chain2/ddm_xc.pt
-	$(BIN)/skydodge train dagger --ddm runs/chain2/ddm_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=150000 --set epochs=1 --set store_frames=true --set seed=5200 --out runs/chain2/dagger_xc
+	$(BIN)/skydodge train dagger --ddm runs/chain2/ddm_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=150000 --set epochs=0 --set store_frames=true --set seed=5200 --out runs/chain2/dagger_xc
 	$(BIN)/skydodge dataset reembed --data runs/chain2/dagger_xc/policy_1.npz --detector policies/zoo/v1/detector.pt --out runs/chain2/dagger_xc/policy_1.old.npz
 	$(BIN)/skydodge train ddm --distill-from policies/zoo/v1/ddm.pt $(CHAIN2_DATA) --init runs/chain2/ddm_xc.pt --epochs 4 --set lr=1.5e-4 --set action_weight=3 --out runs/chain2/ddm_xc2.pt
 	cp runs/chain2/ddm_xc2.pt policies/zoo/ddm.pt && cp runs/chain2/ddm_xc2.json policies/zoo/ddm.report.json

@@ -35,6 +35,9 @@ class StudentTrainConfig(BaseModel):
     history: int = Field(12, ge=1, le=256)
     readout: str = Field("mean", pattern="^(mean|last\\+mean)$", description="mean (paper) or newest step ⊕ mean")
     layers: int = Field(6, ge=1, le=12, description="Transformer encoder layers (the paper's 6); not for the TCN")
+    init_history: str = Field("keep", pattern="^(keep|extend)$", description="fine-tunes of a Transformer: keep "
+                              "the start's history length, or extend it to `history` (older steps start at its "
+                              "oldest learned position)")
     distill_init: str = Field("fresh", pattern="^(fresh|blocks)$", description="distillation only: start fresh, or "
                               "from the source's weights with evenly spaced blocks of its encoder (first, last kept)")
     epochs: int = Field(12, ge=1)
@@ -103,10 +106,34 @@ def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, A
     """A fine-tune keeps the architecture of the model it starts from (arch, history, readout, layers)."""
     m = history_spec(blob["model"])
     keep = {"arch": m["arch"], "history": m["history"], "readout": m["readout"], "layers": m["layers"]}
+    if cfg.init_history == "extend":
+        if m["arch"] != "transformer" or cfg.history < m["history"]:
+            raise ValueError(f"init_history=extend lengthens a Transformer's history: {init} is a {m['arch']} "
+                             f"on {m['history']} steps, the config asks for {cfg.history}")
+        del keep["history"]
     changed = {k: (getattr(cfg, k), v) for k, v in keep.items() if getattr(cfg, k) not in (None, v)}
     if changed:
         log.info("fine-tuning %s: architecture from the checkpoint, not the config: %s", init, changed)
     return cfg.model_copy(update=keep)
+
+
+def check_same_head(blob: dict[str, Any], head: torch.nn.Module, path: str | Path) -> None:
+    """Refuse to fine-tune a DDM on a teacher's labels through another head than the one it flies: the
+    result would fly that teacher's head on a ẑ learned for its own (a DDMP that crashes)."""
+    own = blob.get("head_state_dict")
+    if own is not None and any(not torch.equal(v, own[k]) for k, v in head.state_dict().items()):
+        raise ValueError(f"{path} flies another policy head than this teacher's: fine-tune it with the teacher it "
+                         "was trained through (--teacher), or distil it (--distill-from; DAgger: --set distill_from=…)")
+
+
+def extend_positions(state_dict: dict[str, torch.Tensor], history: int) -> dict[str, torch.Tensor]:
+    """A Transformer history model's weights for a ``history`` at least as long as theirs: the newest
+    steps keep their learned positions, each older step starts at the oldest one (``init_history=extend``)."""
+    pos = state_dict.get("encoder.pos")
+    if pos is None or pos.shape[1] == history:
+        return state_dict
+    pad = pos[:, :1].expand(-1, history - pos.shape[1], -1)
+    return {**state_dict, "encoder.pos": torch.cat([pad, pos], dim=1)}
 
 
 def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg: StudentTrainConfig,
@@ -148,6 +175,8 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                 raise ValueError(f"the teacher's head is not the one {distill_from} flies: distil through its own "
                                  "(leave the teacher out)")
             head_net = src_head
+    if init_blob is not None and source is None and head_net is not None:
+        check_same_head(init_blob, head_net, init)
     use_head = cfg.kind == "ddm" and cfg.action_weight > 0
     if use_head and head_net is None:
         raise ValueError("a DDM with action_weight > 0 needs the teacher (its head scores ẑ in action space)")
@@ -179,7 +208,7 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     if init is not None and init_encoder is not None:
         raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
     if init_blob is not None:
-        model.load_state_dict(init_blob["state_dict"])
+        model.load_state_dict(extend_positions(init_blob["state_dict"], cfg.history))
     if init_encoder is not None:
         load_encoder(model, init_encoder)
     init_blocks = None

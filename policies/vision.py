@@ -31,6 +31,7 @@ from policies.detector_train import DetectorTrainConfig, train_detector
 from policies.students import (
     StudentTrainConfig,
     TorchVisionFlyer,
+    check_same_head,
     dataset_detector,
     load_checkpoint,
     load_history_model,
@@ -215,7 +216,8 @@ class DaggerConfig(BaseModel):
 
     rounds: int = Field(4, ge=1)
     steps: int = Field(30_000, ge=10, description="policy steps rendered per round")
-    epochs: int = Field(2, ge=1, description="fine-tune epochs per round, on all data so far (lr halves each third)")
+    epochs: int = Field(2, ge=0, description="fine-tune epochs per round, on all data so far (lr halves each third); "
+                        "0: fly and label only (the rounds' data, no fine-tune)")
     lr: float = Field(6.25e-5, gt=0.0)
     beta: float = Field(0.0, ge=0.0, le=1.0, description="probability that the teacher's action is flown")
     workers: int = Field(2, ge=1, le=64)
@@ -237,6 +239,7 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     a student checkpoint: then the student flies and is fine-tuned (the files keep the ``ddm`` names).
     With ``cfg.distill_from`` the fine-tunes learn that model's outputs on all the data instead of the
     teacher's labels (the teacher still labels the rounds' data, which keeps them usable either way).
+    With ``cfg.epochs`` = 0 it only flies and labels: the start flies every round, no DDM is written.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -253,6 +256,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     source = {cfg.distill_from: load_checkpoint(cfg.distill_from).get("detector")} if cfg.distill_from else {}
     same_detector({str(detector_path): fingerprint(load_detector(detector_path)), str(current): start.get("detector"),
                    **{str(d): dataset_detector(d) for d in all_data}, **source})
+    if kind == "ddm" and not cfg.distill_from and cfg.epochs:  # before flying: fine-tunes use the teacher's head
+        check_same_head(start, teacher.head, current)
     rounds = []
     for r in range(1, cfg.rounds + 1):
         d = out / f"policy_{r}.npz"
@@ -260,6 +265,10 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
             collect_parallel(cfg.world, cfg.workers, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
                              ddm_path=current, beta=cfg.beta, progress=progress, store_frames=cfg.store_frames)
         all_data.append(d)
+        gates = json.loads(d.with_suffix(".json").read_text())["gates_mean"]
+        if not cfg.epochs:
+            rounds.append({"round": r, "flown_by": str(current), "gates_mean": gates})
+            continue
         nxt = out / f"ddm_{r}.pt"
         if _step(nxt, f"DDM round {r}"):
             sc = StudentTrainConfig(kind=kind, history=cfg.history, epochs=cfg.epochs, lr=cfg.lr, seed=cfg.seed + r,
@@ -267,13 +276,13 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
             # A distilled DDM trains through its source's head, not the teacher's.
             train_history_model(all_data, nxt, sc, init=current, progress=progress,
                                 teacher=None if cfg.distill_from else teacher, distill_from=cfg.distill_from)
-        rounds.append({"round": r, "flown_by": str(current),
-                       "gates_mean": json.loads(d.with_suffix(".json").read_text())["gates_mean"],
+        rounds.append({"round": r, "flown_by": str(current), "gates_mean": gates,
                        "ddm": str(nxt), "val": json.loads(nxt.with_suffix(".json").read_text())["final"]})
         current = nxt
-    shutil.copyfile(current, out / "ddm.pt")
-    shutil.copyfile(current.with_suffix(".json"), out / "ddm.json")
+    if cfg.epochs:
+        shutil.copyfile(current, out / "ddm.pt")
+        shutil.copyfile(current.with_suffix(".json"), out / "ddm.json")
     report = {"start": str(ddm_path), "kind": kind, "data": [str(d) for d in data], "rounds": rounds,
-              "ddm": str(out / "ddm.pt")}
+              "ddm": str(out / "ddm.pt") if cfg.epochs else None}
     (out / "dagger_report.json").write_text(json.dumps(report, indent=2))
     return report

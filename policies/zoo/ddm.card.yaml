@@ -16,10 +16,10 @@ summary: |
   one visits), every step's frame kept and embedded by both detectors (`skydodge dataset reembed`).
 commands:
   - "# v1's DDM and onboard detector: v1/ddm.md, v1/detector.md (their last commands copy them to policies/zoo/v1)"
-  - "skydodge train dagger --ddm policies/zoo/v1/ddm.pt --detector policies/zoo/v1/detector.pt --set rounds=1 --set steps=300000 --set epochs=1 --set store_frames=true --set seed=5000 --out runs/chain/ddmp_flown   # v1's DDMP flies 300,000 steps with their frames; only its data are used"
+  - "skydodge train dagger --ddm policies/zoo/v1/ddm.pt --detector policies/zoo/v1/detector.pt --set rounds=1 --set steps=300000 --set epochs=0 --set store_frames=true --set seed=5000 --out runs/chain/ddmp_flown   # v1's DDMP flies 300,000 steps with their frames; only its data are used"
   - "skydodge dataset reembed --data runs/chain/ddmp_flown/policy_1.npz --detector policies/zoo/detector.pt --out runs/chain2/ranked_clip_1.npz   # the same steps, embedded by the onboard detector"
   - "skydodge train ddm --distill-from policies/zoo/v1/ddm.pt --source-data runs/chain/ddmp_flown/policy_1.npz --data runs/chain2/ranked_clip_1.npz --init-encoder policies/zoo/v1/ddm.pt --set layers=4 --epochs 6 --set lr=3e-4 --set action_weight=3 --out runs/chain2/ddm_xc.pt"
-  - "skydodge train dagger --ddm runs/chain2/ddm_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=150000 --set epochs=1 --set store_frames=true --set seed=5200 --out runs/chain2/dagger_xc   # it flies 150,000 steps; only its data are used"
+  - "skydodge train dagger --ddm runs/chain2/ddm_xc.pt --detector policies/zoo/detector.pt --set rounds=1 --set steps=150000 --set epochs=0 --set store_frames=true --set seed=5200 --out runs/chain2/dagger_xc   # it flies 150,000 steps; only its data are used"
   - "skydodge dataset reembed --data runs/chain2/dagger_xc/policy_1.npz --detector policies/zoo/v1/detector.pt --out runs/chain2/dagger_xc/policy_1.old.npz   # those steps as v1's detector sees them"
   - "skydodge train ddm --distill-from policies/zoo/v1/ddm.pt --data runs/chain2/ranked_clip_1.npz --data runs/chain2/dagger_xc/policy_1.npz --source-data runs/chain/ddmp_flown/policy_1.npz --source-data runs/chain2/dagger_xc/policy_1.old.npz --init runs/chain2/ddm_xc.pt --epochs 4 --set lr=1.5e-4 --set action_weight=3 --out runs/chain2/ddm_xc2.pt"
   - "cp runs/chain2/ddm_xc2.pt policies/zoo/ddm.pt && cp runs/chain2/ddm_xc2.json policies/zoo/ddm.report.json && skydodge export --policy ddmp --out policies/zoo"
@@ -48,5 +48,8 @@ notes: |
   (`--runtime onnx-int8`, the recipe of v1/ddm.md: int8 weights per output channel in every MatMul
   but the input projection, 7-bit) is exported with parity 0.054 against the float pipeline
   (tolerance 0.08).
+  The two `train dagger` commands ran with `--set epochs=1` (a fine-tune through the shipped teacher's
+  head, which the recipe never used); `train dagger` now refuses that for a DDM that flies another
+  head, and `epochs=0` flies and labels the same steps (same seeds) without it.
   The float eval JSONs here were measured on runs/chain2/z2, a copy of the zoo holding the same
   graphs (ddmp-pipeline.onnx md5-identical to the shipped one), before the files were moved in.

@@ -112,6 +112,45 @@ def test_a_fine_tune_keeps_the_architecture_of_the_model_it_starts_from(tmp_path
         torch.testing.assert_close(b(x), a(x), rtol=1e-5, atol=1e-5)  # lr ~0: the same weights
 
 
+def test_a_ddm_fine_tune_through_another_teachers_head_is_refused(tmp_path, teacher):
+    # The DDMP flies the head its DDM ships; labels and head of another teacher would not match it.
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    cfg = StudentTrainConfig(kind="ddm", layers=1, epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "a.pt", cfg, progress=False, teacher=teacher)
+    torch.manual_seed(1)
+    other = TeacherPolicy().eval()
+    with pytest.raises(ValueError, match="another policy head"):
+        train_history_model([data], tmp_path / "b.pt", cfg, progress=False, teacher=other, init=tmp_path / "a.pt")
+    train_history_model([data], tmp_path / "b.pt", cfg, progress=False, teacher=teacher, init=tmp_path / "a.pt")
+    assert (tmp_path / "b.pt").is_file()
+
+
+def test_a_transformer_fine_tune_can_extend_its_history_from_its_oldest_position(tmp_path, teacher):
+    # init_history=extend: a 6-step student goes on as a 10-step one; the newest 6 positions keep
+    # their weights, the 4 older steps start at the oldest. Fed 6 steps it is still the model it
+    # started from (lr ~0); a TCN or a shorter history is refused.
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    cfg = StudentTrainConfig(kind="student-transformer", history=6, layers=1, epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "a.pt", cfg, progress=False)
+    longer = cfg.model_copy(update={"history": 10, "init_history": "extend", "lr": 1e-12, "weight_decay": 0.0})
+    train_history_model([data], tmp_path / "b.pt", longer, init=tmp_path / "a.pt", progress=False)
+    (a, _), (b, _) = load_history_model(tmp_path / "a.pt"), load_history_model(tmp_path / "b.pt")
+    assert b.history == 10 and b.encoder.pos.shape[1] == 10
+    torch.testing.assert_close(b.encoder.pos[:, 4:], a.encoder.pos, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(b.encoder.pos[:, :4], a.encoder.pos[:, :1].expand(-1, 4, -1), rtol=1e-5, atol=1e-6)
+    x = torch.randn(3, 6, 141)
+    with torch.no_grad():
+        torch.testing.assert_close(b(x), a(x), rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="lengthens"):
+        train_history_model([data], tmp_path / "c.pt", longer.model_copy(update={"history": 4}),
+                            init=tmp_path / "a.pt", progress=False)
+    tcn = StudentTrainConfig(kind="student-tcn", history=6, epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "t.pt", tcn, progress=False)
+    with pytest.raises(ValueError, match="lengthens"):
+        train_history_model([data], tmp_path / "c.pt", tcn.model_copy(update={"init_history": "extend"}),
+                            init=tmp_path / "t.pt", progress=False)
+
+
 def test_a_smaller_ddm_distilled_from_a_trained_one_learns_its_outputs_and_flies_its_head(tmp_path, teacher):
     from policies.networks import build_exportable
     from policies.students import distilled_targets, features, load_policy_data

@@ -1,6 +1,7 @@
 """Smoke tests with tiny budgets for the vision entry points (dataset, detector, students, DDM, pipeline)."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -214,6 +215,24 @@ def test_dagger_rounds_from_a_ddm(vision_run, tmp_path, teacher_zoo):
     assert (tmp_path / "dg" / "ddm_2.pt").stat().st_mtime_ns == before
     r = CliRunner().invoke(main, args[:-1] + ["--set", "bogus=1"])
     assert r.exit_code != 0 and "bogus" in r.output
+
+
+def test_dagger_refuses_to_fine_tune_through_a_head_the_ddm_does_not_fly_but_may_fly_and_label(vision_run, tmp_path):
+    # The shipped teacher is not the one this run's DDM was trained through: its fine-tunes would learn
+    # a ẑ for one head and fly another. Refused before any step is flown.
+    out, _ = vision_run
+    shipped = Path(__file__).resolve().parents[2] / "policies" / "zoo"
+    r = CliRunner().invoke(main, _dagger_args("--ddm", out / "ddm.pt", out, tmp_path / "dg", shipped, rounds=1))
+    assert r.exit_code != 0 and "another policy head" in r.output
+    assert not (tmp_path / "dg" / "policy_1.npz").exists()
+    # epochs=0 only flies and labels (nothing is fine-tuned through that head): allowed, no DDM written.
+    args = _dagger_args("--ddm", out / "ddm.pt", out, tmp_path / "dg", shipped, rounds=2)
+    r = CliRunner().invoke(main, [a if a != "epochs=1" else "epochs=0" for a in args])
+    assert r.exit_code == 0, r.output
+    rep = json.loads(r.output)
+    assert rep["ddm"] is None and [x["flown_by"] for x in rep["rounds"]] == [str(out / "ddm.pt")] * 2
+    assert len(np.load(tmp_path / "dg" / "policy_2.npz")["state"]) == 24
+    assert not list((tmp_path / "dg").glob("ddm*.pt"))
 
 
 def test_a_smaller_ddm_distilled_from_the_pipelines_flies_dagger_rounds_labelled_by_it(vision_run, tmp_path,
