@@ -103,7 +103,8 @@ def features(data: dict[str, np.ndarray]) -> np.ndarray:
 
 
 def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, Any]) -> StudentTrainConfig:
-    """A fine-tune keeps the architecture of the model it starts from (arch, history, readout, layers)."""
+    """A fine-tune keeps the architecture of the model it starts from (arch, history, readout, layers); with
+    ``init_history=extend`` a Transformer may read a longer history (:func:`extend_positions`)."""
     m = history_spec(blob["model"])
     keep = {"arch": m["arch"], "history": m["history"], "readout": m["readout"], "layers": m["layers"]}
     if cfg.init_history == "extend":
