@@ -459,7 +459,7 @@ class SitlBridge:
         obs = sim.observe()[0]
         gate_times: list[float] = []
         avoided = 0
-        k = 0
+        k = steps = in_view = 0  # control steps flown, of which the current gate was in the camera's view
         u = np.zeros(4)
         u_list: list[float] | None = None
         armed = False
@@ -475,6 +475,8 @@ class SitlBridge:
             sample = b""
             if k == 0:
                 st.ticks += 1
+                steps += 1
+                in_view += int(sim.current_gate_in_view()[0])
                 if self._cam is not None or self._video_wanted():
                     self._camera_tick(t_usec)
                 priv = obs[PRIV_SLICE]
@@ -556,7 +558,8 @@ class SitlBridge:
                 return EpisodeResult(
                     gates_passed=gp, gate_times_s=gate_times, crash_cause=CRASH_CAUSES[cause],
                     success=bool(ev.success[0]), duration_s=float(sim.t_s[0]),
-                    projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided)
+                    projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided, steps=steps,
+                    gate_in_view_steps=in_view)
 
     # --- camera and recording ------------------------------------------------------------------------
     def _video_wanted(self) -> bool:

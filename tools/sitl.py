@@ -29,7 +29,7 @@ from skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
 log = logging.getLogger(__name__)
 
 EPISODE_FIELDS = ("gates_passed", "gate_times_s", "crash_cause", "success", "duration_s", "projectiles_fired",
-                  "projectiles_avoided")
+                  "projectiles_avoided", "steps", "gate_in_view_steps")
 
 
 class SitlError(RuntimeError):

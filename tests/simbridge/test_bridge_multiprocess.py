@@ -58,8 +58,10 @@ def test_fly_over_tcp_matches_in_process_eval(teacher_zoo, spin_s):
     cfg = EvalConfig(layouts=2, seconds=2.0, seed_base=3)
     wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo, spin_s=spin_s)
     local = evaluate(make_policy("teacher", "onnx", teacher_zoo), WorldConfig(), cfg)
-    for k in ("episodes", "gates_passed_mean", "crash_causes", "projectiles_encountered_mean"):
+    for k in ("episodes", "gates_passed_mean", "crash_causes", "projectiles_encountered_mean",
+              "gate_in_view_fraction"):  # the bridge counts control steps and the gate's view as eval does
         assert wire[k] == local[k], k
+    assert 0.0 < wire["gate_in_view_fraction"] <= 1.0
     assert [r["seed"] for r in wire["per_layout"]] == [3, 4]
     br, comp = wire["wire"]["bridge"], wire["wire"]["companion"]
     assert br["steps"] == comp["samples"] and br["ticks"] == comp["ticks"] > 0
