@@ -118,11 +118,16 @@ def _config_of_init(cfg: StudentTrainConfig, init: str | Path, blob: dict[str, A
     return cfg.model_copy(update=keep)
 
 
+def same_weights(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> bool:
+    """Two state dicts hold the same tensors under the same names (e.g. the policy head a DDM flies)."""
+    return a.keys() == b.keys() and all(torch.equal(v, b[k]) for k, v in a.items())
+
+
 def check_same_head(blob: dict[str, Any], head: torch.nn.Module, path: str | Path) -> None:
     """Refuse to fine-tune a DDM on a teacher's labels through another head than the one it flies: the
     result would fly that teacher's head on a ẑ learned for its own (a DDMP that crashes)."""
     own = blob.get("head_state_dict")
-    if own is not None and any(not torch.equal(v, own[k]) for k, v in head.state_dict().items()):
+    if own is not None and not same_weights(head.state_dict(), own):
         raise ValueError(f"{path} flies another policy head than this teacher's: fine-tune it with the teacher it "
                          "was trained through (--teacher), or distil it (--distill-from; DAgger: --set distill_from=…)")
 
@@ -171,8 +176,7 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
             raise ValueError(f"cannot distil a {cfg.kind} from {distill_from}, a {source['kind']}")
         if cfg.kind == "ddm":
             src_head = build_exportable("ddm-head", source)
-            if head_net is not None and any(not torch.equal(a, b) for a, b in
-                                            zip(head_net.state_dict().values(), src_head.state_dict().values())):
+            if head_net is not None and not same_weights(head_net.state_dict(), src_head.state_dict()):
                 raise ValueError(f"the teacher's head is not the one {distill_from} flies: distil through its own "
                                  "(leave the teacher out)")
             head_net = src_head
@@ -388,8 +392,7 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
                 b["state_dict"][k].shape != v.shape for k, v in first["state_dict"].items()):
             raise ValueError(f"{p}: weights differ in names or shapes from {paths[0]}")
         heads = ("head_state_dict" in b, "head_state_dict" in first)
-        if heads[0] != heads[1] or heads[0] and any(
-                not torch.equal(b["head_state_dict"][k], v) for k, v in first["head_state_dict"].items()):
+        if heads[0] != heads[1] or heads[0] and not same_weights(b["head_state_dict"], first["head_state_dict"]):
             raise ValueError(f"{p} was trained through another policy head than {paths[0]}")
     detector = same_detector({str(p): b.get("detector") for p, b in zip(paths, blobs)})
     state = {k: (sum(b["state_dict"][k].double() for b in blobs) / len(blobs)).to(v.dtype)
