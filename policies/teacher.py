@@ -25,8 +25,8 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 from policies.networks import PRIV_SCALE, STATE_DIM, STATE_SCALE, Scale, TeacherPolicy, mlp
+from policies.vec_env import GateDodgeVecEnv
 from simbridge.config import WorldConfig
-from simbridge.envs import GateDodgeVecEnv
 from simbridge.rewards import TERM_NAMES, RewardConfig
 from simbridge.sim import CRASH_CAUSES
 

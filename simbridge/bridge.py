@@ -35,11 +35,12 @@ it; the companion answers a repeated sample without running its policy again); `
 to the wall clock and holds the latest command instead. Either way a companion that stays silent
 for ``companion_timeout_s`` (or closes the link) is reported: the run stops with an error.
 
-Task. The bridge flies the evaluator's protocol (layout seeds ``seed_base + i``, ``seconds`` of sim
-time per layout, episodes back to back on the same course with the layout's own generator, the
-running episode flown to its end) on :class:`~simbridge.world.PyBulletWorld`: ``step_physics`` per
-physics step with the held command, ``update_task`` every ``substeps`` steps with the action the
-held command implies, so the task logic is exactly the in-process one.
+Task. The bridge flies the evaluation protocol (:func:`simbridge.protocol.fly_protocol`: layout seeds
+``seed_base + i``, ``seconds`` of sim time per layout, episodes back to back on the same course with
+the layout's own generator, the running episode flown to its end) on
+:class:`~simbridge.world.PyBulletWorld`: ``step_physics`` per physics step with the held command,
+``update_task`` every ``substeps`` steps with the action the held command implies, so the task
+logic is exactly the in-process one.
 
 Camera (``camera=True``): at each control tick the forward camera frame is written on its own
 channel (default ``127.0.0.1:5600``, :mod:`skywire.camera_stream`) before that tick's sensor sample.
@@ -61,7 +62,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt
 
 from simbridge.config import WorldConfig
-from simbridge.course import generate_courses
+from simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
 from simbridge.rewards import RewardConfig
 from simbridge.rollout import EpisodeResult
 from simbridge.sim import CRASH_CAUSES, PRIV_SLICE
@@ -137,12 +138,6 @@ class BridgeStats:
     @property
     def realtime_factor(self) -> float:
         return self.sim_s / self.wall_s if self.wall_s > 0 else 0.0
-
-
-def layout_course(world: WorldConfig, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The course of a layout seed (the evaluator's :func:`policies.evaluate.layout_course`)."""
-    c, y = generate_courses(world.course, np.random.default_rng(seed), 1)
-    return c[0], y[0]
 
 
 def time_usec_of_step(step: int, physics_hz: int) -> int:
@@ -431,22 +426,26 @@ class SitlBridge:
         except CompanionLost:
             pass
 
+    @property
+    def protocol(self) -> ProtocolConfig:
+        cfg = self.cfg
+        return ProtocolConfig(layouts=cfg.layouts, seconds=cfg.seconds, seed_base=cfg.seed_base,
+                              projectiles=cfg.projectiles)
+
     def _fly_layouts(self) -> None:
-        cfg, world, sim = self.cfg, self.world, self._sim
-        for i in range(cfg.layouts):
-            seed = cfg.seed_base + i
-            centres, yaws = layout_course(world, seed)
-            rng = np.random.default_rng(seed)
-            elapsed, ep = 0.0, 0
-            while elapsed < cfg.seconds:
-                sim.reset(rng, courses=(centres[None], yaws[None]))
-                res = self._fly_episode(rng, seed, i, ep)
-                self.episodes.append(res)
-                self.layout_of_episode.append(i)
-                log.info("layout %d (seed %d) episode %d: %d gates, %s, %.2f s", i, seed, ep, res.gates_passed,
-                         "success" if res.success else res.crash_cause, res.duration_s)
-                elapsed += res.duration_s
-                ep += 1
+        sim = self._sim
+
+        def fly_episode(rng: np.random.Generator, course: Course, run: LayoutRun) -> EpisodeResult:
+            ep = len(run.episodes)
+            sim.reset(rng, courses=(course[0][None], course[1][None]))
+            res = self._fly_episode(rng, run.seed, run.index, ep)
+            self.episodes.append(res)
+            self.layout_of_episode.append(run.index)
+            log.info("layout %d (seed %d) episode %d: %d gates, %s, %.2f s", run.index, run.seed, ep,
+                     res.gates_passed, "success" if res.success else res.crash_cause, res.duration_s)
+            return res
+
+        fly_protocol(self.protocol, self.world, fly_episode)
 
     def _fly_episode(self, rng: np.random.Generator, seed: int, layout: int, episode: int) -> EpisodeResult:
         cfg, world, sim, st = self.cfg, self.world, self._sim, self.stats

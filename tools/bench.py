@@ -24,7 +24,8 @@ def bench_env(seconds: float = 3.0, batch_sizes: tuple[int, ...] = (1024, 4096, 
 
     All runs use phase 3 with projectiles and the hover action, resetting finished episodes.
     """
-    from simbridge.envs import GateDodgeEnv, GateDodgeVecEnv
+    from policies.vec_env import GateDodgeVecEnv
+    from simbridge.envs import GateDodgeEnv
 
     env = GateDodgeEnv(phase=3, projectiles=True, engine="pybullet", render_mode="rgb_array")
     env.reset(seed=0)

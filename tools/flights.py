@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.evaluate import layout_course
 from simbridge.config import WorldConfig
 from simbridge.plotting import FlightTrace, plot_trace
+from simbridge.protocol import layout_course
 from simbridge.rewards import RewardConfig
 from simbridge.rollout import EpisodeResult, ObsPolicy, run_episode
 from simbridge.scripted import ScriptedController

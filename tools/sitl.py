@@ -20,8 +20,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from companion.runtime import VISION_POLICIES
-from policies.evaluate import EvalConfig, summarize
+from policies.evaluate import EvalConfig
+from simbridge.protocol import LayoutRun, ProtocolConfig, protocol_result
 from simbridge.rollout import EpisodeResult
 from skywire.affinity import format_cpus, sitl_split
 from skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
@@ -83,20 +86,13 @@ def episodes_from_bridge(res: dict[str, Any]) -> list[EpisodeResult]:
 
 
 def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
-    """The evaluator's result dict (:func:`policies.evaluate.evaluate`) from the bridge's episodes."""
-    eps = episodes_from_bridge(res)
-    n_gates = res["n_gates"]
-    per_layout = []
-    for i in range(res["layouts"]):
-        sel = [e for e, raw in zip(eps, res["episodes"]) if raw["layout"] == i]
-        if sel:
-            row = summarize(sel, n_gates)
-            row["seed"] = res["seed_base"] + i
-            per_layout.append(row)
-    out = summarize(eps, n_gates)
-    out.update({"layouts": res["layouts"], "seconds_per_layout": res["seconds_per_layout"],
-                "seed_base": res["seed_base"], "projectiles": res["projectiles"], "per_layout": per_layout})
-    return out
+    """The evaluator's result dict (:func:`simbridge.protocol.protocol_result`) from the bridge's episodes."""
+    cfg = ProtocolConfig(layouts=res["layouts"], seconds=res["seconds_per_layout"], seed_base=res["seed_base"],
+                         projectiles=res["projectiles"])
+    runs = [LayoutRun(i, seed, course=(np.zeros((0, 3)), np.zeros(0))) for i, seed in enumerate(cfg.seeds())]
+    for ep, raw in zip(episodes_from_bridge(res), res["episodes"]):
+        runs[raw["layout"]].episodes.append(ep)
+    return protocol_result(runs, cfg, res["n_gates"])
 
 
 def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None = None, zoo: str | Path | None = None,

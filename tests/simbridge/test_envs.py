@@ -1,5 +1,8 @@
-"""Gymnasium env checker, registration, and the SB3 VecEnv's auto-reset."""
+"""Gymnasium env checker and registration; the env works with torch and SB3 absent (the ``sim`` extra)."""
 
+import subprocess
+import sys
+import textwrap
 import warnings
 
 import gymnasium as gym
@@ -8,7 +11,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import simbridge  # noqa: F401 - registers the env id
-from simbridge.envs import ENV_ID, GateDodgeEnv, GateDodgeVecEnv
+from simbridge.envs import ENV_ID, GateDodgeEnv
 
 
 @pytest.mark.parametrize("phase", [1, 2, 3])
@@ -51,26 +54,27 @@ def test_bad_env_arguments():
         env.step(np.array([0.0, np.nan, 0.0, 0.0], np.float32))
 
 
-def test_vecenv_auto_resets_and_reports_episodes():
-    venv = GateDodgeVecEnv(64, phase=2, seed=0)
-    obs = venv.reset()
-    assert obs.shape == (64, 33) and obs.dtype == np.float32
-    finished = []
-    for _ in range(60):
-        obs, rew, done, infos = venv.step(np.full((64, 4), -1.0, np.float32))  # everyone falls
-        for i in np.flatnonzero(done):
-            finished.append(infos[i])
-            assert "terminal_observation" in infos[i] and "episode" in infos[i]
-            assert venv.sim.steps[i] == 0  # already reset
-    assert len(finished) >= 64
-    assert all(f["crash_cause"] == "ground" for f in finished)
-
-
-def test_vecenv_seeding_is_deterministic():
-    def run(seed):
-        v = GateDodgeVecEnv(8, phase=3, seed=seed)
-        v.reset()
-        out = [v.step(np.zeros((8, 4), np.float32))[0] for _ in range(30)]
-        return np.stack(out)
-    np.testing.assert_array_equal(run(3), run(3))
-    assert not np.array_equal(run(3), run(4))
+def test_env_needs_neither_torch_nor_sb3():
+    """``pip install skydodge[sim]`` gives a working env: run it in a process where torch and SB3 cannot load."""
+    code = textwrap.dedent("""
+        import sys
+        class Block:
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("torch", "stable_baselines3", "policies", "onnx"):
+                    raise ImportError(f"blocked: {name}")
+        sys.meta_path.insert(0, Block())
+        import gymnasium as gym
+        import numpy as np
+        import simbridge
+        env = gym.make("skydodge/GateDodge-v0", phase=3)
+        obs, _ = env.reset(seed=0)
+        for _ in range(20):
+            obs, r, term, trunc, info = env.step(np.zeros(4, np.float32))
+        env.close()
+        assert obs.shape == (33,)
+        assert not any(m.split(".")[0] in ("torch", "stable_baselines3", "policies") for m in sys.modules)
+        print("ok")
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip().endswith("ok")
