@@ -20,6 +20,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from skywire.contract import FEATURE_DIM, IMAGE_HW
 from skywire.models import IO_NAMES, RUNTIMES, VISION_POLICIES, checkpoint_of, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
@@ -137,8 +138,7 @@ class TeacherRuntime:
         return np.clip(out["action"][0], -1.0, 1.0)
 
 
-DETECTOR_HW = (120, 160)
-FEATURE_DIM = 13 + 128
+DETECTOR_HW = IMAGE_HW
 
 
 def image_tensor(frame: Any) -> np.ndarray:

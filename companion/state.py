@@ -30,12 +30,11 @@ from typing import Any
 
 import numpy as np
 
+from skywire.contract import PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skywire.frames import frd_to_flu, ned_to_enu, rpy_enu_flu_of_ned_frd
 
 log = logging.getLogger(__name__)
 
-STATE_DIM = 13
-PRIV_DIM = 20
 # Clip bounds of the state: the same as simbridge.sim.OBS_HIGH[:13] (a test keeps them equal).
 STATE_HIGH = np.array([30.0] * 3 + [60.0] * 3 + [np.pi] * 3 + [1.0] * 4, dtype=np.float32)
 STATE_LOW = -STATE_HIGH

@@ -54,6 +54,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from skywire.contract import IMAGE_HW
+
 GATE, PROJECTILE = 0, 1
 # Network classes of each design; the "ranked" one names the gates (label names, simbridge.camera).
 NET_CLASSES = {"visual": ("gate", "projectile"),
@@ -62,7 +64,6 @@ WIDTHS = (16, 32, 48, 64, 96)  # channels of the five conv blocks (the trained d
 HIDDEN = 27
 STRIDES = (8, 16, 32)
 STRIDES_P2 = (4,) + STRIDES  # with the stride-4 head (Detector(p2=True))
-IMAGE_HW = (120, 160)
 
 
 def feature_hw(stride: int) -> tuple[int, int]:

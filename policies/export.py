@@ -55,6 +55,7 @@ import torch
 from torch import nn
 
 from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
+from skywire.contract import HISTORY_STEPS, IMAGE_HW
 from skywire.models import (
     INT8_ARTIFACTS,
     IO_NAMES,
@@ -74,7 +75,7 @@ INT8_TOL = 0.02  # max abs, int8 graph vs float graph on random inputs (the DDM:
 # DDMP's pipeline reads 0.031-0.061 with 7-bit weights, and 0.149-0.176 with saturating 8-bit ones on
 # this AVX2 machine (the failure the tolerance is for: the comment at quantize_int8's reduce_range).
 INT8_PIPELINE_TOL = 0.08
-HISTORY = 12  # k: 0.5 s at 24 Hz (DESIGN.md)
+HISTORY = HISTORY_STEPS
 
 # Per-sample input shapes (no batch axis) of each artifact; a blob may override them with
 # blob["meta"]["input_shapes"] = {input name: shape}.
@@ -82,7 +83,7 @@ INPUT_SHAPES: dict[str, dict[str, tuple[int, ...]]] = {
     "teacher": {"state": (STATE_DIM,), "privileged": (PRIV_DIM,)},
     "teacher-head": {"state": (STATE_DIM,), "z": (Z_DIM,)},
     "ddm-head": {"state": (STATE_DIM,), "z": (Z_DIM,)},
-    "detector": {"image": (3, 120, 160)},
+    "detector": {"image": (3, *IMAGE_HW)},
     "student-tcn": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
     "student-transformer": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},
     "ddm": {"history": (HISTORY, STATE_DIM + EMBED_DIM)},

@@ -21,13 +21,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from skywire.contract import ACTION_DIM, EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM  # noqa: F401
 from skywire.models import PIPELINE_PARTS, pipeline_of
-
-STATE_DIM = 13
-PRIV_DIM = 20
-Z_DIM = 8
-ACTION_DIM = 4
-EMBED_DIM = 128
 
 # Fixed input scales: v (m/s), ω (rad/s), rpy (rad), previous action.
 STATE_SCALE = [3.0] * 3 + [5.0] * 3 + [1.0] * 3 + [1.0] * 4

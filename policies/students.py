@@ -20,6 +20,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from policies.networks import HistoryModel, TeacherPolicy, build_exportable, history_spec
+from skywire.contract import FEATURE_DIM
 from skywire.history import HistoryBuffer, history_indices
 
 log = logging.getLogger(__name__)
@@ -426,7 +427,7 @@ class TorchVisionFlyer:
         if kind == "ddm" and head is None:
             raise ValueError("a DDMP flyer needs a policy head (the one its DDM was trained through)")
         self.model, self.kind, self.head = model, kind, head
-        self.buf = HistoryBuffer(model.history, 13 + 128)
+        self.buf = HistoryBuffer(model.history, FEATURE_DIM)
 
     def __call__(self, state: np.ndarray, embedding: np.ndarray, episode_start: bool) -> np.ndarray:
         if episode_start:

@@ -35,11 +35,9 @@ from simbridge.course import course_bounds, crossing, frame_distance, generate_c
 from simbridge.dynamics import NumpyPhysics, Physics
 from simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
 from simbridge.rewards import RewardConfig, reward_terms
+from skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
 
-OBS_DIM = 33
-STATE_DIM = 13
-PRIV_DIM = 20
 STATE_SLICE = slice(0, STATE_DIM)
 PRIV_SLICE = slice(STATE_DIM, OBS_DIM)
 
