@@ -8,20 +8,23 @@ the companion runs just before a tick so that the tick finds the weights in the 
 
 Backends: ``"onnx"`` imports only onnxruntime (no torch, no policies package) and is what a drone
 runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.models.INT8_ARTIFACTS`
-(the DDM: a shorter tick); ``"torch"`` loads the ``.pt`` state dicts into :mod:`policies.networks` modules.
+(the DDM: a shorter tick); ``"torch"`` loads the ``.pt`` state dicts into torch modules. This package
+provides only the onnx backends; ``torch`` comes from :mod:`policies.torch_runtime` through the
+``skydodge.runtimes`` entry point, so ``companion`` imports neither torch nor ``policies``.
 """
 
 from __future__ import annotations
 
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from skywire.contract import FEATURE_DIM, IMAGE_HW
-from skywire.models import IO_NAMES, RUNTIMES, VISION_POLICIES, checkpoint_of, onnx_file, pipeline_of
+from skywire.models import RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -62,44 +65,31 @@ class OnnxModel:
         return dict(zip(self.outputs, self.session.run(None, feed)))
 
 
-class TorchModel:
-    """A :mod:`policies.networks` module behind the same named-array interface as :class:`OnnxModel`."""
+RUNTIME_ENTRY_POINTS = "skydodge.runtimes"  # group of the backends other packages provide (torch: policies)
 
-    def __init__(self, module: Any, name: str, threads: int = 1) -> None:
-        import torch
 
-        torch.set_num_threads(threads)
-        self._torch = torch
-        self.module = module.eval()
-        self.inputs, self.outputs = IO_NAMES[name]
-        self.history_len = getattr(self.module, "history", None)
+def _backend(runtime: str) -> Callable[[str, Path, int], Model]:
+    """The loader of a backend that another package provides (found by entry point, not imported by name)."""
+    from importlib.metadata import entry_points
 
-    def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
-        torch = self._torch
-        with torch.inference_mode():
-            args = [torch.as_tensor(np.asarray(inputs[k], dtype=np.float32)) for k in self.inputs]
-            out = self.module(*args)
-        out = out if isinstance(out, tuple) else (out,)
-        return {k: v.numpy() for k, v in zip(self.outputs, out)}
+    found = [ep for ep in entry_points(group=RUNTIME_ENTRY_POINTS) if ep.name == runtime]
+    if not found:
+        raise RuntimeError(f"the {runtime} runtime is not installed: pip install 'skydodge[train]' "
+                           "(or fly --runtime onnx)")
+    try:
+        return found[0].load()
+    except ImportError as exc:
+        raise RuntimeError(f"the {runtime} runtime cannot load ({exc}): pip install 'skydodge[train]'") from None
 
 
 def load_model(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> Model:
+    """The artifact ``name`` of ``zoo`` on ``runtime``: onnxruntime here, other backends by entry point."""
     if runtime not in RUNTIMES:
         raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
     zoo = zoo or default_zoo()
     if runtime != "torch":
         return OnnxModel(zoo / onnx_file(name, runtime), threads)
-    import torch
-
-    from policies.networks import build_exportable, load_pipeline
-
-    policy = next((p for p in VISION_POLICIES if pipeline_of(p) == name), None)
-    if policy is not None:
-        return TorchModel(load_pipeline(policy, zoo), name, threads)
-    path = zoo / f"{checkpoint_of(name)}.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"model not found: {path}")
-    return TorchModel(build_exportable(name, torch.load(path, map_location="cpu", weights_only=True)), name, threads)
+    return _backend(runtime)(name, zoo, threads)
 
 
 def history_len(input_shapes: dict[str, Any]) -> int | None:
