@@ -1,4 +1,4 @@
-"""ONNX export of the shipped networks, with a parity check and a card per model.
+"""ONNX export of the shipped networks, with a parity check recorded on each model's card.
 
 :func:`export_model` loads ``<name>.pt``, builds the module with
 :func:`policies.networks.build_exportable` (the runtime's calling convention), and writes
@@ -8,15 +8,16 @@
 - ``onnx.checker`` (full check, with shape inference) must pass;
 - torch and onnxruntime (CPU, 1 thread) must agree to ``tol`` (1e-5) max abs on random inputs, at
   batch 1 and a larger batch (in a graph with an argmax inside, the detector's and the pipelines',
-  up to :data:`TIE_FRACTION` of the samples may differ at ties: set aside and counted on the card);
-- a card is written beside the model (``<name>.card.json`` and ``<name>.card.md``): opset, I/O
-  names and shapes, the parity numbers, the source checkpoint's hash, and where clipping lives:
-  **not in the graph** — the graph returns the raw action mean, the runtimes clip to [-1, 1].
+  up to :data:`TIE_FRACTION` of the samples may differ at ties: set aside and counted in its record);
+- its export entry (opset, I/O names and shapes, the parity numbers, the source checkpoint's hash,
+  and where clipping lives: **not in the graph** — the graph returns the raw action mean, the
+  runtimes clip to [-1, 1]) goes into the ``export`` section of its model's record, ``<model>.json``
+  beside it, and the model's card ``<model>.md`` is rendered again (:mod:`policies.cards`; a graph's
+  model: :func:`policies.cards.model_of`, e.g. ``ddmp-pipeline.int8.onnx`` -> ``ddm``).
 
 The graph is written under a temporary name and takes its own only once every check has passed, so
-a graph that fails one never lies where the runtimes load it, and the graph and card from before
-stay as they were. A failed parity check still leaves its report: ``<name>.rejected.card.json`` and
-``.md``.
+a graph that fails one never lies where the runtimes load it, and the graph and record from before
+stay as they were. A failed parity check still leaves its report: ``<name>.rejected.json``.
 
 Adding a network is one line in :data:`INPUT_SHAPES` (per-sample shapes of its inputs) once
 ``build_exportable`` knows its name. The TorchScript exporter is used (the dynamo exporter needs
@@ -31,7 +32,7 @@ and one per-tensor activation scale for both raised the DDM's z error against th
 from 7e-5 to 8e-3 (MSE on flown states). A pipeline quantises only its history model's MatMuls
 (the same ones, its first kept float); the detector and the head stay float. Its parity is against
 the float graph, to :data:`INT8_TOL` (a pipeline's action: :data:`INT8_PIPELINE_TOL`), and has its
-own card (``<name>.int8.card.json``).
+own entry in the record (``<name>.int8.onnx``).
 
 Pipelines: a vision policy also ships as one graph, ``<policy>-pipeline.onnx``
 (:func:`export_pipeline`, :class:`policies.networks.VisionPipeline`): detector, history and policy,
@@ -54,6 +55,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from policies.cards import put_export
 from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
 from skywire.contract import HISTORY_STEPS, IMAGE_HW
 from skywire.models import (
@@ -144,8 +146,9 @@ def _torch_outputs(module: nn.Module, inputs: Mapping[str, np.ndarray], names: t
 
 def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
                   tol: float = DEFAULT_TOL, parity_batch: int = 256, seed: int = 0,
-                  extra_card: Mapping[str, Any] | None = None) -> dict[str, Any]:
-    """Export ``module`` as ``out_dir/<name>.onnx`` with the names of ``IO_NAMES[name]``; check it; write its card."""
+                  extra_entry: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Export ``module`` as ``out_dir/<name>.onnx`` with the names of ``IO_NAMES[name]``; check it; record it
+    (the module docstring). Returns the graph's export entry."""
     import onnx
 
     if name not in IO_NAMES:
@@ -187,7 +190,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                                               lambda feed: sess.run(list(out_names), feed), out_names, input_shapes,
                                               (1, parity_batch), rng, "torch", tol, _has_argmax(model.graph))
     max_diff = max(diffs.values())
-    card = {
+    entry = {
         "name": name,
         "file": final_path.name,
         "onnx_sha256": _sha256(onnx_path),
@@ -202,9 +205,9 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                    "reference": "torch (eval, no_grad) vs onnxruntime CPU, 1 thread", "ties_set_aside": ties,
                    "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
-    } | dict(extra_card or {})
+    } | dict(extra_entry or {})
     log.info("exported %s: opset %d, max abs diff %.2e", final_path, ONNX_OPSET, max_diff)
-    return _write_card(card, out_dir / name, "torch vs onnxruntime", final_path)
+    return _record_graph(entry, out_dir / name, "torch vs onnxruntime", final_path)
 
 
 def _session(path: Path) -> Any:
@@ -222,7 +225,7 @@ def _session(path: Path) -> Any:
 # 0.9999988 in the next cell), and its embedding differed beyond 1e-5 on 20 of 5,120 images (by
 # hand), so with a fixed seed the export passed or failed by luck (3 of 6 seeds failed). For such a
 # graph, up to this share of the random samples may differ (set aside as ties, and counted on the
-# card); a graph that is wrong differs on most of them.
+# record); a graph that is wrong differs on most of them.
 TIE_FRACTION = 0.02
 
 
@@ -276,48 +279,22 @@ def _removed_on_failure(partial: Path):
         raise
 
 
-def _write_card(card: dict[str, Any], stem: Path, what: str, final: Path) -> dict[str, Any]:
-    """The checked graph (at ``_partial(final)``) becomes ``final`` with its card, ``<stem>.card.json``
-    and ``.card.md``, if its parity is within its tolerance. Else the graph goes, its card is written as
-    ``<stem>.rejected.card.*``, ``final`` and its card stay as they were, and this fails."""
-    p = card["parity"]
-    rejected = stem.with_name(stem.name + ".rejected")
-    written = stem if p["passed"] else rejected
-    written.with_name(written.name + ".card.json").write_text(json.dumps(card, indent=1))
-    written.with_name(written.name + ".card.md").write_text(_card_md(card))
+def _record_graph(entry: dict[str, Any], stem: Path, what: str, final: Path) -> dict[str, Any]:
+    """The checked graph (at ``_partial(final)``) becomes ``final`` and its entry goes into its model's
+    record (:func:`policies.cards.put_export`), if its parity is within its tolerance. Else the graph
+    goes, its entry is written as ``<stem>.rejected.json``, ``final`` and the record stay as they were,
+    and this fails."""
+    p = entry["parity"]
+    rejected = stem.with_name(stem.name + ".rejected.json")
     with _removed_on_failure(_partial(final)):
         if not p["passed"]:
-            raise ExportError(f"{card['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > "
-                              f"{p['tolerance']:g}; {final.name} not written (report: {rejected.name}.card.md)")
+            rejected.write_text(json.dumps(entry, indent=1))
+            raise ExportError(f"{entry['name']}: {what} max abs diff {p['max_abs_diff']:.3e} > "
+                              f"{p['tolerance']:g}; {final.name} not written (report: {rejected.name})")
     _partial(final).replace(final)
-    for suffix in (".card.json", ".card.md"):  # an earlier refusal's report no longer holds
-        rejected.with_name(rejected.name + suffix).unlink(missing_ok=True)
-    return card
-
-
-def _card_md(card: Mapping[str, Any]) -> str:
-    def io(rows: list[dict[str, Any]]) -> str:
-        return ", ".join(f"`{r['name']}` {tuple(r['shape'])}" for r in rows)
-
-    p = card["parity"]
-    lines = [
-        f"# {card['name']} (ONNX)",
-        "",
-        f"- file: `{card['file']}` (sha256 `{card['onnx_sha256'][:16]}…`), opset {card['opset']}, {card['exporter']}",
-        f"- inputs: {io(card['inputs'])}; outputs: {io(card['outputs'])}; float32, dynamic batch axis",
-        f"- parity: {p.get('against', 'torch')} vs this graph in onnxruntime, max abs diff "
-        f"**{p['max_abs_diff']:.2e}** (tolerance {p['tolerance']:g}, batches {p['batches']}, {p['inputs']}; "
-        f"{p.get('ties_set_aside', 0)} set aside as argmax ties)",
-        f"- clipping: {card['clipping']}",
-        f"- checker: {card['checker']}",
-    ]
-    if "quantisation" in card:
-        q = card["quantisation"]
-        lines.append(f"- int8: {q['int8_matmuls']} weight MatMuls with {q['weights']} weights and {q['activations']} "
-                     f"activations; kept float: {', '.join(q['float'])}")
-    if "source" in card:
-        lines.append(f"- source: `{card['source']['file']}` (sha256 `{card['source']['sha256'][:16]}…`)")
-    return "\n".join(lines) + "\n"
+    put_export(final.parent, entry)
+    rejected.unlink(missing_ok=True)  # an earlier refusal's report no longer holds
+    return entry
 
 
 def input_shapes_for(name: str, blob: Mapping[str, Any]) -> dict[str, tuple[int, ...]]:
@@ -334,7 +311,7 @@ def input_shapes_for(name: str, blob: Mapping[str, Any]) -> dict[str, tuple[int,
 
 
 def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
-    """Export one shipped artifact from its ``.pt`` checkpoint; returns its card."""
+    """Export one shipped artifact from its ``.pt`` checkpoint; returns its export entry."""
     pt_path = Path(pt_path)
     if not pt_path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {pt_path}")
@@ -350,7 +327,7 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
         extra["detector_fingerprint"] = fingerprint(module)
     elif blob.get("detector"):
         extra["detector_fingerprint"] = blob["detector"]
-    return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_card=extra)
+    return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_entry=extra)
 
 
 class _DropMessage(logging.Filter):
@@ -365,7 +342,7 @@ class _DropMessage(logging.Filter):
 def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
                   tol: float | None = None, parity_batch: int = 256, seed: int = 0) -> dict[str, Any]:
     """``out_dir/<name>.onnx`` -> ``out_dir/<name>.int8.onnx`` (module docstring); check it against the
-    float graph to ``tol`` (default :data:`INT8_TOL`, a pipeline's :data:`INT8_PIPELINE_TOL`); write its card."""
+    float graph to ``tol`` (default :data:`INT8_TOL`, a pipeline's :data:`INT8_PIPELINE_TOL`); record it."""
     import onnx
     import onnxruntime as ort
     from onnxruntime.quantization import QuantType, quantize_dynamic
@@ -410,7 +387,7 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
                                  # saturating int8 graph exceeds the tolerance on only 1-5 % of the samples
                                  ties_allowed=False)
     max_diff = max(diffs.values())
-    card = {
+    entry = {
         "name": f"{name}.int8",
         "file": final.name,
         "onnx_sha256": _sha256(dst),
@@ -429,12 +406,12 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
     }
     log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", final, n_int8, max_diff)
-    return _write_card(card, out_dir / f"{name}.int8", "int8 vs float graph", final)
+    return _record_graph(entry, out_dir / f"{name}.int8", "int8 vs float graph", final)
 
 
 def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
     """Export a vision policy's whole tick as one graph, ``<policy>-pipeline.onnx``
-    (:class:`policies.networks.VisionPipeline`, from ``zoo``'s checkpoints); returns its card."""
+    (:class:`policies.networks.VisionPipeline`, from ``zoo``'s checkpoints); returns its export entry."""
     module = load_pipeline(policy, zoo)  # refuses a detector the policy was not trained on
     name = pipeline_of(policy)
     sources = sorted({checkpoint_of(part) for part in PIPELINE_PARTS[name]})
@@ -445,7 +422,7 @@ def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: floa
              "parts": list(PIPELINE_PARTS[name]), "detector_fingerprint": fingerprint(module.detector),
              "history": module.history}
     shapes = pipeline_shapes(module.history, module.model.embed_dim)
-    return export_module(module, name, out_dir, shapes, tol=tol, extra_card=extra)
+    return export_module(module, name, out_dir, shapes, tol=tol, extra_entry=extra)
 
 
 def _sha256_files(paths: list[Path]) -> str:
@@ -457,7 +434,7 @@ def _sha256_files(paths: list[Path]) -> str:
 
 
 def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> list[dict[str, Any]]:
-    """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns the cards.
+    """Export every artifact a policy needs from ``zoo`` into ``out_dir``; returns their export entries.
 
     A vision policy: its parts' graphs (the detector, the student or the DDM and its head, which
     the benchmark times one by one) and its pipeline, the one graph its runtimes fly."""
@@ -465,16 +442,16 @@ def export_policy(policy: str, zoo: str | Path, out_dir: str | Path, tol: float 
         artifacts = list(PIPELINE_PARTS[pipeline_of(policy)])
     else:
         artifacts = ["teacher", "teacher-head"] if policy == "teacher" else [policy]
-    cards: list[dict[str, Any]] = []
+    entries: list[dict[str, Any]] = []
 
-    def add(card: dict[str, Any]) -> None:  # a float graph's card, then its int8 graph's if it has one
-        cards.append(card)
-        if card["name"] in INT8_ARTIFACTS:
-            shapes = {i["name"]: tuple(i["shape"][1:]) for i in card["inputs"]}
-            cards.append(quantize_int8(card["name"], out_dir, shapes))
+    def add(entry: dict[str, Any]) -> None:  # a float graph's entry, then its int8 graph's if it has one
+        entries.append(entry)
+        if entry["name"] in INT8_ARTIFACTS:
+            shapes = {i["name"]: tuple(i["shape"][1:]) for i in entry["inputs"]}
+            entries.append(quantize_int8(entry["name"], out_dir, shapes))
 
     for a in artifacts:
         add(export_model(a, Path(zoo) / f"{checkpoint_of(a)}.pt", out_dir, tol))
     if policy in VISION_POLICIES:
         add(export_pipeline(policy, zoo, out_dir, tol))
-    return cards
+    return entries

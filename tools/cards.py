@@ -1,72 +1,88 @@
-"""Model cards for policies/zoo: rendered from the measured JSON files, never typed by hand.
+"""Model cards of a zoo: ``<model>.md`` rendered from the record ``<model>.json`` (:mod:`policies.cards`).
 
-``python -m tools.cards policies/zoo`` rewrites ``<name>.md`` for every ``<name>.card.yaml`` there:
-the yaml holds what a person knows (the command, the data, notes), the numbers come from the
-``<name>.eval*.json`` files written by ``skydodge eval --json`` (or training reports it names).
+    python -m tools.cards policies/zoo            # render every card from its record
+    python -m tools.cards policies/zoo --check    # fail if a card is not its record's render
+    python -m tools.cards policies/zoo --eval [MODEL ...]   # rerun the records' scores, then render
+
+``--eval`` runs each record's ``evaluation`` and ``benchmarks`` commands (``skydodge eval … --json``,
+``skydodge bench detector … --json``; the full protocol: hours for the whole zoo) and stores what
+they print as the results (``make zoo-eval``).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import logging
+import shlex
+import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
-import yaml
+from policies.cards import load_record, render, render_zoo, save_record
 
-
-def _fmt(v: Any) -> str:
-    if v is None:
-        return "n/a"
-    if isinstance(v, float):
-        return f"{v:.3g}" if abs(v) < 100 else f"{v:.1f}"
-    return str(v)
+log = logging.getLogger(__name__)
 
 
-def _pct(v: float | None) -> str:
-    return "n/a" if v is None else f"{100 * v:.0f} %"
+def records(zoo: Path) -> list[str]:
+    """The models with a record in ``zoo``."""
+    return sorted(p.stem for p in zoo.glob("*.json") if "model" in json.loads(p.read_text()))
 
 
-def eval_table(evals: dict[str, dict[str, Any]]) -> str:
-    rows = ["| setting | gates passed (of 5) | time to gate (s) | projectiles / episode | success | gate in view "
-            "| episodes | outcomes |", "|---|---|---|---|---|---|---|---|"]
-    for label, r in evals.items():
-        outcomes = ", ".join(f"{k} {v}" for k, v in r["crash_causes"].items() if v)
-        rows.append(f"| {label} | {r['gates_passed_mean']:.2f} | {_fmt(r['time_to_gate_mean_s'])} | "
-                    f"{r['projectiles_encountered_mean']:.2f} | {100 * r['success_rate']:.1f} % | "
-                    f"{_pct(r.get('gate_in_view_fraction'))} | {r['episodes']} | {outcomes} |")
-    return "\n".join(rows)
+def stale_cards(zoo: Path) -> list[str]:
+    """The cards that differ from their record's render (or are missing)."""
+    out = []
+    for model in records(zoo):
+        card = zoo / f"{model}.md"
+        if not card.is_file() or card.read_text() != render(load_record(zoo, model)):
+            out.append(card.name)
+    return out
 
 
-def render(zoo: Path, name: str) -> str:
-    spec = yaml.safe_load((zoo / f"{name}.card.yaml").read_text())
-    lines = [f"# {spec['title']}", "", spec.get("summary", "").strip(), "", "## How it was made", ""]
-    for step in spec.get("commands", []):
-        lines.append(f"```\n{step}\n```")
-    lines += ["", f"- data: {spec.get('data', 'n/a')}", f"- wall time: {spec.get('wall_time', 'n/a')}",
-              f"- machine: {spec.get('machine', '2-core CPU, no GPU')}"]
-    for extra in spec.get("facts", []):
-        lines.append(f"- {extra}")
-    evals = {}
-    for label, file in (spec.get("evals") or {}).items():
-        evals[label] = json.loads((zoo / file).read_text())
-    if evals:
-        lines += ["", "## Scores", "", spec.get("eval_command", "").strip(), "", eval_table(evals)]
-    for title, file in (spec.get("reports") or {}).items():
-        rep = json.loads((zoo / file).read_text())
-        lines += ["", f"## {title}", "", "```json", json.dumps(rep, indent=1)[:3000], "```"]
-    if spec.get("notes"):
-        lines += ["", "## Notes", "", spec["notes"].strip()]
-    return "\n".join(lines) + "\n"
+def run_json(command: str) -> dict:
+    """Run one ``skydodge … --json`` command line through this interpreter; its printed JSON."""
+    argv = shlex.split(command)
+    if argv[:1] != ["skydodge"]:
+        raise ValueError(f"not a skydodge command: {command}")
+    out = subprocess.run([sys.executable, "-m", "tools.cli", *argv[1:]], check=True, capture_output=True, text=True)
+    return json.loads(out.stdout)
 
 
-def main(argv: list[str]) -> None:
-    zoo = Path(argv[0] if argv else "policies/zoo")
-    for spec in sorted(zoo.glob("*.card.yaml")):
-        name = spec.name[: -len(".card.yaml")]
-        (zoo / f"{name}.md").write_text(render(zoo, name))
-        print(f"wrote {zoo / (name + '.md')}")
+def refresh(zoo: Path, model: str) -> None:
+    """Rerun a record's evaluation and benchmark commands and store their results."""
+    record = load_record(zoo, model)
+    entries = list(((record.get("evaluation") or {}).get("settings") or {}).items())
+    entries += list((record.get("benchmarks") or {}).items())
+    for label, entry in entries:
+        log.info("%s, %s: %s", model, label, entry["command"])
+        entry["result"] = run_json(entry["command"])
+        save_record(zoo, record)  # after each, so an interrupted refresh keeps what it measured
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.cards", description=__doc__.splitlines()[0])
+    parser.add_argument("zoo", nargs="?", default="policies/zoo", type=Path)
+    parser.add_argument("--check", action="store_true", help="fail if a card is not its record's render")
+    parser.add_argument("--eval", nargs="*", metavar="MODEL", default=None,
+                        help="rerun these models' scores (all records when none is named), then render")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    if args.check:
+        stale = stale_cards(args.zoo)
+        for name in stale:
+            print(f"{args.zoo / name}: differs from its record's render (python -m tools.cards {args.zoo})")
+        return 1 if stale else 0
+    if args.eval is not None:
+        known = records(args.zoo)
+        unknown = [m for m in args.eval if m not in known]
+        if unknown:
+            parser.error(f"no record for {', '.join(unknown)} in {args.zoo} (records: {', '.join(known)})")
+        for model in args.eval or known:
+            refresh(args.zoo, model)
+    for card in render_zoo(args.zoo):
+        print(f"wrote {card}")
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main())

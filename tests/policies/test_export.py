@@ -1,4 +1,4 @@
-"""ONNX export: fixed names, pinned opset, checker, torch vs onnxruntime parity, cards, Transformers."""
+"""ONNX export: fixed names, pinned opset, checker, torch vs onnxruntime parity, records, Transformers."""
 
 import json
 
@@ -26,10 +26,10 @@ def test_teacher_export_card_and_parity(teacher_zoo, tmp_path):
     action, z = sess.run(None, {"state": np.zeros((5, 13), np.float32), "privileged": np.zeros((5, 20), np.float32)})
     assert action.shape == (5, 4) and z.shape == (5, 8)
     assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
-    on_disk = json.loads((tmp_path / "teacher.card.json").read_text())
+    on_disk = json.loads((tmp_path / "teacher.json").read_text())["export"]["teacher.onnx"]  # the model's record
     assert on_disk["opset"] == ONNX_OPSET and "not in the graph" in on_disk["clipping"]
     assert on_disk["source"]["file"] == "teacher.pt"
-    assert "max abs diff" in (tmp_path / "teacher.card.md").read_text()
+    assert "max abs diff" in (tmp_path / "teacher.md").read_text()  # its card, rendered from the record
 
 
 class _Student(nn.Module):
@@ -70,11 +70,11 @@ def test_transformer_student_exports_with_parity(tmp_path, encoder):
 def test_parity_failure_is_an_error_and_leaves_no_graph_to_fly(teacher_zoo, tmp_path):
     with pytest.raises(ExportError, match="max abs diff .* teacher.onnx not written"):
         export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["teacher.rejected.card.json", "teacher.rejected.card.md"]
-    assert not json.loads((tmp_path / "teacher.rejected.card.json").read_text())["parity"]["passed"]
-    # A good graph, then a refused one: the good one and its card stay as they were.
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["teacher.rejected.json"]
+    assert not json.loads((tmp_path / "teacher.rejected.json").read_text())["parity"]["passed"]
+    # A good graph, then a refused one: the good one and its record and card stay as they were.
     export_model("teacher", teacher_zoo / "teacher.pt", tmp_path)
-    assert not (tmp_path / "teacher.rejected.card.json").exists()  # the refusal's report no longer holds
+    assert not (tmp_path / "teacher.rejected.json").exists()  # the refusal's report no longer holds
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
     with pytest.raises(ExportError, match="teacher.onnx not written"):
         export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
@@ -83,7 +83,7 @@ def test_parity_failure_is_an_error_and_leaves_no_graph_to_fly(teacher_zoo, tmp_
 
     with pytest.raises(ExportError, match="int8 vs float graph max abs diff .* teacher.int8.onnx not written"):
         quantize_int8("teacher", tmp_path, INPUT_SHAPES["teacher"], tol=-1.0)
-    assert not list(tmp_path.glob("teacher.int8.onnx*")) and (tmp_path / "teacher.int8.rejected.card.md").is_file()
+    assert not list(tmp_path.glob("teacher.int8.onnx*")) and (tmp_path / "teacher.int8.rejected.json").is_file()
     assert quantize_int8("teacher", tmp_path, INPUT_SHAPES["teacher"], tol=1.0)["parity"]["passed"]
     assert (tmp_path / "teacher.int8.onnx").is_file() and not list(tmp_path.glob("*.partial"))
 
@@ -183,7 +183,9 @@ def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projectio
     model = PIPELINE_PARTS[name][1] if name in PIPELINE_PARTS else name
     layers = history_spec(load_checkpoint(zoo / f"{checkpoint_of(model)}.pt")["model"])["layers"]
     assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 4 * layers
-    assert "int8" in (tmp_path / f"{name}.int8.card.md").read_text()
+    from policies.cards import model_of
+
+    assert "int8" in (tmp_path / f"{model_of(name + '.int8.onnx')}.md").read_text()
     # The shipped int8 graph is this quantisation of the shipped float graph (not a stale file).
     feed = random_inputs(INPUT_SHAPES[name], 8, np.random.default_rng(1))
     shipped = ort.InferenceSession(str(zoo / f"{name}.int8.onnx"), providers=["CPUExecutionProvider"])

@@ -96,7 +96,8 @@ def test_export_command(tmp_path, teacher_zoo):
     assert res.exit_code == 0, res.output
     cards = json.loads(res.output)
     assert set(cards) == {"teacher", "teacher-head"}
-    assert (tmp_path / "teacher.onnx").is_file() and (tmp_path / "teacher-head.card.md").is_file()
+    assert (tmp_path / "teacher.onnx").is_file() and (tmp_path / "teacher.md").is_file()  # one card for both graphs
+    assert set(json.loads((tmp_path / "teacher.json").read_text())["export"]) == {"teacher.onnx", "teacher-head.onnx"}
     res = CliRunner().invoke(main, ["export", "--zoo", str(tmp_path / "empty"), "--out", str(tmp_path / "x")])
     assert res.exit_code != 0 and "not found" in res.output
 
