@@ -54,6 +54,7 @@ import math
 import select
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -109,6 +110,8 @@ class BridgeConfig(BaseModel):
     home_alt_m: float = Field(488.0, ge=-500.0, le=9000.0)
     record: str | None = Field(None, description="write onboard + chase video (.mp4) here")
     record_chase_px: tuple[int, int] = (320, 240)
+    progress_file: str | None = Field(None, description="after every episode, write the sim seconds flown and the "
+                                      "episodes so far here (JSON), for a progress bar in another process")
 
 
 class CompanionLost(RuntimeError):
@@ -441,6 +444,8 @@ class SitlBridge:
             res = self._fly_episode(rng, run.seed, run.index, ep)
             self.episodes.append(res)
             self.layout_of_episode.append(run.index)
+            if self.cfg.progress_file is not None:
+                self._write_progress(run, sum(r.duration_s for r in run.episodes))
             log.info("layout %d (seed %d) episode %d: %d gates, %s, %.2f s", run.index, run.seed, ep,
                      res.gates_passed, "success" if res.success else res.crash_cause, res.duration_s)
             return res
@@ -560,6 +565,13 @@ class SitlBridge:
                     projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided, steps=steps,
                     gate_in_view_steps=in_view)
 
+    def _write_progress(self, run: LayoutRun, layout_sim_s: float) -> None:
+        done_s = run.index * self.cfg.seconds + min(layout_sim_s, self.cfg.seconds)
+        tmp = Path(self.cfg.progress_file + ".tmp")
+        tmp.write_text(json.dumps({"protocol_s": done_s, "episodes": len(self.episodes),
+                                   "gates_passed": sum(e.gates_passed for e in self.episodes)}))
+        tmp.replace(self.cfg.progress_file)
+
     # --- camera and recording ------------------------------------------------------------------------
     def _video_wanted(self) -> bool:
         return self.cfg.record is not None
@@ -610,13 +622,20 @@ class SitlBridge:
 
 
 def serve(world: WorldConfig, cfg: BridgeConfig, results_json: str | Path | None = None,
-          ready_file: str | Path | None = None) -> tuple[int, dict[str, Any]]:
-    """Open the bridge, announce its ports (``ready_file``), fly, write the results; returns (exit code, results)."""
+          ready_file: str | Path | None = None,
+          on_ready: Callable[[dict[str, Any]], None] | None = None) -> tuple[int, dict[str, Any]]:
+    """Open the bridge, announce its ports (``ready_file``, ``on_ready``), fly, write the results.
+
+    Returns (exit code, results).
+    """
     with SitlBridge(world, cfg) as bridge:
+        ports = {"host": cfg.host, "port": bridge.port, "camera_port": bridge.camera_port}
         if ready_file is not None:
             tmp = Path(str(ready_file) + ".tmp")
-            tmp.write_text(json.dumps({"host": cfg.host, "port": bridge.port, "camera_port": bridge.camera_port}))
+            tmp.write_text(json.dumps(ports))
             tmp.replace(ready_file)
+        if on_ready is not None:
+            on_ready(ports)
         code = bridge.run()
         res = bridge.result()
     if results_json is not None:

@@ -25,8 +25,22 @@ def _echo_result(res: dict, as_json: bool) -> None:
         click.echo(f"{k:{width}s} {v}")
 
 
+# The optional extras, by the top-level module that needs them (pyproject.toml's optional-dependencies).
+_EXTRA_OF_MODULE = {"pybullet": "sim", "gymnasium": "sim", "matplotlib": "sim", "torch": "train",
+                    "stable_baselines3": "train", "onnx": "train"}
+
+
+def _missing_extra(ctx: click.Context, exc: ModuleNotFoundError) -> click.ClickException | None:
+    extra = _EXTRA_OF_MODULE.get((exc.name or "").split(".")[0])
+    if extra is None:
+        return None
+    command = " ".join(["skydodge", *([ctx.invoked_subcommand] if ctx.invoked_subcommand else [])])
+    return click.ClickException(f"`{command}` needs the {extra} extra (no module {exc.name!r}): "
+                                f"pip install 'skydodge[{extra}]'")
+
+
 class _Group(click.Group):
-    """Turns expected errors (bad config, bad input) into a clean message and exit code 2."""
+    """Turns expected errors (bad config, bad input, a missing extra) into one clean line and a non-zero exit."""
 
     def invoke(self, ctx: click.Context):  # noqa: ANN201
         from skywire.config import ConfigError
@@ -35,14 +49,39 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except (ConfigError, FileNotFoundError) as exc:
             raise click.UsageError(str(exc)) from None
+        except ModuleNotFoundError as exc:
+            err = _missing_extra(ctx, exc)
+            if err is None:
+                raise
+            raise err from None
+
+
+def _verbosity(ctx: click.Context, param: click.Parameter, value: int) -> int:
+    """``-v`` after a subcommand counts as before it (``skydodge eval -v`` = ``skydodge -v eval``)."""
+    if value:
+        root = ctx.find_root()
+        root.params["verbose"] = total = root.params.get("verbose", 0) + value
+        logging.getLogger().setLevel(logging.WARNING - 10 * min(total, 2))
+    return value
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("skydodge")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
-@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug); also after a subcommand.")
+@click.version_option(_version(), "--version", prog_name="skydodge", message="%(prog)s %(version)s")
 def main(verbose: int) -> None:
     """skydodge: fly a quadrotor through gates while dodging projectiles, from a camera and an IMU."""
     level = logging.WARNING - 10 * min(verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    logging.getLogger().setLevel(level)  # also when a host (a test runner) configured logging first
 
 
 @main.command()
@@ -79,7 +118,8 @@ def _world_options(f):  # noqa: ANN001, ANN201 - click decorator
 
 @main.command("eval")
 @click.option("--policy", "policy_name", type=click.Choice(POLICY_CHOICES), default="teacher", show_default=True)
-@click.option("--runtime", type=click.Choice(RUNTIMES), default="torch", show_default=True)
+@click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True,
+              help="onnx as the companion flies it; torch needs the train extra.")
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--projectiles/--no-projectiles", default=True, show_default=True)
 @click.option("--layouts", default=20, show_default=True, help="Number of fixed layout seeds.")
@@ -110,9 +150,38 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
         click.echo(format_table(res, f"{policy_name} ({runtime})"))
 
 
-@main.group()
-def train() -> None:
-    """Training: the teacher's PPO curriculum, the detector, students, the DDM, the vision pipeline."""
+@main.group(invoke_without_command=True)
+@click.option("--recipe", "recipe_path", type=click.Path(dir_okay=False), default=None,
+              help="Run a recipe file's steps in order, e.g. recipes/vision.yaml (a step whose outputs exist "
+                   "is skipped).")
+@click.option("--dry-run", is_flag=True, help="With --recipe: print every step's command, run nothing.")
+@click.option("--from", "from_step", metavar="STEP", default=None, help="With --recipe: run this step and the rest.")
+@click.option("--only", metavar="STEP", default=None, help="With --recipe: run this one step.")
+@click.option("--budget", metavar="NAME", default=None,
+              help="With --recipe: one of its budgets, e.g. tiny (small steps into other folders).")
+@click.pass_context
+def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step: str | None, only: str | None,
+          budget: str | None) -> None:
+    """Training: the teacher's PPO curriculum, the detector, students, the DDM, the vision pipeline.
+
+    `skydodge train --recipe recipes/vision.yaml` runs a shipped chain (recipes/*.yaml)."""
+    given = [o for o, v in (("--dry-run", dry_run), ("--from", from_step), ("--only", only), ("--budget", budget)) if v]
+    if ctx.invoked_subcommand is not None:
+        if recipe_path or given:
+            raise click.UsageError(f"{(['--recipe'] + given)[0]} is for a recipe, not with `train "
+                                   f"{ctx.invoked_subcommand}`")
+        return
+    if recipe_path is None:
+        if given:
+            raise click.UsageError(f"{given[0]} needs --recipe")
+        click.echo(ctx.get_help())
+        return
+    from tools.recipe import RecipeError, load_recipe, run_recipe
+
+    try:
+        run_recipe(load_recipe(recipe_path, budget), dry_run=dry_run, from_step=from_step, only=only, say=click.echo)
+    except RecipeError as exc:
+        raise click.UsageError(str(exc)) from None
 
 
 @train.command("teacher")
@@ -470,12 +539,15 @@ def _fly_policy_choices() -> list[str]:
 @click.option("--results-json", type=click.Path(dir_okay=False), default=None, help="Write per-episode results here.")
 @click.option("--ready-file", type=click.Path(dir_okay=False), default=None,
               help="Write the listening ports here (JSON) once bound.")
+@click.option("--progress-file", type=click.Path(dir_okay=False), default=None,
+              help="Write the protocol's progress here (JSON) after every episode.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as one JSON object.")
 @_world_options
 def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int, host: str, port: int,
              camera: bool, camera_port: int, jpeg_quality: int | None, realtime: bool, companion_timeout: float,
              spin_s: float, connect_timeout: float, cpus: tuple[int, ...] | None, signing_key: str | None,
-             record: str | None, results_json: str | None, ready_file: str | None, as_json: bool,
+             record: str | None, results_json: str | None, ready_file: str | None, progress_file: str | None,
+             as_json: bool,
              config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
     from simbridge.bridge import BridgeConfig, serve
@@ -490,17 +562,29 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
         "realtime": realtime, "companion_timeout_s": companion_timeout, "spin_s": spin_s,
         "connect_timeout_s": connect_timeout, "cpus": cpus,
         "layouts": layouts, "seconds": seconds, "seed_base": seed_base, "projectiles": projectiles,
-        "signing_key": signing_key, "record": record})
+        "signing_key": signing_key, "record": record, "progress_file": progress_file})
+    def listening(ports: dict) -> None:
+        if not as_json:
+            cam = f", camera stream on {ports['host']}:{ports['camera_port']}" if camera else ""
+            click.echo(f"listening on tcp:{ports['host']}:{ports['port']} (MAVLink 2){cam}; waiting for a companion "
+                       f"(up to {connect_timeout:g} s)", err=True)
+
     try:
-        code, res = serve(world, cfg, results_json=results_json, ready_file=ready_file)
+        code, res = serve(world, cfg, results_json=results_json, ready_file=ready_file, on_ready=listening)
     except (OSError, ValueError) as exc:  # a port in use, cores this process may not use
         raise click.UsageError(str(exc)) from None
     if as_json:
         _echo_json(res)
     else:
+        from simbridge.protocol import format_table
+        from tools.sitl import metrics_from_bridge
+
         st = res["stats"]
-        click.echo(f"{len(res['episodes'])} episodes, {st['sim_s']:.1f} sim s in {st['wall_s']:.1f} s "
-                   f"({st['realtime_factor']:.1f}x real time)" + (f"; error: {res['error']}" if res["error"] else ""))
+        if res["episodes"]:
+            click.echo(format_table(metrics_from_bridge(res), "the companion's (over MAVLink)"))
+        click.echo(f"wire              {len(res['episodes'])} episodes, {st['sim_s']:.1f} sim s in "
+                   f"{st['wall_s']:.1f} s ({st['realtime_factor']:.1f}x real time)"
+                   + (f"; error: {res['error']}" if res["error"] else ""))
     sys.exit(code)
 
 
@@ -542,12 +626,13 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 
 
 @main.command("fly")
-@click.option("--policy", "policy_name", default="teacher", show_default=True,
-              help="Policy the companion flies (see `skydodge companion`).")
+@click.option("--policy", "policy_name", type=click.Choice(_fly_policy_choices()), default="teacher", show_default=True,
+              help="Policy the companion flies (a vision policy flies on the camera stream).")
 @click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @_protocol_options
-@click.option("--camera/--no-camera", default=False, show_default=True, help="Stream the camera to the companion.")
+@click.option("--camera/--no-camera", default=None,
+              help="Stream the camera to the companion [default: on for a vision policy, off for the teacher].")
 @click.option("--record", type=click.Path(dir_okay=False), default=None,
               help="Write an mp4 of the onboard camera beside a chase view.")
 @click.option("--port", default=0, show_default=True, help="MAVLink TCP port (0: a free one).")
@@ -561,20 +646,24 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 @_world_options
 @click.pass_context
 def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int,
-            seconds: float, seed_base: int, camera: bool, record: str | None, port: int, signing_key: str | None,
+            seconds: float, seed_base: int, camera: bool | None, record: str | None, port: int,
+            signing_key: str | None,
             tlog: str | None, spin_s: float, pin: bool, as_json: bool, config_path: str | None,
             overrides: tuple[str, ...]) -> None:
     """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
+    from companion.runtime import VISION_POLICIES
     from policies.evaluate import EvalConfig, format_table
     from skywire.config import build_config
     from tools.sitl import SitlError, fly
 
+    if camera is False and policy_name in VISION_POLICIES:
+        raise click.UsageError(f"--no-camera: {policy_name} flies on the camera (camera + IMU); drop --no-camera")
     cfg = build_config(EvalConfig, {"layouts": layouts, "seconds": seconds, "seed_base": seed_base,
                                     "projectiles": projectiles})
     try:
-        res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides, camera=camera,
-                  record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s, pin=pin,
-                  verbose=ctx.find_root().params.get("verbose", 0))
+        res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides,
+                  camera=bool(camera), record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s,
+                  pin=pin, verbose=ctx.find_root().params.get("verbose", 0), progress=not as_json)
     except SitlError as exc:
         click.echo(f"fly failed: {exc}", err=True)
         sys.exit(1)
@@ -672,6 +761,18 @@ def bench_sitl_cmd(seconds: float, zoo: str | None, pin: bool, as_json: bool) ->
 
     res = bench_sitl(seconds=seconds, zoo=zoo, pin=pin)
     _echo_result(res, as_json)
+
+def _add_verbose_option(group: click.Group) -> None:
+    """Every subcommand takes ``-v`` too (counted with the one before it)."""
+    for cmd in group.commands.values():
+        if not any(p.name == "verbose" for p in cmd.params):
+            cmd.params.append(click.Option(["-v", "--verbose"], count=True, expose_value=False, callback=_verbosity,
+                                           help="More log output (-v info, -vv debug)."))
+        if isinstance(cmd, click.Group):
+            _add_verbose_option(cmd)
+
+
+_add_verbose_option(main)
 
 
 if __name__ == "__main__":

@@ -100,12 +100,13 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         record: str | None = None, signing_key: str | None = None, port: int = 0, tlog: str | None = None,
         companion_timeout_s: float = 5.0, timeout_s: float | None = None, workdir: str | Path | None = None,
         verbose: int = 0, companion_overrides: tuple[str, ...] = (), spin_s: float = 0.001,
-        pin: bool = False) -> dict[str, Any]:
+        pin: bool = False, progress: bool = False) -> dict[str, Any]:
     """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
 
     ``spin_s`` > 0 makes both processes poll that long for the other's message before blocking
     (bridge ``--spin``, companion ``spin_s``). ``pin`` puts the companion alone on the last allowed
     core and the bridge on the others (:func:`skywire.affinity.sitl_split`; no pinning with one core).
+    ``progress`` shows a bar over the protocol's simulated seconds (on a terminal).
     Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError` when
     either side fails (with both processes' log tails).
     """
@@ -122,7 +123,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     wd = Path(tmp.name if tmp is not None else workdir)
     wd.mkdir(parents=True, exist_ok=True)
     ready, results, stats = wd / "ready.json", wd / "bridge.json", wd / "companion.json"
-    for p in (ready, results, stats):
+    progress_file = wd / "progress.json"
+    for p in (ready, results, stats, progress_file):
         p.unlink(missing_ok=True)
     key_args: list[str] = []
     if signing_key:
@@ -138,7 +140,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         "sitl", "--port", str(port), "--camera-port", "0", "--layouts", str(cfg.layouts),
         "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
         "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(results),
-        "--ready-file", str(ready), "--companion-timeout", str(companion_timeout_s),
+        "--ready-file", str(ready), "--progress-file", str(progress_file),
+        "--companion-timeout", str(companion_timeout_s),
         "--camera" if camera else "--no-camera", "--spin", str(spin_s)] + key_args
     if split:
         sitl_cmd += ["--cpus", format_cpus(split[0])]
@@ -183,7 +186,8 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
             comp = subprocess.Popen(comp_cmd, stdout=co, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env, start_new_session=True)
         try:
-            sitl.wait(max(1.0, timeout_s - (time.monotonic() - t0)))
+            _wait_with_progress(sitl, timeout_s - (time.monotonic() - t0), progress_file,
+                                cfg.layouts * cfg.seconds if progress else None, comp, comp_log)
         except subprocess.TimeoutExpired:
             raise SitlError(f"flight did not finish within {timeout_s:.0f} s\n--- sitl:\n{_tail(sitl_log)}\n"
                             f"--- companion:\n{_tail(comp_log)}") from None
@@ -209,6 +213,36 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     out["wire"] = {"bridge": bridge_res["stats"], "companion": comp_stats, "companion_exit": comp.returncode,
                    "wall_s": round(time.monotonic() - t0, 2)}
     return out
+
+
+def _wait_with_progress(sitl: subprocess.Popen, timeout_s: float, progress_file: Path, total_s: float | None,
+                        comp: subprocess.Popen, comp_log: Path) -> None:
+    """Wait for the bridge to end; with ``total_s``, a bar over the protocol's simulated seconds.
+
+    A companion that fails (exits non-zero) while the bridge still runs ends the wait at once with
+    its message, instead of after the bridge's connect or companion timeout.
+    """
+    from tqdm import tqdm
+
+    deadline = time.monotonic() + max(1.0, timeout_s)
+    with tqdm(total=total_s, desc="fly", unit="sim s", disable=total_s is None or None, dynamic_ncols=True,
+              bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} sim s [{elapsed}<{remaining}{postfix}]") as bar:
+        while True:
+            try:
+                sitl.wait(min(0.5, max(0.0, deadline - time.monotonic())))
+                return
+            except subprocess.TimeoutExpired:
+                if time.monotonic() >= deadline:
+                    raise
+            if comp.poll() not in (None, 0):
+                raise SitlError(f"companion exited ({comp.returncode}) during the flight:\n{_tail(comp_log)}")
+            if total_s is not None and progress_file.is_file():
+                try:
+                    p = json.loads(progress_file.read_text())
+                except (OSError, ValueError):
+                    continue
+                bar.update(p["protocol_s"] - bar.n)
+                bar.set_postfix(episodes=p["episodes"], gates=f"{p['gates_passed'] / max(1, p['episodes']):.2f}")
 
 
 def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:

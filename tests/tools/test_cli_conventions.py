@@ -1,0 +1,82 @@
+"""First-run conventions of the command line: --version, -v anywhere, one line for a missing extra, fly's checks."""
+
+import logging
+
+import pytest
+from click.testing import CliRunner
+
+from tools.cli import main
+
+
+def test_version():
+    from importlib.metadata import version
+
+    res = CliRunner().invoke(main, ["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"skydodge {version('skydodge')}"
+
+
+@pytest.mark.parametrize("args", [["-v", "eval"], ["eval", "-v"]])
+def test_verbose_before_or_after_the_subcommand(args, monkeypatch):
+    levels = []
+    monkeypatch.setattr("policies.evaluate.evaluate",
+                        lambda *a, **k: levels.append(logging.getLogger().level) or _no_result())
+    res = CliRunner().invoke(main, args + ["--policy", "scripted", "--layouts", "1", "--seconds", "1", "--json"])
+    assert res.exit_code == 0, res.output
+    assert levels == [logging.INFO]
+
+
+def _no_result():
+    return {"per_layout": []}
+
+
+def test_every_subcommand_takes_verbose():
+    def walk(group, path):
+        for name, cmd in group.commands.items():
+            yield path + [name], cmd
+            if hasattr(cmd, "commands"):
+                yield from walk(cmd, path + [name])
+
+    for path, cmd in walk(main, []):
+        assert any(p.name == "verbose" for p in cmd.params), path
+
+
+def test_a_missing_extra_is_one_line(monkeypatch):
+    def no_torch(*a, **k):
+        raise ModuleNotFoundError("No module named 'torch'", name="torch")
+
+    monkeypatch.setattr("tools.policies.build_policy", no_torch)
+    res = CliRunner().invoke(main, ["eval", "--policy", "teacher", "--layouts", "1"])
+    assert res.exit_code == 1
+    assert res.output.strip() == ("Error: `skydodge eval` needs the train extra (no module 'torch'): "
+                                  "pip install 'skydodge[train]'")
+
+
+def test_an_unknown_missing_module_is_not_hidden(monkeypatch):
+    def gone(*a, **k):
+        raise ModuleNotFoundError("No module named 'nosuchthing'", name="nosuchthing")
+
+    monkeypatch.setattr("tools.policies.build_policy", gone)
+    res = CliRunner().invoke(main, ["eval", "--policy", "teacher", "--layouts", "1"])
+    assert isinstance(res.exception, ModuleNotFoundError)
+
+
+def test_fly_checks_its_policy_and_camera_before_starting_anything(monkeypatch):
+    started = []
+    monkeypatch.setattr("tools.sitl.fly", lambda *a, **k: started.append(a))
+    res = CliRunner().invoke(main, ["fly", "--policy", "nosuch"])
+    assert res.exit_code == 2 and "nosuch" in res.output
+    res = CliRunner().invoke(main, ["fly", "--policy", "ddmp", "--no-camera"])
+    assert res.exit_code == 2 and "flies on the camera" in res.output
+    assert started == []
+
+
+def test_eval_flies_onnx_by_default():
+    opt = next(p for p in main.commands["eval"].params if p.name == "runtime")
+    assert opt.default == "onnx"
+
+
+@pytest.mark.multiprocess
+def test_sitl_says_where_it_listens():
+    res = CliRunner().invoke(main, ["sitl", "--seed", "3", "--port", "0", "--connect-timeout", "0.3"])
+    assert res.exit_code == 4
+    assert "listening on tcp:127.0.0.1:" in res.output and "waiting for a companion" in res.output
