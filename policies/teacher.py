@@ -149,6 +149,11 @@ class CurriculumLogger(BaseCallback):
     def _on_training_start(self) -> None:
         self._start_steps = self.model.num_timesteps
         self._drop_rows_from_phase(self.phase)
+        if self.progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=self.total, desc=f"phase {self.phase}", unit="step", unit_scale=True,
+                             dynamic_ncols=True)
 
     def _drop_rows_from_phase(self, phase: int) -> None:
         """A rerun of a phase replaces its rows (and later phases') in ``log.csv``."""
@@ -161,11 +166,6 @@ class CurriculumLogger(BaseCallback):
             w = csv.DictWriter(f, LOG_FIELDS)
             w.writeheader()
             w.writerows(rows)
-        if self.progress:
-            from tqdm import tqdm
-
-            self._bar = tqdm(total=self.total, desc=f"phase {self.phase}", unit="step", unit_scale=True,
-                             dynamic_ncols=True)
 
     def _on_step(self) -> bool:
         dones = self.locals["dones"]

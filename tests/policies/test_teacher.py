@@ -52,3 +52,18 @@ def test_shipped_teacher_clears_floor_without_projectiles():
     res = evaluate(TeacherRuntime("torch"), WorldConfig(), EvalConfig(layouts=3, seconds=30.0, projectiles=False,
                                                                       seed_base=100))
     assert res["gates_passed_mean"] >= 4.0, res
+
+
+@pytest.mark.parametrize("earlier_log", [False, True])
+def test_the_progress_bar_shows_on_a_fresh_out_dir_too(tmp_path, earlier_log):
+    from types import SimpleNamespace
+
+    from policies.teacher import LOG_FIELDS, CurriculumLogger
+
+    if earlier_log:
+        (tmp_path / "log.csv").write_text(",".join(LOG_FIELDS) + "\n")
+    cb = CurriculumLogger(phase=1, out_dir=tmp_path, total=100, checkpoint_every=10**9, progress=True, t_start=0.0)
+    cb.model = SimpleNamespace(num_timesteps=0)
+    cb._on_training_start()
+    assert cb._bar is not None and cb._bar.total == 100
+    cb._on_training_end()
