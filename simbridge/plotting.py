@@ -21,6 +21,14 @@ class FlightTrace:
     title: str = ""
 
 
+def episode_colours(n: int) -> list[tuple[float, float, float, float]]:
+    """One colour per episode, far apart (blues and greens, clear of the gates' orange and the projectiles' red)."""
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    return [cmap(0.9 * k / max(1, n - 1)) for k in range(n)]
+
+
 def plot_trace(trace: FlightTrace, out: str | Path) -> Path:
     """Write a PNG with a top-down (x-y) and a side (x-z) view."""
     import matplotlib
@@ -37,10 +45,11 @@ def plot_trace(trace: FlightTrace, out: str | Path) -> Path:
         ax_top.plot([a[0], b[0]], [a[1], b[1]], color="tab:orange", lw=4, solid_capstyle="butt")
         ax_top.annotate(str(i + 1), c[:2], textcoords="offset points", xytext=(4, 6), fontsize=8)
         ax_side.plot([c[0], c[0]], [c[2] - h, c[2] + h], color="tab:orange", lw=4, solid_capstyle="butt")
-    for k, p in enumerate(trace.paths):
-        label = "flight path" if k == 0 else None
-        ax_top.plot(p[:, 0], p[:, 1], color="tab:blue", lw=1.2, alpha=0.8, label=label)
-        ax_side.plot(p[:, 0], p[:, 2], color="tab:blue", lw=1.2, alpha=0.8)
+    colours = episode_colours(len(trace.paths))
+    for k, (p, colour) in enumerate(zip(trace.paths, colours)):
+        label = f"episode {k + 1}" if len(trace.paths) > 1 else "flight path"
+        ax_top.plot(p[:, 0], p[:, 1], color=colour, lw=1.2, alpha=0.9, label=label)
+        ax_side.plot(p[:, 0], p[:, 2], color=colour, lw=1.2, alpha=0.9)
     for k, p in enumerate(trace.projectile_tracks):
         label = "projectiles" if k == 0 else None
         ax_top.plot(p[:, 0], p[:, 1], color="tab:red", lw=0.8, ls="--", alpha=0.7, label=label)

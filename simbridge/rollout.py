@@ -71,7 +71,7 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
     obs = sim.observe()[0]
     gate_times: list[float] = []
     path = [sim.physics.pos_m[0].copy()] if record else None
-    tracks: dict[int, list[np.ndarray]] = {}
+    tracks: dict[tuple[int, float], list[np.ndarray]] = {}  # keyed by projectile: (slot, launch time)
     finished: list[np.ndarray] = []
     avoided = 0
     render = getattr(sim, "render_frame", None)
@@ -90,14 +90,7 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
             gate_times.append(float(sim.t_s[0]))
         if record:
             path.append(sim.physics.pos_m[0].copy())
-            active = sim.proj.active[0]
-            pp = sim.projectile_positions()[0]
-            for k in range(active.size):
-                key = k
-                if active[k]:
-                    tracks.setdefault(key, []).append(pp[k].copy())
-                elif key in tracks:
-                    finished.append(np.array(tracks.pop(key)))
+            _record_projectiles(sim, tracks, finished)
         if term[0] or trunc[0]:
             break
     finished.extend(np.array(t) for t in tracks.values())
@@ -108,3 +101,19 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
         path=np.array(path) if record else None, projectile_tracks=finished, steps=steps,
         gate_in_view_steps=in_view,
     )
+
+
+def _record_projectiles(sim: GateDodgeSim, tracks: dict[tuple[int, float], list[np.ndarray]],
+                        finished: list[np.ndarray]) -> None:
+    """Append env 0's airborne projectiles to their tracks; a track ends when its projectile does.
+
+    A slot freed and refilled between two steps holds a new projectile (another launch time), so
+    it starts a new track instead of joining the old one.
+    """
+    active, t0 = sim.proj.active[0], sim.proj.t0[0]
+    pp = sim.projectile_positions()[0]
+    live = {(k, float(t0[k])) for k in range(active.size) if active[k]}
+    for key in [key for key in tracks if key not in live]:
+        finished.append(np.array(tracks.pop(key)))
+    for key in sorted(live):
+        tracks.setdefault(key, []).append(pp[key[0]].copy())
