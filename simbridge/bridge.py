@@ -67,6 +67,7 @@ from simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
 from simbridge.rewards import RewardConfig
 from simbridge.rollout import EpisodeResult
 from simbridge.sim import CRASH_CAUSES, PRIV_SLICE
+from simbridge.video import H264Writer, overlay
 from skywire import mavlink as mv
 from skywire.camera_stream import encode_frame
 from skywire.frames import GRAVITY_M_S2, MAG_FIELD_NED_GAUSS, pressure_hpa_from_altitude_m
@@ -108,7 +109,8 @@ class BridgeConfig(BaseModel):
     home_lat_deg: float = Field(47.397742, ge=-89.0, le=89.0, description="geodetic origin of the ENU world")
     home_lon_deg: float = Field(8.545594, ge=-180.0, le=180.0)
     home_alt_m: float = Field(488.0, ge=-500.0, le=9000.0)
-    record: str | None = Field(None, description="write onboard + chase video (.mp4) here")
+    record: str | None = Field(None, description="write onboard + chase video here (H.264 .mp4, with time, gate "
+                               "and rotor commands written on it; needs the record extra)")
     record_chase_px: tuple[int, int] = (320, 240)
     progress_file: str | None = Field(None, description="after every episode, write the sim seconds flown and the "
                                       "episodes so far here (JSON), for a progress bar in another process")
@@ -233,6 +235,8 @@ class SitlBridge:
         from simbridge.world import PyBulletWorld
 
         cfg = self.cfg
+        if cfg.record is not None:  # before any socket: a missing encoder is a start-up error
+            self._video = H264Writer(cfg.record, self.world.ctrl_hz)
         if cfg.cpus is not None:
             from skywire.affinity import pin_cpus
 
@@ -259,7 +263,7 @@ class SitlBridge:
                     pass
         self._sock = self._cam = self._listen = self._listen_cam = None
         if self._video is not None:
-            self._video.release()
+            self._video.close()
             self._video = None
         if self._sim is not None:
             self._sim.close()
@@ -482,7 +486,7 @@ class SitlBridge:
                 steps += 1
                 in_view += int(sim.current_gate_in_view()[0])
                 if self._cam is not None or self._video_wanted():
-                    self._camera_tick(t_usec)
+                    self._camera_tick(t_usec, u if armed and have_cmd else None)
                 priv = obs[PRIV_SLICE]
                 sample = self._pk_priv(t_usec, priv.tolist(), int(sim.gate_idx[0]))
             sample += self._sample_bytes(t_usec)
@@ -576,7 +580,7 @@ class SitlBridge:
     def _video_wanted(self) -> bool:
         return self.cfg.record is not None
 
-    def _camera_tick(self, t_usec: int) -> None:
+    def _camera_tick(self, t_usec: int, command: np.ndarray | None) -> None:
         sim = self._sim
         rgb = sim.bullet.render(sim.world)  # the stream needs pixels only, not labels
         if self._cam is not None:
@@ -586,24 +590,21 @@ class SitlBridge:
             except OSError as exc:
                 raise CompanionLost(f"camera stream blocked or closed ({exc})") from None
             self.stats.camera_frames += 1
-        if self.cfg.record is not None:
-            self._record(rgb)
+        if self._video is not None:
+            self._record(rgb, command)
 
-    def _record(self, onboard: np.ndarray) -> None:
+    def _record(self, onboard: np.ndarray, command: np.ndarray | None) -> None:
+        """One video frame: the onboard camera beside a chase view, time, gate and rotor commands written on it."""
         import cv2
 
+        sim = self._sim
         w, h = self.cfg.record_chase_px
-        chase = self._sim.render_chase(w, h)
+        chase = sim.render_chase(w, h)
         side = cv2.resize(onboard, (int(round(onboard.shape[1] * h / onboard.shape[0])), h),
                           interpolation=cv2.INTER_NEAREST)
-        img = np.ascontiguousarray(np.concatenate([side, chase], axis=1)[:, :, ::-1])
-        if self._video is None:
-            Path(self.cfg.record).parent.mkdir(parents=True, exist_ok=True)
-            self._video = cv2.VideoWriter(self.cfg.record, cv2.VideoWriter_fourcc(*"mp4v"), self.world.ctrl_hz,
-                                          (img.shape[1], img.shape[0]))
-            if not self._video.isOpened():
-                raise OSError(f"cannot write video {self.cfg.record}")
-        self._video.write(img)
+        cmd = "disarmed" if command is None else "u " + " ".join(f"{c:.2f}" for c in command)
+        lines = [f"t {float(sim.t_s[0]):5.2f} s", f"gate {int(sim.gate_idx[0]) + 1}/{self.world.course.n_gates}", cmd]
+        self._video.write(overlay(np.concatenate([side, chase], axis=1), lines))
 
     # --- results ---------------------------------------------------------------------------------------------
     def result(self) -> dict[str, Any]:

@@ -27,7 +27,7 @@ def _echo_result(res: dict, as_json: bool) -> None:
 
 # The optional extras, by the top-level module that needs them (pyproject.toml's optional-dependencies).
 _EXTRA_OF_MODULE = {"pybullet": "sim", "gymnasium": "sim", "matplotlib": "sim", "torch": "train",
-                    "stable_baselines3": "train", "onnx": "train"}
+                    "stable_baselines3": "train", "onnx": "train", "av": "record"}
 
 
 def _missing_extra(ctx: click.Context, exc: ModuleNotFoundError) -> click.ClickException | None:

@@ -260,6 +260,9 @@ def test_camera_stream_and_recording(tmp_path, teacher_zoo):
     cap = cv2.VideoCapture(str(video))
     ok, img = cap.read()
     assert ok and img.shape[0] == 240 and img.shape[1] == 160 * 2 + 320
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == br["ticks"]
+    fourcc = int(cap.get(cv2.CAP_PROP_FOURCC))
+    assert fourcc.to_bytes(4, "little").decode().lower() in ("avc1", "h264")  # what browsers play
 
 
 def test_tlog_replays_through_the_same_decode_path(tmp_path, teacher_zoo):

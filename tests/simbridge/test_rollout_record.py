@@ -28,3 +28,28 @@ def test_each_episode_gets_its_own_colour():
     colours = episode_colours(5)
     assert len(set(colours)) == 5
     assert len(episode_colours(1)) == 1
+
+
+def test_overlay_writes_text_on_a_dark_band_and_leaves_the_rest():
+    from simbridge.video import overlay
+
+    img = np.full((120, 200, 3), 128, np.uint8)
+    out = overlay(img, ["t 1.00 s", "gate 2/5"])
+    band = out[:30, :60]
+    assert band.max() == 255 and np.median(band) < 60  # white text on a darkened band
+    assert np.array_equal(out[40:], img[40:]) and np.array_equal(img, np.full_like(img, 128))  # input untouched
+
+
+def test_h264_writer_pads_odd_sizes_and_writes_every_frame(tmp_path):
+    import cv2
+
+    from simbridge.video import H264Writer
+
+    w = H264Writer(tmp_path / "v.mp4", fps=24)
+    for i in range(7):
+        w.write(np.full((45, 63, 3), 30 * i, np.uint8))
+    w.close()
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 7
+    ok, frame = cap.read()
+    assert ok and frame.shape == (46, 64, 3)
