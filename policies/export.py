@@ -57,7 +57,7 @@ from torch import nn
 
 from policies.cards import put_export
 from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
-from skywire.contract import HISTORY_STEPS, IMAGE_HW
+from skywire.contract import HISTORY_STEPS, IMAGE_HW, INPUT_MEANINGS
 from skywire.models import (
     INT8_ARTIFACTS,
     IO_NAMES,
@@ -173,6 +173,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                               input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
                               dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
         model = onnx.load(str(onnx_path))
+        _write_meanings(model, in_names, onnx_path)
         try:
             onnx.checker.check_model(model, full_check=True)
         except onnx.checker.ValidationError as exc:
@@ -196,7 +197,8 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
         "onnx_sha256": _sha256(onnx_path),
         "opset": ONNX_OPSET,
         "exporter": f"torch.onnx (TorchScript) {torch.__version__}",
-        "inputs": [{"name": n, "shape": ["batch"] + list(input_shapes[n]), "dtype": "float32"} for n in in_names],
+        "inputs": [{"name": n, "shape": ["batch"] + list(input_shapes[n]), "dtype": "float32",
+                    "meaning": INPUT_MEANINGS.get(n, "")} for n in in_names],
         "outputs": [{"name": n, "shape": out_shapes[n], "dtype": "float32"} for n in out_names],
         "dynamic_axes": "axis 0 (batch) of every input and output",
         "checker": "onnx.checker.check_model(full_check=True) passed",
@@ -208,6 +210,17 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
     } | dict(extra_entry or {})
     log.info("exported %s: opset %d, max abs diff %.2e", final_path, ONNX_OPSET, max_diff)
     return _record_graph(entry, out_dir / name, "torch vs onnxruntime", final_path)
+
+
+def _write_meanings(model: Any, in_names: tuple[str, ...], path: Path) -> None:
+    """Write each input's fields, units and normalisation into the graph's metadata (``input.<name>``)."""
+    import onnx
+
+    for n in in_names:
+        if n in INPUT_MEANINGS:
+            onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
+                                                f"input.{n}": INPUT_MEANINGS[n]})
+    onnx.save(model, str(path))
 
 
 def _session(path: Path) -> Any:

@@ -1,0 +1,18 @@
+"""An exported graph says what it reads: each input's fields, units and normalisation in its ONNX metadata."""
+
+import onnx
+
+from policies.export import export_model
+from skywire.contract import INPUT_MEANINGS, PRIV_FIELDS, STATE_FIELDS
+
+
+def test_exported_graph_names_its_inputs_fields(teacher_zoo, tmp_path):
+    entry = export_model("teacher", teacher_zoo / "teacher.pt", tmp_path)
+    props = {p.key: p.value for p in onnx.load(str(tmp_path / "teacher.onnx")).metadata_props}
+    assert props["input.state"] == INPUT_MEANINGS["state"] and props["input.privileged"] == INPUT_MEANINGS["privileged"]
+    assert all(f in props["input.state"] for f in STATE_FIELDS) and all(f in props["input.privileged"] for f in PRIV_FIELDS)
+    assert [i["meaning"] for i in entry["inputs"]] == [INPUT_MEANINGS["state"], INPUT_MEANINGS["privileged"]]
+
+
+def test_the_contract_lists_every_value_once():
+    assert len(STATE_FIELDS) == len(set(STATE_FIELDS)) == 13 and len(PRIV_FIELDS) == len(set(PRIV_FIELDS)) == 20
