@@ -207,7 +207,7 @@ class Detector(nn.Module):
 
 class EmbeddingHeads(nn.Module):
     """A detector's embedding heads seen as a detector of their own (``classes``, ``n_classes``,
-    ``strides`` and ``heads``): what :func:`policies.detector_train.detections` reads to score the boxes
+    ``strides`` and ``heads``): what :func:`policies.detector_metrics.detections` reads to score the boxes
     the embedding's geometry is made of. The same as the detector itself where it has no branch."""
 
     def __init__(self, det: Detector) -> None:

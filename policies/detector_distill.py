@@ -31,14 +31,9 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
 
 from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
-from policies.detector_train import (
-    evaluate_map,
-    fit_on_frames,
-    load_frames,
-    relabel_visible,
-    split_frames,
-    to_tensor,
-)
+from policies.detector_data import load_frames, relabel_visible, split_frames, to_tensor
+from policies.detector_metrics import evaluate_map
+from policies.detector_train import fit_on_frames
 
 SLOTS = ("gate_current", "gate_next", "projectile_1", "projectile_2")  # the geometry's (conf, cx, cy, w, h) slots
 

@@ -71,7 +71,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     Frames: the held-out split of ``data_dir`` that its training used (the checkpoint's
     ``val_fraction`` and ``seed``), or with ``all_frames`` every frame (for frames rendered with
     another seed, which the detector never saw), labelled as the detector was trained (``labels``:
-    by course progress, or in view order, :func:`policies.detector_train.relabel_visible`).
+    by course progress, or in view order, :func:`policies.detector_data.relabel_visible`).
     ``map50``: the gates as the detector names them; for the "visual" design every confident gate
     ranked by height (current, next, other), and ``map50_embedding_rule`` ranks only the three most
     confident, as the embedding's geometry does (:func:`policies.detector.geometry`); a "ranked"
@@ -79,13 +79,13 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     ``map50_embedding_rule`` scores the branch's boxes, the ones its embedding is made of.
     ``diagnostics``: the share of each gate class's boxes that some confident gate box finds whatever
     its name (found but misnamed vs missed), the same by box size (``found_by_side_px``:
-    :func:`policies.detector_train.found_by_side`), the gates' AP at IoU 0.3 (``map30``: how much of
+    :func:`policies.detector_metrics.found_by_side`), the gates' AP at IoU 0.3 (``map30``: how much of
     the AP@0.5 is lost to loose boxes), the AP@0.5 with the boxes refined (``map50_refined``:
-    suppression by centres, then weighted fusion, :func:`policies.detector_train.detections`), and the
+    suppression by centres, then weighted fusion, :func:`policies.detector_metrics.detections`), and the
     frames whose labels the view can not tell (a next gate, no current one:
-    :func:`policies.detector_train.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
+    :func:`policies.detector_metrics.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
     four views of each frame refined together (mirrored and shifted by half a stride-8 cell:
-    :func:`policies.detector_train.view_cells`). Latency: one 160×120 frame, batch 1, 1 thread, ``n``
+    :func:`policies.detector_metrics.view_cells`). Latency: one 160×120 frame, batch 1, 1 thread, ``n``
     calls after a warm-up: the torch module (decode and geometry included), ``torch_tta``: the four
     views' boxes, suppressed and fused (``detections(tta=True)``), and, when the zoo has it,
     ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
@@ -95,21 +95,17 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     from companion.runtime import default_zoo
     from companion.telemetry import call_latency_ms
     from policies.detector import GATE_CANDIDATES, EmbeddingHeads
-    from policies.detector_train import (
-        GATE_LABELS,
-        DetectorTrainConfig,
+    from policies.detector_data import GATE_LABELS, load_frames, relabel_visible, split_frames, to_tensor
+    from policies.detector_metrics import (
         average_precision,
         detections,
         evaluate_map,
         found_at_edge,
         found_by_any_gate,
         found_by_side,
-        load_frames,
         next_without_current,
-        relabel_visible,
-        split_frames,
-        to_tensor,
     )
+    from policies.detector_train import DetectorTrainConfig
     from policies.networks import build_exportable
 
     z = Path(zoo) if zoo else default_zoo()

@@ -10,7 +10,8 @@ def test_exported_graph_names_its_inputs_fields(teacher_zoo, tmp_path):
     entry = export_model("teacher", teacher_zoo / "teacher.pt", tmp_path)
     props = {p.key: p.value for p in onnx.load(str(tmp_path / "teacher.onnx")).metadata_props}
     assert props["input.state"] == INPUT_MEANINGS["state"] and props["input.privileged"] == INPUT_MEANINGS["privileged"]
-    assert all(f in props["input.state"] for f in STATE_FIELDS) and all(f in props["input.privileged"] for f in PRIV_FIELDS)
+    assert all(f in props["input.state"] for f in STATE_FIELDS)
+    assert all(f in props["input.privileged"] for f in PRIV_FIELDS)
     assert [i["meaning"] for i in entry["inputs"]] == [INPUT_MEANINGS["state"], INPUT_MEANINGS["privileged"]]
 
 

@@ -5,7 +5,7 @@ import pytest
 
 from companion.runtime import default_zoo, image_tensor, load_model
 from policies.detector import GEOMETRY_DIM
-from policies.detector_train import _iou
+from policies.detector_metrics import _iou
 from policies.evaluate import EvalConfig, evaluate, layout_course
 from simbridge.config import WorldConfig
 from simbridge.rewards import RewardConfig
@@ -185,7 +185,9 @@ def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
     # never saw, its boxes refined as bench detector's map50_refined; labels in view order, as it learned.
     import torch
 
-    from policies.detector_train import MIN_CONF, detections, relabel_visible
+    from policies.detector import MIN_CONF
+    from policies.detector_data import relabel_visible
+    from policies.detector_metrics import detections
     from policies.networks import build_exportable
     from simbridge.camera import CLASS_NAMES
 
