@@ -234,6 +234,14 @@ def _write_log(path: Path, entries: dict[str, Any], recipe: Recipe) -> None:
                     + "\n")
 
 
+def _shown(path: Path, cwd: Path) -> str:
+    """``path`` as the record names it: relative to the folder the recipe runs in, when it lies there."""
+    try:
+        return path.resolve().relative_to(cwd.resolve()).as_posix()
+    except ValueError:
+        return path.as_posix()
+
+
 def _ship(recipe: Recipe, step: Step, cwd: Path) -> None:
     """Copy the step's shipped files into the zoo; fold its reports into the records."""
     from policies.cards import load_record, save_record
@@ -247,7 +255,7 @@ def _ship(recipe: Recipe, step: Step, cwd: Path) -> None:
     for model in sorted(models):
         record = load_record(zoo, model)
         if f"{model}.pt" in step.ships:
-            record["made_by"] = {"recipe": recipe.path.as_posix(), "step": step.name}
+            record["made_by"] = {"recipe": _shown(recipe.path, cwd), "step": step.name}
         training = record.setdefault("training", {})
         reports = training.setdefault("reports", {})
         for label, file in step.reports.get(model, {}).items():

@@ -94,7 +94,8 @@ def test_a_graph_is_recorded_on_its_models_card(graph, model):
 
 def test_a_record_renders_to_its_card_and_the_check_finds_a_card_edited_by_hand(tmp_path):
     entry = {"name": "ddm-head", "file": "ddm-head.onnx", "onnx_sha256": "ab" * 32, "opset": 17, "exporter": "x",
-             "inputs": [{"name": "state", "shape": ["batch", 13]}], "outputs": [{"name": "action", "shape": ["batch", 4]}],
+             "inputs": [{"name": "state", "shape": ["batch", 13]}],
+             "outputs": [{"name": "action", "shape": ["batch", 4]}],
              "checker": "passed", "clipping": "not in the graph",
              "parity": {"max_abs_diff": 1.5e-7, "tolerance": 1e-5, "batches": [1, 256], "inputs": "random, seed 0"}}
     put_export(tmp_path, entry)  # a new record: export alone
