@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -167,20 +168,15 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     embedded by the source's detector (``skydodge dataset reembed`` of one set of stored frames): the
     source reads these and the new model learns its outputs from the embedding of ``data_paths``.
     """
+    if init is not None and init_encoder is not None:
+        raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
+    if source_data and distill_from is None:
+        raise ValueError("source data are what a distillation's source reads: give distill_from too")
     init_blob = load_checkpoint(init) if init is not None else None
     if init_blob is not None:
         cfg = _config_of_init(cfg, init, init_blob)
     source = load_checkpoint(distill_from) if distill_from is not None else None
-    head_net = teacher.head if teacher is not None else None
-    if source is not None:
-        if source["kind"] != cfg.kind:
-            raise ValueError(f"cannot distil a {cfg.kind} from {distill_from}, a {source['kind']}")
-        if cfg.kind == "ddm":
-            src_head = build_exportable("ddm-head", source)
-            if head_net is not None and not same_weights(head_net.state_dict(), src_head.state_dict()):
-                raise ValueError(f"the teacher's head is not the one {distill_from} flies: distil through its own "
-                                 "(leave the teacher out)")
-            head_net = src_head
+    head_net = _head_to_train_through(cfg, teacher, source, distill_from)
     if init_blob is not None and source is None and head_net is not None:
         check_same_head(init_blob, head_net, init)
     use_head = cfg.kind == "ddm" and cfg.action_weight > 0
@@ -189,8 +185,6 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)
     data = load_policy_data(data_paths)
-    if source_data and source is None:
-        raise ValueError("source data are what a distillation's source reads: give distill_from too")
     # A fine-tune reads the embedding its start was trained on: data and model must share the detector
     # (and so must a distillation's source, unless it reads its own embedding of the steps, source_data).
     detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
@@ -198,50 +192,96 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                               **({str(distill_from): source.get("detector")}
                                  if source is not None and not source_data else {})})
     feats = torch.from_numpy(features(data))
-    if source is None:
-        target = torch.from_numpy(data[cfg.target].astype(np.float32))
-    else:
-        source_feats = torch.from_numpy(features(aligned_source_data(data, source_data, source))) \
-            if source_data else feats
-        target = distilled_targets(source, source_feats, data["episode"])
+    target = _targets(cfg, data, feats, source, source_data)
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))
     rng = np.random.default_rng(cfg.seed)
-    episodes = np.unique(data["episode"])
-    val_eps = rng.choice(episodes, int(len(episodes) * cfg.val_fraction), replace=False) if cfg.val_fraction else []
-    is_val = np.isin(data["episode"], val_eps)
-    tr, va = np.flatnonzero(~is_val), np.flatnonzero(is_val)
+    tr, va = _split_by_episode(data["episode"], cfg.val_fraction, rng)
     model = HistoryModel(cfg.model_arch, cfg.out_dim, cfg.history, feats.shape[1] - 13, cfg.readout, cfg.layers)
-    if init is not None and init_encoder is not None:
-        raise ValueError("give init (a whole model) or init_encoder (its encoder only), not both")
+    init_blocks = _start_model(model, cfg, init_blob, init_encoder, source)
+    head = _frozen(head_net) if use_head else None
+    losses_of = _loss_fn(model, feats, hist_idx, target, head)
+    history, wall_s = _fit(model, losses_of, tr, va, cfg, rng, progress, with_action=head is not None)
+    result = {"kind": cfg.kind, "samples": len(tr), "val_samples": len(va), "epochs": cfg.epochs,
+              "wall_s": wall_s, "final": history[-1], "history": history,
+              "data": [str(p) for p in data_paths]}
+    if init_encoder is not None:
+        result["init_encoder"] = str(init_encoder)
+    if distill_from is not None:
+        result["distilled_from"] = str(distill_from)
+        if source_data:
+            result["source_data"] = [str(p) for p in source_data]
+        if init_blocks is not None:
+            result["init_blocks"] = init_blocks
+    _save_history_model(out_path, model, cfg, result, detector, head_net)
+    return result
+
+
+def _head_to_train_through(cfg: StudentTrainConfig, teacher: TeacherPolicy | None, source: dict[str, Any] | None,
+                           distill_from: str | Path | None) -> torch.nn.Module | None:
+    """The policy head a DDM learns through: the teacher's, or a distillation source's own (which must agree)."""
+    head_net = teacher.head if teacher is not None else None
+    if source is None:
+        return head_net
+    if source["kind"] != cfg.kind:
+        raise ValueError(f"cannot distil a {cfg.kind} from {distill_from}, a {source['kind']}")
+    if cfg.kind != "ddm":
+        return head_net
+    src_head = build_exportable("ddm-head", source)
+    if head_net is not None and not same_weights(head_net.state_dict(), src_head.state_dict()):
+        raise ValueError(f"the teacher's head is not the one {distill_from} flies: distil through its own "
+                         "(leave the teacher out)")
+    return src_head
+
+
+def _targets(cfg: StudentTrainConfig, data: dict[str, np.ndarray], feats: torch.Tensor,
+             source: dict[str, Any] | None, source_data: list[str | Path] | None) -> torch.Tensor:
+    """What the model learns per step: the teacher's label, or a distillation source's output."""
+    if source is None:
+        return torch.from_numpy(data[cfg.target].astype(np.float32))
+    source_feats = torch.from_numpy(features(aligned_source_data(data, source_data, source))) \
+        if source_data else feats
+    return distilled_targets(source, source_feats, data["episode"])
+
+
+def _split_by_episode(episode: np.ndarray, val_fraction: float,
+                      rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Training and validation step indices; whole episodes are held out."""
+    episodes = np.unique(episode)
+    val_eps = rng.choice(episodes, int(len(episodes) * val_fraction), replace=False) if val_fraction else []
+    is_val = np.isin(episode, val_eps)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _start_model(model: HistoryModel, cfg: StudentTrainConfig, init_blob: dict[str, Any] | None,
+                 init_encoder: str | Path | None, source: dict[str, Any] | None) -> list[int] | None:
+    """Load the starting weights (a whole model, an encoder, or a source's blocks); returns the blocks copied."""
     if init_blob is not None:
         model.load_state_dict(extend_positions(init_blob["state_dict"], cfg.history))
     if init_encoder is not None:
         load_encoder(model, init_encoder)
-    init_blocks = None
-    if source is not None and cfg.distill_init == "blocks":
-        if init_blob is not None or init_encoder is not None:
-            raise ValueError("distill_init=blocks starts from the source: give no init or init_encoder")
-        init_blocks = start_from_blocks(model, source)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    step = max(1, round(cfg.epochs * cfg.lr_step_fraction))
-    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.5)
-    n_batches = -(-len(tr) // cfg.batch_size)
-    bar = None
-    if progress:
-        from tqdm import tqdm
+    if source is None or cfg.distill_init != "blocks":
+        return None
+    if init_blob is not None or init_encoder is not None:
+        raise ValueError("distill_init=blocks starts from the source: give no init or init_encoder")
+    return start_from_blocks(model, source)
 
-        bar = tqdm(total=cfg.epochs * n_batches, desc=cfg.kind, unit="batch", dynamic_ncols=True)
-    t0, history = time.time(), []
 
+def _frozen(head: torch.nn.Module) -> torch.nn.Module:
+    head = head.eval()
+    for p in head.parameters():
+        p.requires_grad_(False)
+    return head
+
+
+LossFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor | None]]
+
+
+def _loss_fn(model: HistoryModel, feats: torch.Tensor, hist_idx: torch.Tensor, target: torch.Tensor,
+             head: torch.nn.Module | None) -> LossFn:
+    """Per-sample target MSE and (a DDM through its head) action-space MSE of some rows."""
     states = feats[:, :13]
-    head = None
-    if use_head:
-        head = head_net.eval()
-        for p in head.parameters():
-            p.requires_grad_(False)
 
     def losses_of(rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """Per-sample target MSE and (DDM with head) action-space MSE."""
         pred = model(feats[hist_idx[rows]])
         lt = ((pred - target[rows]) ** 2).mean(dim=1)
         if head is None:
@@ -252,15 +292,32 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
             a_ref = head(s_t, target[rows]).clamp(-1.0, 1.0)
         return lt, ((a_hat - a_ref) ** 2).mean(dim=1)
 
-    def mse(rows: np.ndarray) -> dict[str, float]:
-        model.eval()
-        with torch.inference_mode():
-            parts = [losses_of(torch.from_numpy(rows[s:s + 4096])) for s in range(0, len(rows), 4096)]
-        out = {"val_mse": float(torch.cat([t for t, _ in parts]).mean())}
-        if head is not None:
-            out["val_action_mse"] = float(torch.cat([a for _, a in parts]).mean())
-        return out
+    return losses_of
 
+
+def _validation(model: HistoryModel, losses_of: LossFn, rows: np.ndarray, with_action: bool) -> dict[str, float]:
+    model.eval()
+    with torch.inference_mode():
+        parts = [losses_of(torch.from_numpy(rows[s:s + 4096])) for s in range(0, len(rows), 4096)]
+    out = {"val_mse": float(torch.cat([t for t, _ in parts]).mean())}
+    if with_action:
+        out["val_action_mse"] = float(torch.cat([a for _, a in parts]).mean())
+    return out
+
+
+def _fit(model: HistoryModel, losses_of: LossFn, tr: np.ndarray, va: np.ndarray, cfg: StudentTrainConfig,
+         rng: np.random.Generator, progress: bool, with_action: bool) -> tuple[list[dict[str, Any]], float]:
+    """AdamW with the learning rate halved every ``lr_step_fraction`` of the epochs; returns (history, wall s)."""
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    step = max(1, round(cfg.epochs * cfg.lr_step_fraction))
+    sched = torch.optim.lr_scheduler.StepLR(opt, step_size=step, gamma=0.5)
+    n_batches = -(-len(tr) // cfg.batch_size)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.epochs * n_batches, desc=cfg.kind, unit="batch", dynamic_ncols=True)
+    t0, history = time.time(), []
     for epoch in range(cfg.epochs):
         model.train()
         order = torch.from_numpy(rng.permutation(tr))
@@ -277,22 +334,18 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                 bar.update(1)
                 bar.set_postfix(epoch=epoch + 1, mse=f"{np.mean(losses[-50:]):.4f}")
         sched.step()
-        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)),
-                        **(mse(va) if len(va) else {"val_mse": None}), "lr": opt.param_groups[0]["lr"]})
+        val = _validation(model, losses_of, va, with_action) if len(va) else {"val_mse": None}
+        history.append({"epoch": epoch + 1, "train_loss": float(np.mean(losses)), **val,
+                        "lr": opt.param_groups[0]["lr"]})
         log.info("%s epoch %d: %s", cfg.kind, epoch + 1, history[-1])
     if bar is not None:
         bar.close()
-    result = {"kind": cfg.kind, "samples": len(tr), "val_samples": len(va), "epochs": cfg.epochs,
-              "wall_s": round(time.time() - t0, 1), "final": history[-1], "history": history,
-              "data": [str(p) for p in data_paths]}
-    if init_encoder is not None:
-        result["init_encoder"] = str(init_encoder)
-    if distill_from is not None:
-        result["distilled_from"] = str(distill_from)
-        if source_data:
-            result["source_data"] = [str(p) for p in source_data]
-        if init_blocks is not None:
-            result["init_blocks"] = init_blocks
+    return history, round(time.time() - t0, 1)
+
+
+def _save_history_model(out_path: str | Path, model: HistoryModel, cfg: StudentTrainConfig, result: dict[str, Any],
+                        detector: str | None, head_net: torch.nn.Module | None) -> None:
+    """Write the checkpoint (.pt) and its report (.json beside it)."""
     meta = {k: v for k, v in result.items() if k != "history"}
     blob = {"kind": cfg.kind, "state_dict": model.state_dict(),
             "model": model.spec(),
@@ -304,7 +357,6 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
         blob["head_state_dict"] = head_net.state_dict()
     torch.save(blob, out_path)
     Path(out_path).with_suffix(".json").write_text(json.dumps(result, indent=2))
-    return result
 
 
 def start_from_blocks(model: HistoryModel, source: dict[str, Any]) -> list[int]:
