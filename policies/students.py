@@ -187,10 +187,14 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
     data = load_policy_data(data_paths)
     # A fine-tune reads the embedding its start was trained on: data and model must share the detector
     # (and so must a distillation's source, unless it reads its own embedding of the steps, source_data).
+    # Across detectors, the start may also be the source itself, learning the data's embedding from there.
+    across = source is not None and bool(source_data)
+    init_reads_source = across and init_blob is not None and init_blob.get("detector") == source.get("detector")
     detector = same_detector({"the data": str(data["detector"]) if "detector" in data else None,
-                              **({str(init): init_blob.get("detector")} if init_blob is not None else {}),
-                              **({str(distill_from): source.get("detector")}
-                                 if source is not None and not source_data else {})})
+                              **({str(init): init_blob.get("detector")}
+                                 if init_blob is not None and not init_reads_source else {}),
+                              **({str(distill_from): source.get("detector")} if source is not None and not across
+                                 else {})})
     feats = torch.from_numpy(features(data))
     target = _targets(cfg, data, feats, source, source_data)
     hist_idx = torch.from_numpy(history_indices(data["episode"], cfg.history))

@@ -250,3 +250,11 @@ def test_a_ddm_distilled_across_detectors_learns_the_sources_outputs_on_the_sour
     with pytest.raises(ValueError, match="give distill_from"):
         train_history_model([tmp_path / "b.npz"], tmp_path / "x.pt", cfg, progress=False, teacher=teacher,
                             source_data=[tmp_path / "a.npz"])
+    # The start may be the source itself (it reads the source's embedding): a fine-tune onto B from A's model.
+    ft = StudentTrainConfig(kind="ddm", history=4, epochs=1, batch_size=32, lr=2e-3)
+    res = train_history_model([tmp_path / "b.npz"], tmp_path / "y.pt", ft, progress=False, init=tmp_path / "src.pt",
+                              distill_from=tmp_path / "src.pt", source_data=[tmp_path / "a.npz"])
+    assert res["detector"] == "det-b"
+    with pytest.raises(ValueError, match="det-"):  # without the source's own embedding, A's start is refused on B
+        train_history_model([tmp_path / "b.npz"], tmp_path / "y.pt", ft, progress=False, init=tmp_path / "src.pt",
+                            teacher=teacher)
