@@ -47,7 +47,7 @@ train-vision: setup
 	$(BIN)/skydodge train --recipe recipes/vision.yaml $(RECIPE_ARGS)
 
 zoo-eval: setup
-	$(PY) -m tools.cards policies/zoo --eval
+	$(PY) -m skydodge.tools.cards policies/zoo --eval
 
 cards: setup
-	$(PY) -m tools.cards policies/zoo
+	$(PY) -m skydodge.tools.cards policies/zoo

@@ -2,17 +2,17 @@
 
 Per HIL_SENSOR sample the companion answers with one HIL_ACTUATOR_CONTROLS carrying the sample's
 ``time_usec`` (the bridge's lockstep waits for exactly that): at a control tick it decodes the
-state (:mod:`companion.state`), takes the SITL-only privileged vector only for a runtime that
+state (:mod:`skydodge.companion.state`), takes the SITL-only privileged vector only for a runtime that
 declares ``privileged = True``, a camera frame only for one that declares ``needs_camera``, runs
 the policy and converts the action to rotor commands ``u = hover + a · (1 - hover)``; between
 ticks it holds the last command (zero-order hold). A SKYDODGE_EPISODE resets the policy's history.
-Anything it cannot trust goes to :class:`~companion.failsafe.Failsafe`.
+Anything it cannot trust goes to :class:`~skydodge.companion.failsafe.Failsafe`.
 
 Timing: ``tick_ms`` is a tick's compute (state decode, perception, policy, command); the time spent
 waiting for the tick's camera frame to arrive is I/O and reported apart as ``frame_wait_ms`` (in
 lockstep SITL it is the bridge rendering and sending the frame; on a drone, the camera driver's latency).
 Python's garbage collector runs right after a command goes out, not inside a tick
-(:mod:`companion.gcpause`, ``gc_between_ticks``).
+(:mod:`skydodge.companion.gcpause`, ``gc_between_ticks``).
 
 Warm-up (``warm_before_tick``): right after answering the sample before a tick, the companion
 runs the policy once more on its last inputs and drops the result. A tick's inference is slower
@@ -43,14 +43,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from companion.config import CompanionConfig
-from companion.failsafe import Failsafe
-from companion.gcpause import GcBetweenTicks
-from companion.link import Link, LinkClosed
-from companion.state import Episode, Sample, StateDecoder
-from companion.telemetry import TickTimer, rss_mb
-from skywire import mavlink as mv
+from skydodge.companion.config import CompanionConfig
+from skydodge.companion.failsafe import Failsafe
+from skydodge.companion.gcpause import GcBetweenTicks
+from skydodge.companion.link import Link, LinkClosed
+from skydodge.companion.state import Episode, Sample, StateDecoder
+from skydodge.companion.telemetry import TickTimer, rss_mb
+from skydodge.skywire import mavlink as mv
 
 log = logging.getLogger(__name__)
 
@@ -109,12 +108,12 @@ class Companion:
     def open(self) -> Companion:
         cfg = self.cfg
         if cfg.cpus is not None:  # first: the inference runtimes' threads inherit the pinning
-            from skywire.affinity import pin_cpus
+            from skydodge.skywire.affinity import pin_cpus
 
             self.cpus = pin_cpus(cfg.cpus)
             log.info("companion pinned to CPU cores %s", list(self.cpus))
         if self.policy is None:  # load before connecting: the bridge's timeout starts at the first sample
-            from companion.runtime import make_policy
+            from skydodge.companion.runtime import make_policy
 
             self.policy = make_policy(cfg.policy, cfg.runtime, Path(cfg.zoo) if cfg.zoo else None, cfg.threads)
         if getattr(self.policy, "needs_camera", False) and not cfg.camera:
@@ -123,7 +122,7 @@ class Companion:
             self.link = Link(cfg.connect, cfg.system_id, cfg.component_id, self.key, cfg.tlog,
                              cfg.connect_timeout_s).open()
         if cfg.camera:
-            from companion.camera import open_camera
+            from skydodge.companion.camera import open_camera
 
             self.camera = open_camera(cfg.camera, cfg.connect_timeout_s)
         log.info("companion: policy %s (%s), link %s%s", cfg.policy, cfg.runtime, cfg.connect,

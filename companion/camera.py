@@ -2,7 +2,7 @@
 
 ``open_camera(spec)``:
 
-- ``sim:tcp:HOST:PORT`` — the bridge's camera stream (:mod:`skywire.camera_stream`), frames
+- ``sim:tcp:HOST:PORT`` — the bridge's camera stream (:mod:`skydodge.skywire.camera_stream`), frames
   stamped in simulation time;
 - ``0``, ``1`` … — an OpenCV device index;
 - anything else — a file or URL handed to ``cv2.VideoCapture`` (``rtsp://…``, ``video.mp4``).
@@ -23,8 +23,7 @@ from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
-
-from skywire.camera_stream import FrameReader
+from skydodge.skywire.camera_stream import FrameReader
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """The failsafe: what the companion commands when it must not trust its inputs, and the log of why.
 
-Triggers (checked by the loop, :mod:`companion.app`): no IMU sample for longer than
+Triggers (checked by the loop, :mod:`skydodge.companion.app`): no IMU sample for longer than
 ``imu_timeout_s``; a control tick whose attitude/velocity estimate is missing or stale; a vision
 policy's tick without a camera frame; a privileged policy's tick without the privileged vector; a
 policy output that is not finite. The safe command is either ``cut`` (disarmed: every rotor off)

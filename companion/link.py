@@ -4,13 +4,13 @@
 pymavlink connection string: ``tcp:HOST:PORT`` (the SITL bridge), ``udpin:0.0.0.0:14540``,
 ``/dev/ttyACM0`` (serial, ``baud`` option), or a recorded ``.tlog`` file (read by mavutil's log
 reader). On live links the link reads whatever has arrived in one ``recv``; frames are found and
-checked by :class:`skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or
+checked by :class:`skydodge.skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or
 a bad CRC (pymavlink's robust parser drops a whole claimed frame length at a time and, on a stream
 that repeats, can stay out of step for good) and, with a signing key, rejects unsigned, badly
 signed and replayed frames (counted). The 240 Hz messages (HIL_SENSOR, HIL_STATE_QUATERNION) are
 decoded by the same parser into light objects with pymavlink's field names and ``get_type()``
 (the tests check both decoders agree); every other message goes through pymavlink's own
-``MAVLink.decode``. Outgoing frames are packed (and signed) by :class:`skywire.mavlink.Encoder`.
+``MAVLink.decode``. Outgoing frames are packed (and signed) by :class:`skydodge.skywire.mavlink.Encoder`.
 
 The ``.tlog`` is pymavlink's format (what MAVProxy writes and ``mavlogdump.py`` reads): each
 message as an 8-byte big-endian UNIX time in µs followed by the raw frame, both directions.
@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from skywire import mavlink as mv
+from skydodge.skywire import mavlink as mv
 
 log = logging.getLogger(__name__)
 
@@ -226,7 +226,7 @@ FAST_TYPES = frozenset({"HIL_SENSOR", "HIL_STATE_QUATERNION", "HIGHRES_IMU"})
 
 
 class FastMessage:
-    """A checked frame decoded by :class:`skywire.mavlink.FrameParser`, with pymavlink's field names."""
+    """A checked frame decoded by :class:`skydodge.skywire.mavlink.FrameParser`, with pymavlink's field names."""
 
     def __init__(self, frame: mv.Frame) -> None:
         self.__dict__.update(mv.FrameParser.decode(frame))

@@ -7,9 +7,9 @@ The shipped runtimes also have ``warm()``: the last tick's inference again, resu
 the companion runs just before a tick so that the tick finds the weights in the CPU caches.
 
 Backends: ``"onnx"`` imports only onnxruntime (no torch, no policies package) and is what a drone
-runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skywire.models.INT8_ARTIFACTS`
+runs; ``"onnx-int8"`` is the same with the int8-weight graphs of :data:`skydodge.skywire.models.INT8_ARTIFACTS`
 (the DDM: a shorter tick); ``"torch"`` loads the ``.pt`` state dicts into torch modules. This package
-provides only the onnx backends; ``torch`` comes from :mod:`policies.torch_runtime` through the
+provides only the onnx backends; ``torch`` comes from :mod:`skydodge.policies.torch_runtime` through the
 ``skydodge.runtimes`` entry point, so ``companion`` imports neither torch nor ``policies``.
 """
 
@@ -22,9 +22,8 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
-
-from skywire.contract import FEATURE_DIM, IMAGE_HW
-from skywire.models import RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
+from skydodge.skywire.contract import FEATURE_DIM, IMAGE_HW
+from skydodge.skywire.models import RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +143,7 @@ def image_tensor(frame: Any) -> np.ndarray:
 
 
 class VisionRuntime:
-    """Camera + IMU only, one graph per tick (the policy's pipeline, :data:`skywire.models.PIPELINE_IO`):
+    """Camera + IMU only, one graph per tick (the policy's pipeline, :data:`skydodge.skywire.models.PIPELINE_IO`):
     detector embedding -> k-step history -> the student's action, or the DDM's z -> the head's action.
     The history lives here as the graph's ``past``: the k - 1 steps before this one."""
 
@@ -157,7 +156,7 @@ class VisionRuntime:
         self.kind = kind
         # The pipeline holds the detector its policy was trained on (the export and the torch build refuse another).
         self.pipeline = load_model(pipeline_of(kind), runtime, zoo, threads)
-        from companion.telemetry import TickTimer
+        from skydodge.companion.telemetry import TickTimer
 
         k = self.pipeline.history_len or 12
         self.past = np.zeros((1, k - 1, FEATURE_DIM), np.float32)

@@ -29,9 +29,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-
-from skywire.contract import PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
-from skywire.frames import frd_to_flu, ned_to_enu, rpy_enu_flu_of_ned_frd
+from skydodge.skywire.contract import PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
+from skydodge.skywire.frames import frd_to_flu, ned_to_enu, rpy_enu_flu_of_ned_frd
 
 log = logging.getLogger(__name__)
 

@@ -10,7 +10,7 @@ nothing else (so every number on a card is one of its record's). The record's se
 - ``data``, ``training``: what it learned from; ``{"wall_time", "machine", "reports": {label:
   {"file": the run's report, "report": its JSON}}}``;
 - ``export``: per graph file (``M.onnx``, ``M.int8.onnx``, the pipelines) the parity record
-  :mod:`policies.export` writes there when it exports the graph;
+  :mod:`skydodge.policies.export` writes there when it exports the graph;
 - ``evaluation``: ``{"about": text, "settings": {label: {"command", "result"}}}``, each result the
   JSON the command printed (``skydodge eval … --json``); ``benchmarks``: ``{label: {"command",
   "result"}}`` likewise (``skydodge bench detector … --json``);
@@ -27,7 +27,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from skywire.models import PIPELINE_PARTS, checkpoint_of
+from skydodge.skywire.models import PIPELINE_PARTS, checkpoint_of
 
 SCHEMA = 1
 

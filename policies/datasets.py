@@ -10,7 +10,7 @@ are not in the dataset; with ``store_frames`` each step's camera frame goes, PNG
 (lossless, ≈ 4 kB), into a file beside it (``<name>.frames.npz``, :func:`frames_path`), so that
 the data can be re-embedded by another detector (:func:`reembed_policy_data`) without flying it
 again. Each dataset records which detector embedded it (``detector``, a fingerprint of its
-weights, :func:`policies.detector.fingerprint`); training refuses to mix embeddings of two
+weights, :func:`skydodge.policies.detector.fingerprint`); training refuses to mix embeddings of two
 detectors, and a model keeps the fingerprint of its data. The flyer may be the teacher (round 0)
 or a vision policy (DAgger rounds, the teacher still labels every step); with ``beta`` the
 teacher's action is executed instead with that probability per step.
@@ -24,14 +24,13 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from policies.detector import Detector, fingerprint
-from policies.networks import TeacherPolicy
-from simbridge.camera import CLASS_NAMES
-from simbridge.config import WorldConfig
-from simbridge.rewards import RewardConfig
-from simbridge.scripted import ScriptedController
-from simbridge.sim import PRIV_SLICE, STATE_SLICE
+from skydodge.policies.detector import Detector, fingerprint
+from skydodge.policies.networks import TeacherPolicy
+from skydodge.simbridge.camera import CLASS_NAMES
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.scripted import ScriptedController
+from skydodge.simbridge.sim import PRIV_SLICE, STATE_SLICE
 
 log = logging.getLogger(__name__)
 MAX_OBJECTS = 8
@@ -58,7 +57,7 @@ def collect_detector_frames(world: WorldConfig, teacher: TeacherPolicy, n_frames
                             seed: int = 0, every: int = 2, shard_size: int = 2000, fire_prob: float = 0.08,
                             progress: bool = True) -> dict:
     """Render ``n_frames`` labelled frames into ``out_dir/frames_XXXX.npz`` shards."""
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -220,7 +219,7 @@ def collect_policy_data(world: WorldConfig, teacher: TeacherPolicy, detector: De
     (DAgger); every step is still labelled with the teacher's z and action. ``store_frames``: also
     write each step's camera frame (:func:`frames_path`).
     """
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     sims = {p: PyBulletWorld(world.with_projectiles(p), RewardConfig.for_phase(3 if p else 2)) for p in (False, True)}
     rng = np.random.default_rng(seed)

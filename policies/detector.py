@@ -28,13 +28,13 @@ Classes, two designs (``Detector(classes=...)``):
   top-down path reaches too with ``fpn``) for the boxes of up to 12 px: far gates and projectiles.
 
 Either way the output classes are gate_current, gate_next, projectile, gate_other
-(:data:`simbridge.camera.CLASS_NAMES`).
+(:data:`skydodge.simbridge.camera.CLASS_NAMES`).
 
 An embedding branch (``embed_classes="visual"``): a second set of heads at strides 8, 16 and 32 on the
 same feature maps (a 3×3 or 1×1 conv block, ``embed_kernel``, then the usual hidden and prediction
 convs, with the classes ``embed_classes`` names), which makes the embedding while the first heads make
 the boxes. A detector that names its gates well (``"ranked"``) can so carry another detector's
-embedding, which policies were trained on: :mod:`policies.detector_distill` trains only the branch to
+embedding, which policies were trained on: :mod:`skydodge.policies.detector_distill` trains only the branch to
 reproduce it.
 
 Embedding (128 values, what a student or the DDM sees instead of the privileged vector):
@@ -52,9 +52,8 @@ from __future__ import annotations
 from typing import Any
 
 import torch
+from skydodge.skywire.contract import IMAGE_HW
 from torch import nn
-
-from skywire.contract import IMAGE_HW
 
 GATE, PROJECTILE = 0, 1
 # Network classes of each design; the "ranked" one names the gates (label names, simbridge.camera).
@@ -207,7 +206,7 @@ class Detector(nn.Module):
 
 class EmbeddingHeads(nn.Module):
     """A detector's embedding heads seen as a detector of their own (``classes``, ``n_classes``,
-    ``strides`` and ``heads``): what :func:`policies.detector_metrics.detections` reads to score the boxes
+    ``strides`` and ``heads``): what :func:`skydodge.policies.detector_metrics.detections` reads to score the boxes
     the embedding's geometry is made of. The same as the detector itself where it has no branch."""
 
     def __init__(self, det: Detector) -> None:
@@ -225,7 +224,7 @@ def fingerprint(det: nn.Module) -> str:
     """Which embedding a detector makes, as a policy dataset or a model records it (a vision policy
     flies only the embedding it was trained on): a short hash of the detector's weights, or for a
     detector distilled to reproduce another one's embedding (``embeds_as``, set from its checkpoint
-    by :func:`policies.networks.build_exportable`) that one's."""
+    by :func:`skydodge.policies.networks.build_exportable`) that one's."""
     if getattr(det, "embeds_as", None):
         return det.embeds_as
     return weights_hash(det)

@@ -1,8 +1,9 @@
 """Detector training data: auto-labelled frames, their labels as the network's targets, and augmentations.
 
-Data: shards written by :func:`policies.datasets.collect_detector_frames` (``images`` (N, H, W, 3)
+Data: shards written by :func:`skydodge.policies.datasets.collect_detector_frames` (``images`` (N, H, W, 3)
 uint8, ``boxes`` (N, M, 4) pixel boxes, ``classes`` (N, M) with -1 padding). Label classes are
-:data:`simbridge.camera.CLASS_NAMES`; the network's classes depend on its design (:mod:`policies.detector`).
+:data:`skydodge.simbridge.camera.CLASS_NAMES`; the network's classes depend on its design
+(:mod:`skydodge.policies.detector`).
 """
 
 from __future__ import annotations
@@ -11,15 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
-from policies.detector import (
+from skydodge.policies.detector import (
     GATE,
     NET_CLASSES,
     PROJECTILE,
     STRIDES,
     STRIDES_P2,
 )
-from simbridge.camera import CLASS_NAMES
+from skydodge.simbridge.camera import CLASS_NAMES
 
 # Label classes (simbridge.camera.CLASS_NAMES) -> the network's classes, per design (policies.detector).
 TO_NET_CLASS = {"visual": {CLASS_NAMES.index("gate_current"): GATE, CLASS_NAMES.index("gate_next"): GATE,
@@ -51,7 +51,7 @@ def relabel_visible(classes: np.ndarray) -> np.ndarray:
     Rendered frames label by course progress, so while the drone passes through a gate (it is out of
     view) the gate after it is labelled next, and a frame later, once passed, the same view labels it
     current (:func:`next_without_current`). Boxes of a frame are stored in course order (gates before
-    projectiles, :meth:`simbridge.world.PyBulletWorld.render_frame`), which is all this needs.
+    projectiles, :meth:`skydodge.simbridge.world.PyBulletWorld.render_frame`), which is all this needs.
     """
     out = classes.copy()
     for row in out:
@@ -70,7 +70,7 @@ def split_frames(n: int, val_fraction: float, rng: np.random.Generator) -> tuple
 def build_targets(boxes: np.ndarray, classes: np.ndarray, hw: tuple[int, int],
                   design: str = "visual", strides: tuple[int, ...] = STRIDES) -> list[np.ndarray]:
     """Per scale (N, C, 5, h, w) targets: [objectness, tx, ty, log w, log h] (tx/ty in sigmoid space);
-    C: the network classes of ``design`` (:data:`policies.detector.NET_CLASSES`); ``strides``: the
+    C: the network classes of ``design`` (:data:`skydodge.policies.detector.NET_CLASSES`); ``strides``: the
     detector's (with the stride-4 head, :data:`SIZE_SPLITS_PX_P2` assigns the boxes)."""
     if strides not in (STRIDES, STRIDES_P2):
         raise ValueError(f"strides must be {STRIDES} or {STRIDES_P2}, got {strides}")
@@ -130,7 +130,7 @@ def shift_frames(img: torch.Tensor, boxes: np.ndarray, classes: np.ndarray, shif
     (B, 2) integer (dx, dy) pixels, the uncovered border filled with its edge pixels; their boxes
     (B, M, 4) moved with them and cut at the image border (a box touching the border that the shift
     uncovers reaches it still, over its repeated edge pixels). A box left narrower or shorter than
-    ``min_box_px`` (the renderer's rule, :class:`simbridge.config.CameraConfig`) is dropped (class -1),
+    ``min_box_px`` (the renderer's rule, :class:`skydodge.simbridge.config.CameraConfig`) is dropped (class -1),
     and with ``visible`` the gates are named again in view order (:func:`relabel_visible`), since a gate
     shifted out of view is no longer the first one in it. ``classes`` are by course progress.
 

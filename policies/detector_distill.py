@@ -11,7 +11,7 @@ the objectness logits' squared error weighted by the source's confidence (clampe
 decoded confidences' squared error (x 50); and the boxes' absolute error weighted by the source's
 confidence, decoded (image fractions) and per cell in its own stride's units (x 2; a few pixels off
 is a large error for a small box, which image fractions hide). The checkpoint records
-``embeds_as``, the source's fingerprint (:func:`policies.detector.fingerprint`): the runtimes and
+``embeds_as``, the source's fingerprint (:func:`skydodge.policies.detector.fingerprint`): the runtimes and
 the training tools take it for the source's embedding. How closely it makes it is measured on held-out frames
 (:func:`embedding_agreement`) and, what matters, by flying the policies on it (the detector card).
 
@@ -29,11 +29,10 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
-
-from policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
-from policies.detector_data import load_frames, relabel_visible, split_frames, to_tensor
-from policies.detector_metrics import evaluate_map
-from policies.detector_train import fit_on_frames
+from skydodge.policies.detector import GEOMETRY_DIM, STRIDES, Detector, decode, fingerprint
+from skydodge.policies.detector_data import load_frames, relabel_visible, split_frames, to_tensor
+from skydodge.policies.detector_metrics import evaluate_map
+from skydodge.policies.detector_train import fit_on_frames
 
 SLOTS = ("gate_current", "gate_next", "projectile_1", "projectile_2")  # the geometry's (conf, cx, cy, w, h) slots
 
@@ -118,7 +117,7 @@ def branch_student(source: Detector, onto_blob: dict, embed_kernel: int = 3) -> 
     """``onto_blob``'s detector (a checkpoint) with an embedding branch of ``source``'s classes whose
     prediction convs are ``source``'s: everything but the branch's hidden convs frozen, so its boxes stay
     exactly what they were. Returns it and its design (the checkpoint's ``model``)."""
-    from policies.networks import build_exportable
+    from skydodge.policies.networks import build_exportable
 
     if source.strides != STRIDES:
         raise ValueError(f"--onto: the source's heads must be at strides {STRIDES}, not {source.strides}")
@@ -145,7 +144,7 @@ def distill_detector(data_dir: str | Path, source_path: str | Path, out_path: st
     embedding branch (:func:`branch_student`) that learns to make the source's embedding from its
     feature maps (its first conv ``cfg.embed_kernel`` wide); ``cfg.widths`` is unused. Its mAP is
     then scored on its own labels."""
-    from policies.networks import build_exportable
+    from skydodge.policies.networks import build_exportable
 
     torch.manual_seed(cfg.seed)
     torch.set_num_threads(cfg.torch_threads)

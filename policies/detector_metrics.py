@@ -12,8 +12,7 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from policies.detector import (
+from skydodge.policies.detector import (
     GATE,
     MIN_CONF,
     NET_CLASSES,
@@ -21,8 +20,8 @@ from policies.detector import (
     Detector,
     decode,
 )
-from policies.detector_data import GATE_LABELS, to_tensor
-from simbridge.camera import CLASS_NAMES
+from skydodge.policies.detector_data import GATE_LABELS, to_tensor
+from skydodge.simbridge.camera import CLASS_NAMES
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -85,7 +84,7 @@ def boxes_px(cells: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.nda
     """Decoded cells (k, 5) (conf, cx, cy, w, h in image fractions) -> pixel boxes (k, 4) ``[x0, y0, x1,
     y1]`` clipped to the image, as the ground truth is, and the unclipped box heights (k,) in pixels.
 
-    The gate ranking uses the unclipped height, as the graph's geometry does (:func:`policies.detector.
+    The gate ranking uses the unclipped height, as the graph's geometry does (:func:`skydodge.policies.detector.
     rank_gates`): a close gate cut by the frame edge is still the tallest.
     """
     h, w = hw

@@ -1,6 +1,7 @@
 """Detector training: its config (the shipped design by default), the loss, and the training loop.
 
-The data and augmentations are :mod:`policies.detector_data`; the scores :mod:`policies.detector_metrics`.
+The data and augmentations are :mod:`skydodge.policies.detector_data`; the scores
+:mod:`skydodge.policies.detector_metrics`.
 """
 
 from __future__ import annotations
@@ -15,13 +16,12 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, PositiveInt
-
-from policies.detector import (
+from skydodge.policies.detector import (
     STRIDES,
     WIDTHS,
     Detector,
 )
-from policies.detector_data import (
+from skydodge.policies.detector_data import (
     augment,
     build_targets,
     load_frames,
@@ -31,7 +31,7 @@ from policies.detector_data import (
     split_frames,
     to_tensor,
 )
-from policies.detector_metrics import evaluate_map
+from skydodge.policies.detector_metrics import evaluate_map
 
 log = logging.getLogger(__name__)
 
@@ -175,7 +175,7 @@ class InitMismatch(ValueError):
 
 
 def _design(cfg: DetectorTrainConfig) -> dict[str, Any]:
-    """The checkpoint's ``model`` entry: the arguments :func:`policies.networks.build_exportable` rebuilds it with."""
+    """The checkpoint's ``model`` entry: what :func:`skydodge.policies.networks.build_exportable` rebuilds it from."""
     return ({"classes": cfg.classes, "context": cfg.context, "fpn": cfg.fpn} | ({"p2": True} if cfg.p2 else {})
             | ({"widths": list(cfg.widths)} if cfg.widths != WIDTHS else {}))
 

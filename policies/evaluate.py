@@ -1,8 +1,8 @@
 """Evaluation: fly a policy through the source paper's protocol in process, on the PyBullet engine.
 
 The protocol (layout seeds, seconds per layout, episodes back to back) and its metrics live once, in
-:mod:`simbridge.protocol`; the SITL bridge flies the same protocol over the wire. Each episode here is
-:func:`simbridge.rollout.run_episode` on :class:`simbridge.world.PyBulletWorld`.
+:mod:`skydodge.simbridge.protocol`; the SITL bridge flies the same protocol over the wire. Each episode here is
+:func:`skydodge.simbridge.rollout.run_episode` on :class:`skydodge.simbridge.world.PyBulletWorld`.
 """
 
 from __future__ import annotations
@@ -12,10 +12,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from simbridge.config import WorldConfig
-from simbridge.plotting import FlightTrace, plot_trace
-from simbridge.protocol import (  # noqa: F401 - the protocol's names, re-exported for eval's callers
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.plotting import FlightTrace, plot_trace
+from skydodge.simbridge.protocol import (  # noqa: F401 - the protocol's names, re-exported for eval's callers
     OUTCOMES,
     LayoutRun,
     ProtocolConfig,
@@ -26,8 +25,8 @@ from simbridge.protocol import (  # noqa: F401 - the protocol's names, re-export
     protocol_result,
     summarize,
 )
-from simbridge.rewards import RewardConfig
-from simbridge.rollout import EpisodeResult, Policy, run_episode
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.rollout import EpisodeResult, Policy, run_episode
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +36,7 @@ EvalConfig = ProtocolConfig  # the protocol's settings, as eval names them
 def evaluate(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str | Path | None = None,
              progress: bool = False) -> dict[str, Any]:
     """Fly ``policy`` through the protocol on the PyBullet engine; returns the metrics dict."""
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     world = world.with_projectiles(cfg.projectiles)
     sim = PyBulletWorld(world, RewardConfig.for_phase(3 if cfg.projectiles else 2))

@@ -1,9 +1,9 @@
 """ONNX export of the shipped networks, with a parity check recorded on each model's card.
 
 :func:`export_model` loads ``<name>.pt``, builds the module with
-:func:`policies.networks.build_exportable` (the runtime's calling convention), and writes
-``<name>.onnx`` with the fixed input/output names of :data:`skywire.models.IO_NAMES`, opset
-:data:`skywire.models.ONNX_OPSET` and a dynamic batch axis on every input and output. Then:
+:func:`skydodge.policies.networks.build_exportable` (the runtime's calling convention), and writes
+``<name>.onnx`` with the fixed input/output names of :data:`skydodge.skywire.models.IO_NAMES`, opset
+:data:`skydodge.skywire.models.ONNX_OPSET` and a dynamic batch axis on every input and output. Then:
 
 - ``onnx.checker`` (full check, with shape inference) must pass;
 - torch and onnxruntime (CPU, 1 thread) must agree to ``tol`` (1e-5) max abs on random inputs, at
@@ -12,8 +12,8 @@
 - its export entry (opset, I/O names and shapes, the parity numbers, the source checkpoint's hash,
   and where clipping lives: **not in the graph** — the graph returns the raw action mean, the
   runtimes clip to [-1, 1]) goes into the ``export`` section of its model's record, ``<model>.json``
-  beside it, and the model's card ``<model>.md`` is rendered again (:mod:`policies.cards`; a graph's
-  model: :func:`policies.cards.model_of`, e.g. ``ddmp-pipeline.int8.onnx`` -> ``ddm``).
+  beside it, and the model's card ``<model>.md`` is rendered again (:mod:`skydodge.policies.cards`; a graph's
+  model: :func:`skydodge.policies.cards.model_of`, e.g. ``ddmp-pipeline.int8.onnx`` -> ``ddm``).
 
 The graph is written under a temporary name and takes its own only once every check has passed, so
 a graph that fails one never lies where the runtimes load it, and the graph and record from before
@@ -25,7 +25,7 @@ onnxscript, which is not a dependency); PyTorch's fused multi-head-attention fas
 off during export and parity so a Transformer exports as the same maths it trains with.
 
 int8: :func:`quantize_int8` writes ``<name>.int8.onnx`` beside the float graph for the artifacts of
-:data:`skywire.models.INT8_ARTIFACTS` (``--runtime onnx-int8``): onnxruntime's dynamic
+:data:`skydodge.skywire.models.INT8_ARTIFACTS` (``--runtime onnx-int8``): onnxruntime's dynamic
 quantisation, int8 weights per output channel, activations quantised per call. The input
 projection (the graph's first MatMul) stays float: its input mixes the state and the embedding,
 and one per-tensor activation scale for both raised the DDM's z error against the float graph
@@ -35,7 +35,7 @@ the float graph, to :data:`INT8_TOL` (a pipeline's action: :data:`INT8_PIPELINE_
 own entry in the record (``<name>.int8.onnx``).
 
 Pipelines: a vision policy also ships as one graph, ``<policy>-pipeline.onnx``
-(:func:`export_pipeline`, :class:`policies.networks.VisionPipeline`): detector, history and policy,
+(:func:`export_pipeline`, :class:`skydodge.policies.networks.VisionPipeline`): detector, history and policy,
 so an onboard tick is one onnxruntime call. By hand, detector + DDM + head with a 6-ms pause
 between ticks: 0.94-1.01 ms at the median as one graph, against 1.08-1.18 ms as three.
 """
@@ -53,12 +53,10 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
-
-from policies.cards import put_export
-from policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
-from skywire.contract import HISTORY_STEPS, IMAGE_HW, INPUT_MEANINGS
-from skywire.models import (
+from skydodge.policies.cards import put_export
+from skydodge.policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
+from skydodge.skywire.contract import HISTORY_STEPS, IMAGE_HW, INPUT_MEANINGS
+from skydodge.skywire.models import (
     INT8_ARTIFACTS,
     IO_NAMES,
     ONNX_OPSET,
@@ -67,6 +65,7 @@ from skywire.models import (
     checkpoint_of,
     pipeline_of,
 )
+from torch import nn
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +92,7 @@ INPUT_SHAPES: dict[str, dict[str, tuple[int, ...]]] = {
 
 
 def pipeline_shapes(history: int = HISTORY, embed_dim: int = EMBED_DIM) -> dict[str, tuple[int, ...]]:
-    """Per-sample input shapes of a vision policy's pipeline graph (:data:`skywire.models.PIPELINE_IO`)."""
+    """Per-sample input shapes of a vision policy's pipeline graph (:data:`skydodge.skywire.models.PIPELINE_IO`)."""
     return {"image": INPUT_SHAPES["detector"]["image"], "state": (STATE_DIM,),
             "past": (history - 1, STATE_DIM + embed_dim), "fresh": (1,)}
 
@@ -294,7 +293,7 @@ def _removed_on_failure(partial: Path):
 
 def _record_graph(entry: dict[str, Any], stem: Path, what: str, final: Path) -> dict[str, Any]:
     """The checked graph (at ``_partial(final)``) becomes ``final`` and its entry goes into its model's
-    record (:func:`policies.cards.put_export`), if its parity is within its tolerance. Else the graph
+    record (:func:`skydodge.policies.cards.put_export`), if its parity is within its tolerance. Else the graph
     goes, its entry is written as ``<stem>.rejected.json``, ``final`` and the record stay as they were,
     and this fails."""
     p = entry["parity"]
@@ -335,7 +334,7 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
     # Which detector's embedding the graph makes (the detector) or was trained on (a vision policy,
     # when its checkpoint records it): the runtimes refuse a zoo whose two disagree.
     if name == "detector":
-        from policies.detector import fingerprint
+        from skydodge.policies.detector import fingerprint
 
         extra["detector_fingerprint"] = fingerprint(module)
     elif blob.get("detector"):
@@ -424,12 +423,12 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
 
 def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: float = DEFAULT_TOL) -> dict[str, Any]:
     """Export a vision policy's whole tick as one graph, ``<policy>-pipeline.onnx``
-    (:class:`policies.networks.VisionPipeline`, from ``zoo``'s checkpoints); returns its export entry."""
+    (:class:`skydodge.policies.networks.VisionPipeline`, from ``zoo``'s checkpoints); returns its export entry."""
     module = load_pipeline(policy, zoo)  # refuses a detector the policy was not trained on
     name = pipeline_of(policy)
     sources = sorted({checkpoint_of(part) for part in PIPELINE_PARTS[name]})
     paths = [Path(zoo) / f"{c}.pt" for c in sources]
-    from policies.detector import fingerprint
+    from skydodge.policies.detector import fingerprint
 
     extra = {"source": {"file": ", ".join(p.name for p in paths), "sha256": _sha256_files(paths), "kind": "pipeline"},
              "parts": list(PIPELINE_PARTS[name]), "detector_fingerprint": fingerprint(module.detector),

@@ -19,10 +19,9 @@ import math
 from pathlib import Path
 
 import torch
+from skydodge.skywire.contract import ACTION_DIM, EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM  # noqa: F401
+from skydodge.skywire.models import PIPELINE_PARTS, pipeline_of
 from torch import nn
-
-from skywire.contract import ACTION_DIM, EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM  # noqa: F401
-from skywire.models import PIPELINE_PARTS, pipeline_of
 
 # Fixed input scales: v (m/s), ω (rad/s), rpy (rad), previous action.
 STATE_SCALE = [3.0] * 3 + [5.0] * 3 + [1.0] * 3 + [1.0] * 4
@@ -238,7 +237,7 @@ def build_exportable(name: str, blob: dict) -> nn.Module:
         net.load_state_dict(blob["state_dict"])
         return net
     if name == "detector":
-        from policies.detector import Detector
+        from skydodge.policies.detector import Detector
 
         det = Detector(**blob.get("model", {}))  # no "model": the first design (visual classes, no context)
         det.load_state_dict(blob["state_dict"])
@@ -252,9 +251,9 @@ class VisionPipeline(nn.Module):
     per tick): camera image -> detector embedding -> history of [s_t ⊕ embedding] -> the student's
     action, or the DDM's ẑ -> the teacher head's action.
 
-    ``forward(image, state, past, fresh) -> (action, next_past)`` (:data:`skywire.models.PIPELINE_IO`):
+    ``forward(image, state, past, fresh) -> (action, next_past)`` (:data:`skydodge.skywire.models.PIPELINE_IO`):
     ``past`` is the k - 1 steps before this one; where ``fresh`` is 1 (an episode's first step) the
-    history is this step repeated instead, the rule of :class:`skywire.history.HistoryBuffer`. The
+    history is this step repeated instead, the rule of :class:`skydodge.skywire.history.HistoryBuffer`. The
     caller feeds ``next_past`` back at the next tick, so the history lives in the graph's terms.
     """
 
@@ -281,7 +280,7 @@ def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> Vision
     A vision policy flies only the embedding it was trained on: a detector whose fingerprint is not
     the one the policy's checkpoint records is refused.
     """
-    from policies.detector import fingerprint
+    from skydodge.policies.detector import fingerprint
 
     detector_name, model_name, *head_name = PIPELINE_PARTS[pipeline_of(policy)]  # the DDMP's head: ddm-head
     det = build_exportable(detector_name, detector_blob)

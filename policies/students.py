@@ -1,7 +1,7 @@
 """Vision policies by imitation: students (history -> action) and the DDM (history -> teacher's z).
 
-Both are :class:`~policies.networks.HistoryModel` on k steps of ``[s_t ⊕ embedding]``, trained by
-MSE on datasets from :mod:`policies.datasets` (precomputed detector embeddings, teacher labels),
+Both are :class:`~skydodge.policies.networks.HistoryModel` on k steps of ``[s_t ⊕ embedding]``, trained by
+MSE on datasets from :mod:`skydodge.policies.datasets` (precomputed detector embeddings, teacher labels),
 with AdamW and a step learning-rate schedule (the paper's recipe: lr 1e-4, ×0.5 every third of
 the epochs). DAgger rounds let the vision policy fly and the teacher label what it visits.
 DDMP = the DDM's ẑ fed to the teacher's frozen head: ``a = head(s_t, DDM(history))``.
@@ -19,10 +19,9 @@ from typing import Any
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
-
-from policies.networks import HistoryModel, TeacherPolicy, build_exportable, history_spec
-from skywire.contract import FEATURE_DIM
-from skywire.history import HistoryBuffer, history_indices
+from skydodge.policies.networks import HistoryModel, TeacherPolicy, build_exportable, history_spec
+from skydodge.skywire.contract import FEATURE_DIM
+from skydodge.skywire.history import HistoryBuffer, history_indices
 
 log = logging.getLogger(__name__)
 

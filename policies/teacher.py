@@ -1,6 +1,6 @@
 """Privileged teacher: PPO (Stable-Baselines3) on the batched engine with the 3-phase curriculum.
 
-Read top to bottom: the SB3 policy that wraps :class:`~policies.networks.TeacherPolicy`, the
+Read top to bottom: the SB3 policy that wraps :class:`~skydodge.policies.networks.TeacherPolicy`, the
 training config, the logging callback, then :func:`train_teacher` which runs the phases in order,
 each starting from the previous phase's weights.
 """
@@ -18,17 +18,16 @@ from typing import Any
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from skydodge.policies.networks import PRIV_SCALE, STATE_DIM, STATE_SCALE, Scale, TeacherPolicy, mlp
+from skydodge.policies.vec_env import GateDodgeVecEnv
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import TERM_NAMES, RewardConfig
+from skydodge.simbridge.sim import CRASH_CAUSES
 from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.distributions import StateDependentNoiseDistribution
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
-
-from policies.networks import PRIV_SCALE, STATE_DIM, STATE_SCALE, Scale, TeacherPolicy, mlp
-from policies.vec_env import GateDodgeVecEnv
-from simbridge.config import WorldConfig
-from simbridge.rewards import TERM_NAMES, RewardConfig
-from simbridge.sim import CRASH_CAUSES
 
 log = logging.getLogger(__name__)
 

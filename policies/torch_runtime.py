@@ -1,4 +1,4 @@
-"""The companion's ``torch`` runtime backend: the shipped ``.pt`` state dicts in :mod:`policies.networks` modules.
+"""The companion's ``torch`` runtime backend: the shipped ``.pt`` state dicts in torch modules.
 
 The companion package itself imports neither torch nor ``policies``: it finds this backend through
 the ``skydodge.runtimes`` entry point (pyproject.toml), so a drone with only the ``onboard`` extra
@@ -13,13 +13,12 @@ from typing import Any
 
 import numpy as np
 import torch
-
-from policies.networks import build_exportable, load_pipeline
-from skywire.models import IO_NAMES, VISION_POLICIES, checkpoint_of, pipeline_of
+from skydodge.policies.networks import build_exportable, load_pipeline
+from skydodge.skywire.models import IO_NAMES, VISION_POLICIES, checkpoint_of, pipeline_of
 
 
 class TorchModel:
-    """A :mod:`policies.networks` module behind the same named-array interface as the onnx backend."""
+    """A :mod:`skydodge.policies.networks` module behind the same named-array interface as the onnx backend."""
 
     def __init__(self, module: Any, name: str, threads: int = 1) -> None:
         torch.set_num_threads(threads)

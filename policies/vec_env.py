@@ -2,7 +2,7 @@
 
 :class:`GateDodgeVecEnv` steps ``num_envs`` drones as arrays and auto-resets finished ones, following
 SB3's VecEnv conventions (``terminal_observation``, ``TimeLimit.truncated``). Observations, actions
-and rewards are those of ``skydodge/GateDodge-v0`` (:mod:`simbridge.envs`).
+and rewards are those of ``skydodge/GateDodge-v0`` (:mod:`skydodge.simbridge.envs`).
 """
 
 from __future__ import annotations
@@ -10,12 +10,11 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.envs import ACTION_SPACE, OBSERVATION_SPACE, world_for
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.sim import CRASH_CAUSES, GateDodgeSim
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvStepReturn
-
-from simbridge.config import WorldConfig
-from simbridge.envs import ACTION_SPACE, OBSERVATION_SPACE, world_for
-from simbridge.rewards import RewardConfig
-from simbridge.sim import CRASH_CAUSES, GateDodgeSim
 
 
 class GateDodgeVecEnv(VecEnv):

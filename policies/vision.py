@@ -25,10 +25,9 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from policies.datasets import collect_detector_frames, collect_policy_data, concat_frames, frames_path
-from policies.detector_train import DetectorTrainConfig, train_detector
-from policies.students import (
+from skydodge.policies.datasets import collect_detector_frames, collect_policy_data, concat_frames, frames_path
+from skydodge.policies.detector_train import DetectorTrainConfig, train_detector
+from skydodge.policies.students import (
     StudentTrainConfig,
     TorchVisionFlyer,
     check_same_head,
@@ -38,8 +37,8 @@ from policies.students import (
     same_detector,
     train_history_model,
 )
-from policies.teacher import load_teacher
-from simbridge.config import WorldConfig
+from skydodge.policies.teacher import load_teacher
+from skydodge.simbridge.config import WorldConfig
 
 log = logging.getLogger(__name__)
 
@@ -86,8 +85,7 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
                     store_frames: bool = False) -> dict:
     """One process's share of a policy dataset (module level so it pickles for spawn)."""
     import torch
-
-    from policies.networks import build_exportable, load_detector
+    from skydodge.policies.networks import build_exportable, load_detector
 
     torch.set_num_threads(1)
     teacher, _ = load_teacher(teacher_path)
@@ -107,7 +105,7 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
                      out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
                      progress: bool = True, store_frames: bool = False) -> dict:
     """Render a policy dataset with ``workers`` processes (one seed each); merge into ``out_path``
-    (and, with ``store_frames``, the camera frames into :func:`policies.datasets.frames_path`).
+    (and, with ``store_frames``, the camera frames into :func:`skydodge.policies.datasets.frames_path`).
 
     Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
     """
@@ -115,7 +113,7 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
     import os
     from concurrent.futures import ProcessPoolExecutor
 
-    from policies.students import load_policy_data
+    from skydodge.policies.students import load_policy_data
 
     n = min(workers, n_steps)
     shares = [n_steps // n + (i < n_steps % n) for i in range(n)]
@@ -250,8 +248,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     start = load_checkpoint(current)
     kind = start["kind"]  # ddm or a student: what flies is what is fine-tuned
     # Before flying: the model, the data and the detector given must share one embedding.
-    from policies.detector import fingerprint
-    from policies.networks import load_detector
+    from skydodge.policies.detector import fingerprint
+    from skydodge.policies.networks import load_detector
 
     source = {cfg.distill_from: load_checkpoint(cfg.distill_from).get("detector")} if cfg.distill_from else {}
     same_detector({str(detector_path): fingerprint(load_detector(detector_path)), str(current): start.get("detector"),

@@ -7,4 +7,4 @@ PyBullet load when the env is made).
 from gymnasium.envs.registration import register, registry
 
 if "skydodge/GateDodge-v0" not in registry:
-    register(id="skydodge/GateDodge-v0", entry_point="simbridge.envs:GateDodgeEnv")
+    register(id="skydodge/GateDodge-v0", entry_point="skydodge.simbridge.envs:GateDodgeEnv")

@@ -27,8 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from skywire.frames import GRAVITY_M_S2
+from skydodge.skywire.frames import GRAVITY_M_S2
 
 ROTOR_XY_SIGN = np.array([[1.0, -1.0], [-1.0, 1.0], [1.0, 1.0], [-1.0, -1.0]])
 ROTOR_SPIN_SIGN = np.array([-1.0, -1.0, 1.0, 1.0])  # sign of drag torque about body z

@@ -35,15 +35,15 @@ it; the companion answers a repeated sample without running its policy again); `
 to the wall clock and holds the latest command instead. Either way a companion that stays silent
 for ``companion_timeout_s`` (or closes the link) is reported: the run stops with an error.
 
-Task. The bridge flies the evaluation protocol (:func:`simbridge.protocol.fly_protocol`: layout seeds
+Task. The bridge flies the evaluation protocol (:func:`skydodge.simbridge.protocol.fly_protocol`: layout seeds
 ``seed_base + i``, ``seconds`` of sim time per layout, episodes back to back on the same course with
 the layout's own generator, the running episode flown to its end) on
-:class:`~simbridge.world.PyBulletWorld`: ``step_physics`` per physics step with the held command,
+:class:`~skydodge.simbridge.world.PyBulletWorld`: ``step_physics`` per physics step with the held command,
 ``update_task`` every ``substeps`` steps with the action the held command implies, so the task
 logic is exactly the in-process one.
 
 Camera (``camera=True``): at each control tick the forward camera frame is written on its own
-channel (default ``127.0.0.1:5600``, :mod:`skywire.camera_stream`) before that tick's sensor sample.
+channel (default ``127.0.0.1:5600``, :mod:`skydodge.skywire.camera_stream`) before that tick's sensor sample.
 """
 
 from __future__ import annotations
@@ -61,16 +61,15 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt
-
-from simbridge.config import WorldConfig
-from simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
-from simbridge.rewards import RewardConfig
-from simbridge.rollout import EpisodeResult
-from simbridge.sim import CRASH_CAUSES, PRIV_SLICE
-from simbridge.video import H264Writer, overlay
-from skywire import mavlink as mv
-from skywire.camera_stream import encode_frame
-from skywire.frames import GRAVITY_M_S2, MAG_FIELD_NED_GAUSS, pressure_hpa_from_altitude_m
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.rollout import EpisodeResult
+from skydodge.simbridge.sim import CRASH_CAUSES, PRIV_SLICE
+from skydodge.simbridge.video import H264Writer, overlay
+from skydodge.skywire import mavlink as mv
+from skydodge.skywire.camera_stream import encode_frame
+from skydodge.skywire.frames import GRAVITY_M_S2, MAG_FIELD_NED_GAUSS, pressure_hpa_from_altitude_m
 
 log = logging.getLogger(__name__)
 
@@ -158,7 +157,7 @@ def sensor_sample(pos: list[float], quat_xyzw: list[float], vel: list[float], om
     """The IMU and state values of one physics step, in MAVLink's frames (NED / FRD), plain floats.
 
     Written out with Python floats (this runs 240 times per simulated second); the tests check it
-    against :mod:`skywire.frames`.
+    against :mod:`skydodge.skywire.frames`.
     """
     x, y, z, w = quat_xyzw
     # R = ENU<-FLU rotation matrix.
@@ -232,13 +231,13 @@ class SitlBridge:
 
     def open(self) -> SitlBridge:
         """Bind the listening sockets (the companion may connect from now on) and build the world."""
-        from simbridge.world import PyBulletWorld
+        from skydodge.simbridge.world import PyBulletWorld
 
         cfg = self.cfg
         if cfg.record is not None:  # before any socket: a missing encoder is a start-up error
             self._video = H264Writer(cfg.record, self.world.ctrl_hz)
         if cfg.cpus is not None:
-            from skywire.affinity import pin_cpus
+            from skydodge.skywire.affinity import pin_cpus
 
             self.cpus = pin_cpus(cfg.cpus)
             log.info("SITL bridge pinned to CPU cores %s", list(self.cpus))

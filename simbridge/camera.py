@@ -11,10 +11,9 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
-
-from simbridge.config import CameraConfig, CourseConfig
-from simbridge.course import frame_edge_points
-from skywire.frames import quat_to_matrix
+from skydodge.simbridge.config import CameraConfig, CourseConfig
+from skydodge.simbridge.course import frame_edge_points
+from skydodge.skywire.frames import quat_to_matrix
 
 # Object classes labelled in camera frames (the detector's classes). Gates beyond the next one are
 # labelled too ("gate_other"): they look like the others, and leaving them unlabelled would teach a

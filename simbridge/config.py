@@ -5,8 +5,7 @@ from __future__ import annotations
 import math
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
-
-from simbridge.airframe import Airframe
+from skydodge.simbridge.airframe import Airframe
 
 
 class _Frozen(BaseModel):
@@ -14,7 +13,7 @@ class _Frozen(BaseModel):
 
 
 class CourseConfig(_Frozen):
-    """Gates placed along +x; see :mod:`simbridge.course`."""
+    """Gates placed along +x; see :mod:`skydodge.simbridge.course`."""
 
     n_gates: int = Field(5, ge=1, le=20)
     gate_opening_m: float = Field(0.6, gt=0.0, le=5.0, description="inner side of the square opening")
@@ -40,7 +39,7 @@ class CourseConfig(_Frozen):
 
 
 class ProjectileConfig(_Frozen):
-    """Projectiles fired at the drone; see :mod:`simbridge.projectiles`."""
+    """Projectiles fired at the drone; see :mod:`skydodge.simbridge.projectiles`."""
 
     enabled: bool = True
     fire_prob_per_step: float = Field(0.02, ge=0.0, le=1.0, description="per control step")

@@ -15,8 +15,7 @@ yaw within ``max_yaw_change`` of the previous one (so the next gate stays in vie
 from __future__ import annotations
 
 import numpy as np
-
-from simbridge.config import CourseConfig
+from skydodge.simbridge.config import CourseConfig
 
 
 def generate_courses(cfg: CourseConfig, rng: np.random.Generator, n: int) -> tuple[np.ndarray, np.ndarray]:

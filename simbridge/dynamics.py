@@ -12,9 +12,8 @@ from __future__ import annotations
 from typing import Protocol
 
 import numpy as np
-
-from simbridge.airframe import Airframe
-from skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
+from skydodge.simbridge.airframe import Airframe
+from skydodge.skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
 
 
 class Physics(Protocol):

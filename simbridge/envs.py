@@ -2,12 +2,12 @@
 
 ``gymnasium.make("skydodge/GateDodge-v0", phase=1|2|3, projectiles=True|False)`` gives one drone on
 the PyBullet engine (``engine="numpy"`` for the batched engine with one env). Observations are the
-33-d privileged vector of :mod:`simbridge.sim`; actions are 4 normalised rotor commands in [-1, 1]
-(:mod:`simbridge.airframe`). ``info`` carries each reward term (``reward/<name>``), gate passes, the
+33-d privileged vector of :mod:`skydodge.simbridge.sim`; actions are 4 normalised rotor commands in [-1, 1]
+(:mod:`skydodge.simbridge.airframe`). ``info`` carries each reward term (``reward/<name>``), gate passes, the
 crash cause and projectile counts. Seeding goes only through ``reset(seed=...)``.
 
 This module needs only the ``sim`` extra (gymnasium, PyBullet): the SB3 VecEnv over the batched
-engine lives on the training side, :mod:`policies.vec_env`.
+engine lives on the training side, :mod:`skydodge.policies.vec_env`.
 """
 
 from __future__ import annotations
@@ -16,10 +16,9 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-
-from simbridge.config import WorldConfig
-from simbridge.rewards import RewardConfig
-from simbridge.sim import CRASH_CAUSES, OBS_HIGH, OBS_LOW, GateDodgeSim, StepEvents
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.sim import CRASH_CAUSES, OBS_HIGH, OBS_LOW, GateDodgeSim, StepEvents
 
 ENV_ID = "skydodge/GateDodge-v0"
 
@@ -75,7 +74,7 @@ class GateDodgeEnv(gym.Env):
     def sim(self) -> GateDodgeSim:
         if self._sim is None:
             if self.engine == "pybullet":
-                from simbridge.world import PyBulletWorld
+                from skydodge.simbridge.world import PyBulletWorld
 
                 self._sim = PyBulletWorld(self.world, self.reward_cfg)
             else:

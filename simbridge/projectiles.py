@@ -17,10 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-
-from simbridge.camera import camera_pose_world
-from simbridge.config import CameraConfig, ProjectileConfig
-from skywire.frames import GRAVITY_M_S2
+from skydodge.simbridge.camera import camera_pose_world
+from skydodge.simbridge.config import CameraConfig, ProjectileConfig
+from skydodge.skywire.frames import GRAVITY_M_S2
 
 G_VEC = np.array([0.0, 0.0, -GRAVITY_M_S2])
 

@@ -9,8 +9,8 @@ consecutive gate passes; mean projectiles encountered (fired at the drone) per e
 (all gates); outcomes (episodes counted by how they ended); share of control steps with the current
 gate in the camera's view.
 
-How an episode is flown is the caller's: in process (:func:`simbridge.rollout.run_episode`) or over
-the wire (:class:`simbridge.bridge.SitlBridge`). This module only loops and counts.
+How an episode is flown is the caller's: in process (:func:`skydodge.simbridge.rollout.run_episode`) or over
+the wire (:class:`skydodge.simbridge.bridge.SitlBridge`). This module only loops and counts.
 """
 
 from __future__ import annotations
@@ -22,11 +22,10 @@ from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from simbridge.config import WorldConfig
-from simbridge.course import generate_courses
-from simbridge.rollout import EpisodeResult
-from simbridge.sim import CRASH_CAUSES
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.course import generate_courses
+from skydodge.simbridge.rollout import EpisodeResult
+from skydodge.simbridge.sim import CRASH_CAUSES
 
 OUTCOMES = ("success", "timeout") + CRASH_CAUSES[1:]
 

@@ -2,7 +2,7 @@
 
 A policy is anything with the small :class:`Policy` interface: it is told when an episode starts,
 then gets, each control step, the 13-d drone state, the 20-d privileged vector only if it declares
-``privileged = True``, and a camera :class:`~simbridge.world.Frame` only if it declares
+``privileged = True``, and a camera :class:`~skydodge.simbridge.world.Frame` only if it declares
 ``needs_camera = True``; it keeps whatever history it wants and returns 4 rotor actions.
 """
 
@@ -12,8 +12,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
-
-from simbridge.sim import CRASH_CAUSES, PRIV_SLICE, STATE_SLICE, GateDodgeSim
+from skydodge.simbridge.sim import CRASH_CAUSES, PRIV_SLICE, STATE_SLICE, GateDodgeSim
 
 
 class Policy(Protocol):

@@ -13,9 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-
-from simbridge.airframe import ROTOR_SPIN_SIGN, Airframe
-from skywire.frames import GRAVITY_M_S2, quat_to_matrix, rpy_to_quat
+from skydodge.simbridge.airframe import ROTOR_SPIN_SIGN, Airframe
+from skydodge.skywire.frames import GRAVITY_M_S2, quat_to_matrix, rpy_to_quat
 
 
 class ScriptedGains(BaseModel):
@@ -32,7 +31,7 @@ class ScriptedGains(BaseModel):
 
 
 class ScriptedController:
-    """Observation (n, 33) -> action (n, 4), see :mod:`simbridge.sim` for the layout."""
+    """Observation (n, 33) -> action (n, 4), see :mod:`skydodge.simbridge.sim` for the layout."""
 
     def __init__(self, airframe: Airframe | None = None, gains: ScriptedGains | None = None) -> None:
         self.af = airframe or Airframe()

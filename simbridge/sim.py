@@ -1,7 +1,7 @@
 """The task, batched: courses, projectiles, crash/gate logic, observations and rewards.
 
 :class:`GateDodgeSim` holds ``n`` environments on top of a physics backend
-(:class:`~simbridge.dynamics.NumpyPhysics` for training, the PyBullet world for reference runs and
+(:class:`~skydodge.simbridge.dynamics.NumpyPhysics` for training, the PyBullet world for reference runs and
 SITL). Everything but the integration of the rigid body is shared, so both engines run the same
 airframe, course, projectile and reward code.
 
@@ -28,15 +28,14 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-
-from simbridge.camera import camera_pose_world, gate_box
-from simbridge.config import WorldConfig
-from simbridge.course import course_bounds, crossing, frame_distance, generate_courses, to_gate_frame
-from simbridge.dynamics import NumpyPhysics, Physics
-from simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
-from simbridge.rewards import RewardConfig, reward_terms
-from skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
-from skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
+from skydodge.simbridge.camera import camera_pose_world, gate_box
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.course import course_bounds, crossing, frame_distance, generate_courses, to_gate_frame
+from skydodge.simbridge.dynamics import NumpyPhysics, Physics
+from skydodge.simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
+from skydodge.simbridge.rewards import RewardConfig, reward_terms
+from skydodge.skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
+from skydodge.skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
 
 STATE_SLICE = slice(0, STATE_DIM)
 PRIV_SLICE = slice(STATE_DIM, OBS_DIM)

@@ -1,6 +1,6 @@
 """The PyBullet world: the reference engine for rendering, SITL and final evaluation.
 
-:class:`PyBulletPhysics` is a physics backend for :class:`~simbridge.sim.GateDodgeSim` with one
+:class:`PyBulletPhysics` is a physics backend for :class:`~skydodge.simbridge.sim.GateDodgeSim` with one
 drone: Bullet integrates the rigid body (default damping off, the airframe's inertia), the rotor
 wrench and drag are applied as external force and torque in the world frame at every physics step.
 Gates have collision shapes, so contacts are physical too; the task's crash logic is the shared
@@ -8,7 +8,7 @@ geometric one so both engines end episodes identically.
 
 :class:`PyBulletWorld` wraps the simulator and adds the forward camera: RGB frames from Bullet's
 TinyRenderer (CPU, no display needed) plus ground-truth boxes computed by projecting the world's
-geometry (:mod:`simbridge.camera`).
+geometry (:mod:`skydodge.simbridge.camera`).
 """
 
 from __future__ import annotations
@@ -17,13 +17,12 @@ import logging
 from dataclasses import dataclass
 
 import numpy as np
-
-from simbridge.airframe import Airframe
-from simbridge.camera import CLASS_NAMES, camera_pose_world, sphere_box
-from simbridge.config import WorldConfig
-from simbridge.rewards import RewardConfig
-from simbridge.sim import GateDodgeSim
-from skywire.frames import quat_to_matrix
+from skydodge.simbridge.airframe import Airframe
+from skydodge.simbridge.camera import CLASS_NAMES, camera_pose_world, sphere_box
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.sim import GateDodgeSim
+from skydodge.skywire.frames import quat_to_matrix
 
 log = logging.getLogger(__name__)
 

@@ -4,7 +4,7 @@ A companion computer gives its control loop a core of its own (``isolcpus``, ``t
 weights and activations then stay in that core's caches between ticks. In lockstep SITL the bridge and
 the companion take turns; unpinned, the scheduler often wakes the companion on the core the bridge has
 just rendered a frame on, and the tick starts with cold caches (its slow tail). Shared by both
-processes and :func:`tools.sitl.fly`, which gives the companion the last allowed core and the bridge
+processes and :func:`skydodge.tools.sitl.fly`, which gives the companion the last allowed core and the bridge
 the rest.
 """
 

@@ -4,7 +4,7 @@ A history holds the last ``k`` per-step feature vectors ``[s_t ⊕ embedding_t]`
 Until ``k`` steps of an episode exist, the first step is repeated in front (so a policy sees a
 full, constant history at take-off instead of zeros). Training (from recorded episodes), the
 training rollouts (this buffer) and the runtimes (inside the pipeline graph,
-:class:`policies.networks.VisionPipeline`'s ``fresh`` and ``past``, tested against this buffer) use
+:class:`skydodge.policies.networks.VisionPipeline`'s ``fresh`` and ``past``, tested against this buffer) use
 exactly this rule.
 """
 

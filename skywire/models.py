@@ -28,7 +28,7 @@ IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
     # the DDMP's head: the teacher head the DDM was trained through, shipped inside ddm.pt
     "ddm-head": (("state", "z"), ("action",)),
 }
-# A vision policy's whole control tick in one graph (:class:`policies.networks.VisionPipeline`): the
+# A vision policy's whole control tick in one graph (:class:`skydodge.policies.networks.VisionPipeline`): the
 # detector, the history and the policy, so an onboard tick is one onnxruntime call, not three.
 # image (B, 3, H, W) in [0, 1], state (B, 13), past (B, k - 1, 13 + 128): the history before this
 # step, fresh (B, 1): 1 at an episode's first step (the history is then this step repeated), else 0
@@ -63,7 +63,7 @@ def checkpoint_of(artifact: str) -> str:
 # Runtimes: torch (the .pt), onnx (float32 graphs), onnx-int8 (float32 graphs except those below)
 RUNTIMES = ("torch", "onnx", "onnx-int8")
 # artifacts with an int8-weight graph ``<name>.int8.onnx`` (dynamic quantisation of their MatMuls,
-# :func:`policies.export.quantize_int8`); the other artifacts run their float32 graph on every onnx runtime
+# :func:`skydodge.policies.export.quantize_int8`); the other artifacts run their float32 graph on every onnx runtime
 INT8_ARTIFACTS: tuple[str, ...] = ("ddm", "student-transformer",
                                    pipeline_of("ddmp"), pipeline_of("student-transformer"))
 

@@ -10,10 +10,9 @@ TEST_SIGNING_KEY = "00112233445566778899aabbccddeeff00112233445566778899aabbccdd
 def make_teacher_zoo(zoo: Path, seed: int = 0) -> Path:
     """Save a random TeacherPolicy in save_teacher's .pt format into ``zoo`` and export it to ONNX."""
     import torch
-
-    from policies.export import export_policy
-    from policies.networks import TeacherPolicy
-    from simbridge.config import WorldConfig
+    from skydodge.policies.export import export_policy
+    from skydodge.policies.networks import TeacherPolicy
+    from skydodge.simbridge.config import WorldConfig
 
     zoo.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)

@@ -21,14 +21,33 @@ ALLOWED = {
 }
 
 
+def _root(module: str) -> str:
+    """The package a module belongs to: ours by its name under ``skydodge.``, others by their first name."""
+    parts = module.split(".")
+    return parts[1] if parts[0] == "skydodge" and len(parts) > 1 else parts[0]
+
+
 def imported_roots(path: Path) -> set[str]:
     roots = set()
     for node in ast.walk(ast.parse(path.read_text(), str(path))):
         if isinstance(node, ast.Import):
-            roots |= {a.name.split(".")[0] for a in node.names}
+            roots |= {_root(a.name) for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            roots.add(node.module.split(".")[0])
+            roots.add(_root(node.module))
     return roots
+
+
+def test_our_code_imports_our_packages_only_under_skydodge():
+    """``pip install .`` installs one import name, skydodge: a bare ``import policies`` would not resolve."""
+    bare = {}
+    for package in sorted(OURS):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                    [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else []
+                if any(n.split(".")[0] in OURS for n in names):
+                    bare.setdefault(str(path.relative_to(ROOT)), []).extend(names)
+    assert not bare, bare
 
 
 @pytest.mark.parametrize("package", sorted(ALLOWED))
@@ -45,5 +64,5 @@ def test_package_imports_only_its_floor(package):
 
 def test_floor_check_sees_a_lazy_import(tmp_path):
     f = tmp_path / "m.py"
-    f.write_text("def f():\n    from policies.networks import X\n    import torch.nn\n")
+    f.write_text("def f():\n    from skydodge.policies.networks import X\n    import torch.nn\n")
     assert imported_roots(f) == {"policies", "torch"}

@@ -6,8 +6,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from simbridge.camera import CLASS_NAMES
+from skydodge.simbridge.camera import CLASS_NAMES
 
 
 def _rate(step, seconds: float, per_call: int = 1) -> float:
@@ -24,8 +23,8 @@ def bench_env(seconds: float = 3.0, batch_sizes: tuple[int, ...] = (1024, 4096, 
 
     All runs use phase 3 with projectiles and the hover action, resetting finished episodes.
     """
-    from policies.vec_env import GateDodgeVecEnv
-    from simbridge.envs import GateDodgeEnv
+    from skydodge.policies.vec_env import GateDodgeVecEnv
+    from skydodge.simbridge.envs import GateDodgeEnv
 
     env = GateDodgeEnv(phase=3, projectiles=True, engine="pybullet", render_mode="rgb_array")
     env.reset(seed=0)
@@ -71,32 +70,31 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     Frames: the held-out split of ``data_dir`` that its training used (the checkpoint's
     ``val_fraction`` and ``seed``), or with ``all_frames`` every frame (for frames rendered with
     another seed, which the detector never saw), labelled as the detector was trained (``labels``:
-    by course progress, or in view order, :func:`policies.detector_data.relabel_visible`).
+    by course progress, or in view order, :func:`skydodge.policies.detector_data.relabel_visible`).
     ``map50``: the gates as the detector names them; for the "visual" design every confident gate
     ranked by height (current, next, other), and ``map50_embedding_rule`` ranks only the three most
-    confident, as the embedding's geometry does (:func:`policies.detector.geometry`); a "ranked"
+    confident, as the embedding's geometry does (:func:`skydodge.policies.detector.geometry`); a "ranked"
     detector names its gates itself, so the two agree. A detector with an embedding branch: there
     ``map50_embedding_rule`` scores the branch's boxes, the ones its embedding is made of.
     ``diagnostics``: the share of each gate class's boxes that some confident gate box finds whatever
     its name (found but misnamed vs missed), the same by box size (``found_by_side_px``:
-    :func:`policies.detector_metrics.found_by_side`), the gates' AP at IoU 0.3 (``map30``: how much of
+    :func:`skydodge.policies.detector_metrics.found_by_side`), the gates' AP at IoU 0.3 (``map30``: how much of
     the AP@0.5 is lost to loose boxes), the AP@0.5 with the boxes refined (``map50_refined``:
-    suppression by centres, then weighted fusion, :func:`policies.detector_metrics.detections`), and the
+    suppression by centres, then weighted fusion, :func:`skydodge.policies.detector_metrics.detections`), and the
     frames whose labels the view can not tell (a next gate, no current one:
-    :func:`policies.detector_metrics.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
+    :func:`skydodge.policies.detector_metrics.next_without_current`). ``map50_tta``: the AP@0.5 of the boxes of
     four views of each frame refined together (mirrored and shifted by half a stride-8 cell:
-    :func:`policies.detector_metrics.view_cells`). Latency: one 160×120 frame, batch 1, 1 thread, ``n``
+    :func:`skydodge.policies.detector_metrics.view_cells`). Latency: one 160×120 frame, batch 1, 1 thread, ``n``
     calls after a warm-up: the torch module (decode and geometry included), ``torch_tta``: the four
     views' boxes, suppressed and fused (``detections(tta=True)``), and, when the zoo has it,
-    ``detector.onnx`` (:func:`tools.sitl.graph_latency_ms`).
+    ``detector.onnx`` (:func:`skydodge.tools.sitl.graph_latency_ms`).
     """
     import torch
-
-    from companion.runtime import default_zoo
-    from companion.telemetry import call_latency_ms
-    from policies.detector import GATE_CANDIDATES, EmbeddingHeads
-    from policies.detector_data import GATE_LABELS, load_frames, relabel_visible, split_frames, to_tensor
-    from policies.detector_metrics import (
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.companion.telemetry import call_latency_ms
+    from skydodge.policies.detector import GATE_CANDIDATES, EmbeddingHeads
+    from skydodge.policies.detector_data import GATE_LABELS, load_frames, relabel_visible, split_frames, to_tensor
+    from skydodge.policies.detector_metrics import (
         average_precision,
         detections,
         evaluate_map,
@@ -105,8 +103,8 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
         found_by_side,
         next_without_current,
     )
-    from policies.detector_train import DetectorTrainConfig
-    from policies.networks import build_exportable
+    from skydodge.policies.detector_train import DetectorTrainConfig
+    from skydodge.policies.networks import build_exportable
 
     z = Path(zoo) if zoo else default_zoo()
     path = z / "detector.pt"
@@ -145,7 +143,7 @@ def bench_detector(data_dir: str | Path, zoo: str | Path | None = None, all_fram
     finally:
         torch.set_num_threads(threads)
     if (z / "detector.onnx").is_file():
-        from tools.sitl import graph_latency_ms
+        from skydodge.tools.sitl import graph_latency_ms
 
         latency["onnx"] = graph_latency_ms(z, ("detector",), n=n)["detector"]
     return {"map50": _rounded(map50), "map50_embedding_rule": _rounded(as_embedded), "map50_tta": _rounded(with_tta),

@@ -1,4 +1,4 @@
-"""Model cards of a zoo: ``<model>.md`` rendered from the record ``<model>.json`` (:mod:`policies.cards`).
+"""Model cards of a zoo: ``<model>.md`` rendered from the record ``<model>.json`` (:mod:`skydodge.policies.cards`).
 
     python -m tools.cards policies/zoo            # render every card from its record
     python -m tools.cards policies/zoo --check    # fail if a card is not its record's render
@@ -19,7 +19,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from policies.cards import load_record, render, render_zoo, save_record
+from skydodge.policies.cards import load_record, render, render_zoo, save_record
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,8 @@ def run_json(command: str) -> dict:
     argv = shlex.split(command)
     if argv[:1] != ["skydodge"]:
         raise ValueError(f"not a skydodge command: {command}")
-    out = subprocess.run([sys.executable, "-m", "tools.cli", *argv[1:]], check=True, capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "skydodge.tools.cli", *argv[1:]], check=True, capture_output=True,
+                         text=True)
     return json.loads(out.stdout)
 
 

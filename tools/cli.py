@@ -7,8 +7,7 @@ import logging
 import sys
 
 import click
-
-from skywire.models import RUNTIMES
+from skydodge.skywire.models import RUNTIMES
 
 
 def _echo_json(data: dict) -> None:
@@ -43,7 +42,7 @@ class _Group(click.Group):
     """Turns expected errors (bad config, bad input, a missing extra) into one clean line and a non-zero exit."""
 
     def invoke(self, ctx: click.Context):  # noqa: ANN201
-        from skywire.config import ConfigError
+        from skydodge.skywire.config import ConfigError
 
         try:
             return super().invoke(ctx)
@@ -95,7 +94,7 @@ def main(verbose: int) -> None:
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a WorldConfig field.")
 def sim(seed: int, gui: bool, projectiles: bool, out: str, config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Fly one course with the scripted controller (aims at gates, ignores projectiles) and plot it."""
-    from tools.flights import fly_scripted  # noqa: I001
+    from skydodge.tools.flights import fly_scripted  # noqa: I001
 
     result, path = fly_scripted(seed=seed, gui=gui, projectiles=projectiles, out=out, config_path=config_path,
                                 overrides=overrides)
@@ -133,10 +132,10 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
              seed_base: int, plot_dir: str | None, as_json: bool, config_path: str | None,
              overrides: tuple[str, ...]) -> None:
     """Score a policy with the paper's protocol (layouts x seconds on the PyBullet engine)."""
-    from policies.evaluate import EvalConfig, evaluate, format_table
-    from simbridge.config import WorldConfig
-    from skywire.config import build_config, load_config
-    from tools.policies import build_policy
+    from skydodge.policies.evaluate import EvalConfig, evaluate, format_table
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import build_config, load_config
+    from skydodge.tools.policies import build_policy
 
     world = load_config(WorldConfig, config_path, overrides)
     cfg = build_config(EvalConfig, {"layouts": layouts, "seconds": seconds, "seed_base": seed_base,
@@ -176,7 +175,7 @@ def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step:
             raise click.UsageError(f"{given[0]} needs --recipe")
         click.echo(ctx.get_help())
         return
-    from tools.recipe import RecipeError, load_recipe, run_recipe
+    from skydodge.tools.recipe import RecipeError, load_recipe, run_recipe
 
     try:
         run_recipe(load_recipe(recipe_path, budget), dry_run=dry_run, from_step=from_step, only=only, say=click.echo)
@@ -199,8 +198,8 @@ def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step:
 def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: int | None,
                       config_path: str | None, overrides: tuple[str, ...], init: str | None, progress: bool) -> None:
     """PPO teacher with the 3-phase curriculum (hover, navigate, evade + navigate)."""
-    from policies.teacher import TrainConfig, train_teacher
-    from skywire.config import load_config
+    from skydodge.policies.teacher import TrainConfig, train_teacher
+    from skydodge.skywire.config import load_config
 
     extra = (f"seed={seed}",) if seed is not None else ()
     cfg = load_config(TrainConfig, config_path, overrides + extra)
@@ -210,7 +209,7 @@ def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: 
 
 
 def _zoo_file(name: str) -> str:
-    from companion.runtime import default_zoo
+    from skydodge.companion.runtime import default_zoo
 
     return str(default_zoo() / name)
 
@@ -231,10 +230,10 @@ def dataset() -> None:
 def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, seed: int, progress: bool,
                          config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Auto-labelled camera frames (boxes from sim ground truth) while flying the teacher and scripted."""
-    from policies.datasets import collect_detector_frames
-    from policies.teacher import load_teacher
-    from simbridge.config import WorldConfig
-    from skywire.config import load_config
+    from skydodge.policies.datasets import collect_detector_frames
+    from skydodge.policies.teacher import load_teacher
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import load_config
 
     teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
     world = load_config(WorldConfig, config_path, overrides)
@@ -254,11 +253,11 @@ def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, se
 def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, detector_path: str | None, seed: int,
                        store_frames: bool, progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action."""
-    from policies.datasets import collect_policy_data
-    from policies.networks import load_detector
-    from policies.teacher import load_teacher
-    from simbridge.config import WorldConfig
-    from skywire.config import load_config
+    from skydodge.policies.datasets import collect_policy_data
+    from skydodge.policies.networks import load_detector
+    from skydodge.policies.teacher import load_teacher
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import load_config
 
     teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
     detector = load_detector(detector_path or _zoo_file("detector.pt"))
@@ -277,8 +276,8 @@ def dataset_reembed_cmd(data_path: str, detector_path: str, out_path: str, progr
     """Recompute a policy dataset's embeddings with another detector, from its stored camera frames."""
     from pathlib import Path
 
-    from policies.datasets import reembed_policy_data
-    from policies.networks import load_detector
+    from skydodge.policies.datasets import reembed_policy_data
+    from skydodge.policies.networks import load_detector
 
     if Path(out_path).resolve() == Path(data_path).resolve():
         raise click.BadParameter("must differ from --data (the source is kept)", param_hint="--out")
@@ -307,7 +306,7 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
     """Train the one-stage detector from scratch (reports mAP@0.5 per class on a held-out split), or
     with --distill-from a smaller one that reproduces a trained detector's embedding (with --onto:
     an embedding branch on another detector)."""
-    from skywire.config import load_config
+    from skydodge.skywire.config import load_config
 
     overrides = overrides + ((f"epochs={epochs}",) if epochs else ())
     if onto and not distill_from:
@@ -317,12 +316,12 @@ def train_detector_cmd(data_dir: str, out_path: str, epochs: int | None, overrid
         raise click.BadParameter("not with --distill-from (a distilled detector starts from its source's "
                                  "layers or --onto's)", param_hint="--init")
     if distill_from:
-        from policies.detector_distill import DetectorDistillConfig, distill_detector
+        from skydodge.policies.detector_distill import DetectorDistillConfig, distill_detector
 
         res = distill_detector(data_dir, distill_from, out_path, load_config(DetectorDistillConfig, None, overrides),
                                progress=progress, onto_path=onto)
     else:
-        from policies.detector_train import DetectorTrainConfig, InitMismatch, train_detector
+        from skydodge.policies.detector_train import DetectorTrainConfig, InitMismatch, train_detector
 
         try:
             res = train_detector(data_dir, out_path, load_config(DetectorTrainConfig, None, overrides),
@@ -336,14 +335,14 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
                    overrides: tuple[str, ...], progress: bool, arch: str | None = None,
                    teacher_path: str | None = None, init_encoder: str | None = None,
                    distill_from: str | None = None, source_data: tuple[str, ...] = ()) -> None:
-    from policies.students import StudentTrainConfig, train_history_model
-    from skywire.config import load_config
+    from skydodge.policies.students import StudentTrainConfig, train_history_model
+    from skydodge.skywire.config import load_config
 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
     teacher = None
     if kind == "ddm" and (teacher_path or not distill_from):  # a distilled DDM flies its source's head
-        from policies.teacher import load_teacher
+        from skydodge.policies.teacher import load_teacher
 
         teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
     try:
@@ -411,7 +410,7 @@ def train_ddm_cmd(teacher_path: str | None, data: tuple[str, ...], out_path: str
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt.")
 def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
     """Average the weights of fine-tunes of one student/DDM (a uniform model soup); score it after."""
-    from policies.students import average_checkpoints
+    from skydodge.policies.students import average_checkpoints
 
     try:
         _echo_json(average_checkpoints(list(checkpoints), out_path))
@@ -429,8 +428,8 @@ def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
 def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | None, overrides: tuple[str, ...],
                      progress: bool) -> None:
     """The whole vision pipeline: frames -> detector -> teacher data -> DDM/students -> DAgger (resumable)."""
-    from policies.vision import VisionConfig, train_vision
-    from skywire.config import load_config
+    from skydodge.policies.vision import VisionConfig, train_vision
+    from skydodge.skywire.config import load_config
 
     cfg = load_config(VisionConfig, config_path, overrides)
     _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress))
@@ -458,8 +457,8 @@ def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple
                      teacher_path: str | None, detector_path: str | None, config_path: str | None,
                      overrides: tuple[str, ...], progress: bool) -> None:
     """More DAgger rounds from a DDM (or a student): it flies, the teacher labels, fine-tune on all data (resumable)."""
-    from policies.vision import DaggerConfig, dagger
-    from skywire.config import load_config
+    from skydodge.policies.vision import DaggerConfig, dagger
+    from skydodge.skywire.config import load_config
 
     if (ddm_path is None) == (student_path is None):
         raise click.UsageError("give the model that flies: --ddm or --student (one of them)")
@@ -483,7 +482,7 @@ def bench() -> None:
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench_env_cmd(seconds: float, as_json: bool) -> None:
     """Simulator throughput: PyBullet env with/without camera and the batched VecEnv."""
-    from tools.bench import bench_env
+    from skydodge.tools.bench import bench_env
 
     res = bench_env(seconds=seconds)
     _echo_result(res, as_json)
@@ -500,7 +499,7 @@ def _protocol_options(f):  # noqa: ANN001, ANN201 - click decorator: the evaluat
 
 
 def _cpus(ctx: click.Context, param: click.Parameter, value: str | None) -> tuple[int, ...] | None:
-    from skywire.affinity import parse_cpus
+    from skydodge.skywire.affinity import parse_cpus
 
     try:
         return None if value is None else parse_cpus(value)
@@ -514,7 +513,7 @@ _PIN_HELP = ("Pin the bridge and the companion to separate cores (the companion 
 
 
 def _fly_policy_choices() -> list[str]:
-    from companion.runtime import POLICIES
+    from skydodge.companion.runtime import POLICIES
 
     return list(POLICIES)
 
@@ -550,9 +549,9 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
              as_json: bool,
              config_path: str | None, overrides: tuple[str, ...]) -> None:
     """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
-    from simbridge.bridge import BridgeConfig, serve
-    from simbridge.config import WorldConfig
-    from skywire.config import build_config, load_config
+    from skydodge.simbridge.bridge import BridgeConfig, serve
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import build_config, load_config
 
     if seed is not None:
         seed_base, layouts = seed, 1
@@ -576,8 +575,8 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
     if as_json:
         _echo_json(res)
     else:
-        from simbridge.protocol import format_table
-        from tools.sitl import metrics_from_bridge
+        from skydodge.simbridge.protocol import format_table
+        from skydodge.tools.sitl import metrics_from_bridge
 
         st = res["stats"]
         if res["episodes"]:
@@ -608,15 +607,15 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
                   tlog: str | None, stats_json: str | None, as_json: bool, config_path: str | None,
                   overrides: tuple[str, ...]) -> None:
     """Onboard companion: decode the link, run the policy at the control rate, command the rotors."""
-    from companion.app import run_companion
-    from companion.config import CompanionConfig
-    from skywire.config import build_config, read_mapping
+    from skydodge.companion.app import run_companion
+    from skydodge.companion.config import CompanionConfig
+    from skydodge.skywire.config import build_config, read_mapping
 
     data = read_mapping(config_path) if config_path else {}
     given = {"connect": connect, "policy": policy_name, "runtime": runtime, "zoo": zoo, "camera": camera,
              "failsafe": failsafe, "cpus": cpus, "signing_key": signing_key, "tlog": tlog, "stats_json": stats_json}
     data.update({k: v for k, v in given.items() if v is not None})
-    from skywire.config import apply_overrides
+    from skydodge.skywire.config import apply_overrides
 
     cfg = build_config(CompanionConfig, apply_overrides(data, overrides))
     code, stats = run_companion(cfg)
@@ -651,10 +650,10 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
             tlog: str | None, spin_s: float, pin: bool, as_json: bool, config_path: str | None,
             overrides: tuple[str, ...]) -> None:
     """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
-    from companion.runtime import VISION_POLICIES
-    from policies.evaluate import EvalConfig, format_table
-    from skywire.config import build_config
-    from tools.sitl import SitlError, fly
+    from skydodge.companion.runtime import VISION_POLICIES
+    from skydodge.policies.evaluate import EvalConfig, format_table
+    from skydodge.skywire.config import build_config
+    from skydodge.tools.sitl import SitlError, fly
 
     if camera is False and policy_name in VISION_POLICIES:
         raise click.UsageError(f"--no-camera: {policy_name} flies on the camera (camera + IMU); drop --no-camera")
@@ -687,13 +686,13 @@ def replay_cmd(log_path: str, policy_name: str | None, runtime: str, zoo: str | 
     """Feed a recorded .tlog back through the companion's decode path and report what it decoded."""
     from pathlib import Path
 
-    from companion.app import replay
-    from companion.config import CompanionConfig
+    from skydodge.companion.app import replay
+    from skydodge.companion.config import CompanionConfig
 
     policy = None
     cfg = CompanionConfig(runtime=runtime)
     if policy_name:
-        from companion.runtime import make_policy
+        from skydodge.companion.runtime import make_policy
 
         policy = make_policy(policy_name, runtime, Path(zoo) if zoo else None)
         cfg = CompanionConfig(policy=policy_name, runtime=runtime)
@@ -717,8 +716,8 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
 
     A vision policy's networks are also exported as one graph, <policy>-pipeline.onnx (detector,
     history and policy: one onnxruntime call per control tick), which its onnx runtimes fly."""
-    from companion.runtime import default_zoo
-    from policies.export import ExportError, export_policy
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.export import ExportError, export_policy
 
     try:
         cards = export_policy(policy_name, zoo or default_zoo(), out_dir, tol)
@@ -742,7 +741,7 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json: bool) -> None:
     """Detector: mAP@0.5 per class on labelled frames, and CPU latency at the camera resolution."""
-    from tools.bench import bench_detector
+    from skydodge.tools.bench import bench_detector
 
     res = bench_detector(data_dir, zoo=zoo, all_frames=all_frames)
     _echo_result(res, as_json)
@@ -757,7 +756,7 @@ def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench_sitl_cmd(seconds: float, zoo: str | None, pin: bool, as_json: bool) -> None:
     """SITL over MAVLink: lockstep real-time factor, companion tick latency and memory per runtime."""
-    from tools.sitl import bench_sitl
+    from skydodge.tools.sitl import bench_sitl
 
     res = bench_sitl(seconds=seconds, zoo=zoo, pin=pin)
     _echo_result(res, as_json)

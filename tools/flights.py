@@ -3,19 +3,18 @@
 from __future__ import annotations
 
 import numpy as np
-
-from simbridge.config import WorldConfig
-from simbridge.plotting import FlightTrace, plot_trace
-from simbridge.protocol import layout_course
-from simbridge.rewards import RewardConfig
-from simbridge.rollout import EpisodeResult, ObsPolicy, run_episode
-from simbridge.scripted import ScriptedController
-from skywire.config import load_config
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.plotting import FlightTrace, plot_trace
+from skydodge.simbridge.protocol import layout_course
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.rollout import EpisodeResult, ObsPolicy, run_episode
+from skydodge.simbridge.scripted import ScriptedController
+from skydodge.skywire.config import load_config
 
 
 def fly_scripted(seed: int = 0, gui: bool = False, projectiles: bool = True, out: str | None = "run.png",
                  config_path: str | None = None, overrides: tuple[str, ...] = ()) -> tuple[EpisodeResult, str | None]:
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     world = load_config(WorldConfig, config_path, overrides).with_projectiles(projectiles)
     sim = PyBulletWorld(world, RewardConfig.for_phase(3 if projectiles else 2), gui=gui)

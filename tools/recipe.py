@@ -4,7 +4,7 @@ A recipe is an ordered list of named steps. Each step is one ``skydodge`` comman
 or a string), the files it ``makes``, and the zoo files it ``ships`` (``{zoo file: made file}``,
 copied into the zoo once the step has run; a made file inside the zoo ships as it is). A step may
 also fold JSON reports it makes into a model's record (``reports: {model: {label: file}}``): the
-card's training reports (:mod:`policies.cards`). Shipping a model's weights names the step in that
+card's training reports (:mod:`skydodge.policies.cards`). Shipping a model's weights names the step in that
 model's record (``made_by``).
 
 Inside a command, ``@name`` stands for the argv of the preset ``name`` (``presets:``, which may
@@ -221,7 +221,7 @@ def shipped(step: Step, zoo: Path) -> list[str]:
 
 def _argv(step: Step) -> list[str]:
     """The process to start: ``skydodge …`` through this interpreter (the venv the runner runs in)."""
-    return [sys.executable, "-m", "tools.cli", *step.argv[1:]]
+    return [sys.executable, "-m", "skydodge.tools.cli", *step.argv[1:]]
 
 
 def _missing(step: Step, cwd: Path) -> list[str]:
@@ -244,7 +244,7 @@ def _shown(path: Path, cwd: Path) -> str:
 
 def _ship(recipe: Recipe, step: Step, cwd: Path) -> None:
     """Copy the step's shipped files into the zoo; fold its reports into the records."""
-    from policies.cards import load_record, save_record
+    from skydodge.policies.cards import load_record, save_record
 
     zoo = cwd / recipe.zoo
     for name, src in step.ships.items():

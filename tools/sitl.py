@@ -2,7 +2,7 @@
 
 :func:`fly` starts ``skydodge sitl`` and ``skydodge companion`` as two OS processes (each in its
 own session, so only this function signals them), flies the evaluator's protocol over MAVLink,
-and returns the same result dict as :func:`policies.evaluate.evaluate` plus a ``wire`` section
+and returns the same result dict as :func:`skydodge.policies.evaluate.evaluate` plus a ``wire`` section
 (bridge and companion statistics). Both processes are shut down on every path out: normal end,
 error, timeout or Ctrl-C.
 """
@@ -21,13 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from companion.runtime import VISION_POLICIES
-from policies.evaluate import EvalConfig
-from simbridge.protocol import LayoutRun, ProtocolConfig, protocol_result
-from simbridge.rollout import EpisodeResult
-from skywire.affinity import format_cpus, sitl_split
-from skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
+from skydodge.companion.runtime import VISION_POLICIES
+from skydodge.policies.evaluate import EvalConfig
+from skydodge.simbridge.protocol import LayoutRun, ProtocolConfig, protocol_result
+from skydodge.simbridge.rollout import EpisodeResult
+from skydodge.skywire.affinity import format_cpus, sitl_split
+from skydodge.skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +39,7 @@ class SitlError(RuntimeError):
 
 
 def _cli() -> list[str]:
-    return [sys.executable, "-m", "tools.cli"]
+    return [sys.executable, "-m", "skydodge.tools.cli"]
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -86,7 +85,7 @@ def episodes_from_bridge(res: dict[str, Any]) -> list[EpisodeResult]:
 
 
 def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
-    """The evaluator's result dict (:func:`simbridge.protocol.protocol_result`) from the bridge's episodes."""
+    """The evaluator's result dict (:func:`skydodge.simbridge.protocol.protocol_result`) from the bridge's episodes."""
     cfg = ProtocolConfig(layouts=res["layouts"], seconds=res["seconds_per_layout"], seed_base=res["seed_base"],
                          projectiles=res["projectiles"])
     runs = [LayoutRun(i, seed, course=(np.zeros((0, 3)), np.zeros(0))) for i, seed in enumerate(cfg.seeds())]
@@ -105,13 +104,13 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
 
     ``spin_s`` > 0 makes both processes poll that long for the other's message before blocking
     (bridge ``--spin``, companion ``spin_s``). ``pin`` puts the companion alone on the last allowed
-    core and the bridge on the others (:func:`skywire.affinity.sitl_split`; no pinning with one core).
+    core and the bridge on the others (:func:`skydodge.skywire.affinity.sitl_split`; no pinning with one core).
     ``progress`` shows a bar over the protocol's simulated seconds (on a terminal).
-    Returns :func:`policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError` when
+    Returns :func:`skydodge.policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError` when
     either side fails (with both processes' log tails).
     """
-    from simbridge.config import WorldConfig
-    from skywire.config import load_config
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import load_config
 
     cfg = cfg or EvalConfig()
     camera = camera or policy in VISION_POLICIES  # a vision policy flies on the camera stream
@@ -128,7 +127,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
         p.unlink(missing_ok=True)
     key_args: list[str] = []
     if signing_key:
-        from skywire.mavlink import parse_signing_key
+        from skydodge.skywire.mavlink import parse_signing_key
 
         key_file = wd / "signing.key"
         key_file.write_text(parse_signing_key(signing_key).hex())
@@ -247,15 +246,14 @@ def _wait_with_progress(sitl: subprocess.Popen, timeout_s: float, progress_file:
 
 def _bench_zoo(zoo: str | Path | None, workdir: Path) -> tuple[Path, str]:
     """A zoo with teacher.onnx and teacher.pt: the given/shipped one, else a randomly initialised teacher."""
-    from companion.runtime import default_zoo
+    from skydodge.companion.runtime import default_zoo
 
     z = Path(zoo) if zoo else default_zoo()
     if (z / "teacher.onnx").is_file() and (z / "teacher.pt").is_file():
         return z, "shipped" if zoo is None else str(z)
     import torch
-
-    from policies.export import export_policy
-    from policies.networks import TeacherPolicy
+    from skydodge.policies.export import export_policy
+    from skydodge.policies.networks import TeacherPolicy
 
     torch.manual_seed(0)
     out = workdir / "zoo"
@@ -272,10 +270,9 @@ def graph_latency_ms(zoo: Path, names: tuple[str, ...], n: int = 500,
     (1 thread, batch 1, random inputs): p50/p99 ms. Set beside the in-flight tick, it shows what the
     loop around the graphs costs."""
     import numpy as np
-
-    from companion.runtime import OnnxModel
-    from companion.telemetry import call_latency_ms
-    from policies.export import INPUT_SHAPES, random_inputs
+    from skydodge.companion.runtime import OnnxModel
+    from skydodge.companion.telemetry import call_latency_ms
+    from skydodge.policies.export import INPUT_SHAPES, random_inputs
 
     out = {}
     rng = np.random.default_rng(0)

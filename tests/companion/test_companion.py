@@ -2,13 +2,12 @@
 
 import numpy as np
 import pytest
-
-from companion.app import EXIT_LINK_LOST, Companion
-from companion.config import CompanionConfig
-from companion.failsafe import Failsafe
-from companion.link import LinkClosed
-from skywire import mavlink as mv
-from skywire.config import ConfigError, build_config
+from skydodge.companion.app import EXIT_LINK_LOST, Companion
+from skydodge.companion.config import CompanionConfig
+from skydodge.companion.failsafe import Failsafe
+from skydodge.companion.link import LinkClosed
+from skydodge.skywire import mavlink as mv
+from skydodge.skywire.config import ConfigError, build_config
 
 
 class FakePolicy:
@@ -226,9 +225,8 @@ def test_opencv_file_source_and_sim_stream_frames(tmp_path):
     import socket
 
     import cv2
-
-    from companion.camera import open_camera
-    from skywire.camera_stream import FrameHeader, encode_frame
+    from skydodge.companion.camera import open_camera
+    from skydodge.skywire.camera_stream import FrameHeader, encode_frame
 
     path = tmp_path / "v.avi"
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10, (32, 24))
@@ -262,7 +260,7 @@ def test_opencv_file_source_and_sim_stream_frames(tmp_path):
 
 def test_flight_controller_messages_decode_like_sitl():
     """A real FC's EKF/IMU messages (ATTITUDE_QUATERNION, LOCAL_POSITION_NED, HIGHRES_IMU) give the same state."""
-    from companion.state import StateDecoder
+    from skydodge.companion.state import StateDecoder
 
     d = mv.dialect()
     enc = mv.Encoder(1, 1)
@@ -381,7 +379,7 @@ class TimeoutsLink(ListLink):
 
 def _zero_timeouts(spin_before_tick_s, cores, monkeypatch):
     """How many recv(0.0) a 31-step flight makes: a busy poll starts with one, a blocking wait does not."""
-    monkeypatch.setattr("companion.app.os.cpu_count", lambda: cores)
+    monkeypatch.setattr("skydodge.companion.app.os.cpu_count", lambda: cores)
     link = TimeoutsLink(_flight(31))
     Companion(CompanionConfig(spin_before_tick_s=spin_before_tick_s), policy=WarmPolicy(), link=link).run()
     return link.timeouts.count(0.0)

@@ -4,10 +4,10 @@ import gc
 import weakref
 
 import pytest
+from skydodge.companion.app import Companion
+from skydodge.companion.config import CompanionConfig
+from skydodge.companion.gcpause import GcBetweenTicks
 
-from companion.app import Companion
-from companion.config import CompanionConfig
-from companion.gcpause import GcBetweenTicks
 from tests.companion.test_companion import FakePolicy, SilentLink, _msgs
 
 

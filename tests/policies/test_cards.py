@@ -5,10 +5,9 @@ import shlex
 from pathlib import Path
 
 import pytest
-
-from policies.cards import eval_table, load_record, model_of, put_export, render, save_record
-from tools.cards import main as cards_main
-from tools.recipe import load_recipe, shipped
+from skydodge.policies.cards import eval_table, load_record, model_of, put_export, render, save_record
+from skydodge.tools.cards import main as cards_main
+from skydodge.tools.recipe import load_recipe, shipped
 
 ROOT = Path(__file__).resolve().parents[2]
 ZOO = ROOT / "policies" / "zoo"

@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 import torch
-
-from policies.detector import GATE, NET_CLASSES, PROJECTILE, Detector, decode, geometry
-from policies.detector_data import build_targets, relabel_visible, to_tensor
-from policies.detector_metrics import (
+from skydodge.policies.detector import GATE, NET_CLASSES, PROJECTILE, Detector, decode, geometry
+from skydodge.policies.detector_data import build_targets, relabel_visible, to_tensor
+from skydodge.policies.detector_metrics import (
     average_precision,
     boxes_px,
     detections,
@@ -15,9 +14,9 @@ from policies.detector_metrics import (
     found_by_side,
     next_without_current,
 )
-from policies.detector_train import clip_cells, detector_loss
-from policies.export import export_module
-from simbridge.camera import CLASS_NAMES
+from skydodge.policies.detector_train import clip_cells, detector_loss
+from skydodge.policies.export import export_module
+from skydodge.simbridge.camera import CLASS_NAMES
 
 
 def _cells(entries, n_cells=10):
@@ -182,7 +181,7 @@ def test_next_without_current_counts_frames_where_the_current_gate_is_out_of_vie
 
 def test_decode_of_all_scales_in_one_pass_matches_the_per_scale_formula():
     # decode() concatenates the scales' cells and decodes them at once; here each scale by itself.
-    from policies.detector import STRIDES, decode
+    from skydodge.policies.detector import STRIDES, decode
 
     torch.manual_seed(3)
     outs = [torch.randn(2, 2, 5, h, w) * 2 for h, w in ((15, 20), (8, 10), (4, 5))]
@@ -292,8 +291,8 @@ def test_detector_exports_with_parity(tmp_path, classes, context, fpn, p2, embed
 
 
 def test_fingerprint_names_the_weights_and_same_detector_refuses_a_mix():
-    from policies.detector import fingerprint
-    from policies.students import same_detector
+    from skydodge.policies.detector import fingerprint
+    from skydodge.policies.students import same_detector
 
     torch.manual_seed(0)
     a, b = Detector(), Detector()
@@ -335,7 +334,7 @@ def test_found_at_edge_tells_gates_cut_by_the_frame_from_those_inside():
 
 
 def test_fuse_moves_a_kept_box_to_the_weighted_mean_of_its_overlapping_neighbours():
-    from policies.detector_metrics import fuse, nms
+    from skydodge.policies.detector_metrics import fuse, nms
 
     boxes = np.array([[10, 10, 20, 20], [12, 10, 22, 20], [60, 60, 70, 70]], np.float32)
     scores = np.array([0.9, 0.3, 0.5], np.float32)
@@ -350,7 +349,7 @@ def test_fuse_moves_a_kept_box_to_the_weighted_mean_of_its_overlapping_neighbour
 
 
 def test_nms_by_centres_suppresses_a_shifted_duplicate_that_plain_nms_keeps():
-    from policies.detector_metrics import _iou, nms
+    from skydodge.policies.detector_metrics import _iou, nms
 
     # Two boxes of one 12-px gate, 5 px apart (IoU 0.41), and a box of another gate beside it whose
     # centre lies outside the first (it stays either way).
@@ -363,7 +362,7 @@ def test_nms_by_centres_suppresses_a_shifted_duplicate_that_plain_nms_keeps():
 
 
 def test_mirrored_targets_are_the_targets_of_the_mirrored_boxes():
-    from policies.detector_data import mirror_targets
+    from skydodge.policies.detector_data import mirror_targets
 
     hw, w = (120, 160), 160
     # boxes of all three scales' sizes, centres off the cells' halves (where the neighbour cell is a tie)
@@ -382,7 +381,7 @@ def test_mirrored_targets_are_the_targets_of_the_mirrored_boxes():
 
 @pytest.mark.parametrize("shift, mirror", [((5, -3), False), ((-12, 9), True), ((-7, 4), False), ((3, 0), True)])
 def test_shifted_frames_keep_their_boxes_on_their_pixels(shift, mirror):
-    from policies.detector_data import shift_frames
+    from skydodge.policies.detector_data import shift_frames
 
     img = torch.zeros(1, 3, 120, 160)
     boxes = np.array([[[150, 20, 160, 40], [10, 60, 30, 70], [80, 100, 96, 120]]], np.float32)
@@ -407,7 +406,7 @@ def test_shifted_frames_keep_their_boxes_on_their_pixels(shift, mirror):
 @pytest.mark.parametrize("scale, shift, mirror", [(1.25, (4, -3), False), (0.8, (-6, 5), True), (1.0, (7, 2), False),
                                                    (0.7, (0, 0), False)])
 def test_scaled_frames_keep_their_boxes_on_their_pixels(scale, shift, mirror):
-    from policies.detector_data import shift_frames
+    from skydodge.policies.detector_data import shift_frames
 
     # One box per channel (so resampling blur of one cannot touch another); the first and last at a border.
     img = torch.zeros(1, 3, 120, 160)
@@ -428,7 +427,7 @@ def test_scaled_frames_keep_their_boxes_on_their_pixels(scale, shift, mirror):
 
 
 def test_scale_one_resamples_to_the_whole_pixel_shift():
-    from policies.detector_data import shift_frames
+    from skydodge.policies.detector_data import shift_frames
 
     gen = torch.Generator().manual_seed(3)
     img = torch.rand(2, 3, 120, 160, generator=gen)
@@ -443,7 +442,7 @@ def test_scale_one_resamples_to_the_whole_pixel_shift():
 
 
 def test_averaged_weights_follow_the_decay_of_each_step():
-    from policies.detector_train import DetectorTrainConfig, fit_on_frames
+    from skydodge.policies.detector_train import DetectorTrainConfig, fit_on_frames
 
     model = torch.nn.Linear(2, 1)
     seen = []
@@ -489,7 +488,7 @@ class _BrightSpot(torch.nn.Module):
 
 @pytest.mark.parametrize("xy", [(13, 37), (150, 5), (80, 110)])
 def test_tta_views_map_every_box_back_to_the_frame(xy):
-    from policies.detector_metrics import TTA_SHIFT_PX, view_cells
+    from skydodge.policies.detector_metrics import TTA_SHIFT_PX, view_cells
 
     x, y = xy
     frames = np.zeros((1, 120, 160, 3), np.uint8)

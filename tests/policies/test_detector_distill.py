@@ -3,11 +3,10 @@
 import numpy as np
 import pytest
 import torch
-
-from policies.detector import WIDTHS, Detector, EmbeddingHeads, decode, fingerprint, geometry, weights_hash
-from policies.detector_distill import DetectorDistillConfig, branch_student, distill_loss, embedding_agreement
-from policies.detector_train import fit_on_frames
-from policies.networks import build_exportable
+from skydodge.policies.detector import WIDTHS, Detector, EmbeddingHeads, decode, fingerprint, geometry, weights_hash
+from skydodge.policies.detector_distill import DetectorDistillConfig, branch_student, distill_loss, embedding_agreement
+from skydodge.policies.detector_train import fit_on_frames
+from skydodge.policies.networks import build_exportable
 
 NARROW = (4, 8, 8, 16, 16)
 

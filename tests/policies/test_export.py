@@ -7,11 +7,10 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from skydodge.policies.export import DEFAULT_TOL, ExportError, export_model, export_module
+from skydodge.policies.networks import EMBED_DIM, STATE_DIM, TransformerEncoder
+from skydodge.skywire.models import IO_NAMES, ONNX_OPSET
 from torch import nn
-
-from policies.export import ExportError, export_model, export_module
-from policies.networks import EMBED_DIM, STATE_DIM, TransformerEncoder
-from skywire.models import IO_NAMES, ONNX_OPSET
 
 
 def test_teacher_export_card_and_parity(teacher_zoo, tmp_path):
@@ -79,7 +78,7 @@ def test_parity_failure_is_an_error_and_leaves_no_graph_to_fly(teacher_zoo, tmp_
     with pytest.raises(ExportError, match="teacher.onnx not written"):
         export_model("teacher", teacher_zoo / "teacher.pt", tmp_path, tol=-1.0)
     assert {n: (tmp_path / n).read_bytes() for n in before} == before
-    from policies.export import INPUT_SHAPES, quantize_int8
+    from skydodge.policies.export import INPUT_SHAPES, quantize_int8
 
     with pytest.raises(ExportError, match="int8 vs float graph max abs diff .* teacher.int8.onnx not written"):
         quantize_int8("teacher", tmp_path, INPUT_SHAPES["teacher"], tol=-1.0)
@@ -99,9 +98,9 @@ SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transf
 @pytest.mark.slow
 @pytest.mark.parametrize("name", SHIPPED)
 def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_path):
-    from companion.runtime import default_zoo
-    from policies.export import input_shapes_for, random_inputs
-    from skywire.models import checkpoint_of
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.export import input_shapes_for, random_inputs
+    from skydodge.skywire.models import checkpoint_of
 
     zoo = default_zoo()
     pt = zoo / f"{checkpoint_of(name)}.pt"
@@ -115,15 +114,16 @@ def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_
     blob = torch.load(pt, map_location="cpu", weights_only=True)
     feed = random_inputs(input_shapes_for(name, blob), 4, np.random.default_rng(0))
     for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        # a stale graph differs by far more; a re-export by other onnx / onnxruntime builds by a few 1e-6
+        np.testing.assert_allclose(a, b, atol=DEFAULT_TOL)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("policy", ["ddmp", "student-tcn", "student-transformer"])
 def test_every_shipped_pipeline_exports_with_parity_and_matches_its_onnx(policy, tmp_path):
-    from companion.runtime import default_zoo
-    from policies.export import export_pipeline, pipeline_shapes, random_inputs
-    from skywire.models import pipeline_of
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.export import export_pipeline, pipeline_shapes, random_inputs
+    from skydodge.skywire.models import pipeline_of
 
     card = export_pipeline(policy, default_zoo(), tmp_path)
     assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
@@ -132,13 +132,14 @@ def test_every_shipped_pipeline_exports_with_parity_and_matches_its_onnx(policy,
     fresh = ort.InferenceSession(str(tmp_path / f"{name}.onnx"), providers=["CPUExecutionProvider"])
     feed = random_inputs(pipeline_shapes(card["history"]), 4, np.random.default_rng(0))
     for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
-        np.testing.assert_allclose(a, b, atol=1e-6)
+        # a stale graph differs by far more; a re-export by other onnx / onnxruntime builds by a few 1e-6
+        np.testing.assert_allclose(a, b, atol=DEFAULT_TOL)
 
 
 @pytest.mark.parametrize("name", ["detector", "ddm", "ddmp-pipeline"])
 def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
-    from companion.runtime import OnnxModel, default_zoo
-    from policies.export import INPUT_SHAPES, random_inputs
+    from skydodge.companion.runtime import OnnxModel, default_zoo
+    from skydodge.policies.export import INPUT_SHAPES, random_inputs
 
     path = default_zoo() / f"{name}.onnx"
     fixed, dynamic = OnnxModel(path, batch=1), OnnxModel(path, batch=None)
@@ -155,9 +156,9 @@ def test_onboard_session_with_a_fixed_batch_matches_the_dynamic_graph(name):
 def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projection_float(name, tmp_path):
     import shutil
 
-    from companion.runtime import default_zoo
-    from policies.export import INPUT_SHAPES, INT8_PIPELINE_TOL, INT8_TOL, quantize_int8, random_inputs
-    from skywire.models import PIPELINE_PARTS, checkpoint_of
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.export import INPUT_SHAPES, INT8_PIPELINE_TOL, INT8_TOL, quantize_int8, random_inputs
+    from skydodge.skywire.models import PIPELINE_PARTS, checkpoint_of
 
     zoo = default_zoo()
     if not (zoo / f"{name}.int8.onnx").is_file():
@@ -177,13 +178,13 @@ def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projectio
     assert not any(n.op_type in ("ConvInteger", "DynamicQuantizeLinear", "MatMulInteger")
                    and not n.name.startswith("/model/") for n in graph.node if name in PIPELINE_PARTS)
     # Every encoder layer's four MatMuls (qkv, projection, feed-forward in and out) are int8.
-    from policies.networks import history_spec
-    from policies.students import load_checkpoint
+    from skydodge.policies.networks import history_spec
+    from skydodge.policies.students import load_checkpoint
 
     model = PIPELINE_PARTS[name][1] if name in PIPELINE_PARTS else name
     layers = history_spec(load_checkpoint(zoo / f"{checkpoint_of(model)}.pt")["model"])["layers"]
     assert card["quantisation"]["int8_matmuls"] == sum(n.op_type == "MatMulInteger" for n in graph.node) >= 4 * layers
-    from policies.cards import model_of
+    from skydodge.policies.cards import model_of
 
     assert "int8" in (tmp_path / f"{model_of(name + '.int8.onnx')}.md").read_text()
     # The shipped int8 graph is this quantisation of the shipped float graph (not a stale file).
@@ -194,7 +195,7 @@ def test_int8_graph_is_the_quantised_shipped_graph_and_keeps_its_input_projectio
 
 
 def test_onnx_file_picks_the_int8_graph_only_where_one_ships():
-    from skywire.models import INT8_ARTIFACTS, onnx_file
+    from skydodge.skywire.models import INT8_ARTIFACTS, onnx_file
 
     assert onnx_file("ddm", "onnx-int8") == "ddm.int8.onnx" and "ddm" in INT8_ARTIFACTS
     assert onnx_file("detector", "onnx-int8") == "detector.onnx"
@@ -207,7 +208,7 @@ def test_onnx_file_picks_the_int8_graph_only_where_one_ships():
 
 @pytest.mark.parametrize("wrong_every", [128, 1])
 def test_parity_sets_aside_a_few_argmax_ties_but_not_a_wrong_graph(wrong_every):
-    from policies.export import TIE_FRACTION, _parity
+    from skydodge.policies.export import TIE_FRACTION, _parity
 
     def reference(feed):
         return [feed["x"] * 2.0]

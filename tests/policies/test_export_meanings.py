@@ -1,9 +1,8 @@
 """An exported graph says what it reads: each input's fields, units and normalisation in its ONNX metadata."""
 
 import onnx
-
-from policies.export import export_model
-from skywire.contract import INPUT_MEANINGS, PRIV_FIELDS, STATE_FIELDS
+from skydodge.policies.export import export_model
+from skydodge.skywire.contract import INPUT_MEANINGS, PRIV_FIELDS, STATE_FIELDS
 
 
 def test_exported_graph_names_its_inputs_fields(teacher_zoo, tmp_path):

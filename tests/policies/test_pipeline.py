@@ -4,11 +4,10 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-
-from policies.detector import Detector, fingerprint
-from policies.export import export_pipeline, random_inputs
-from policies.networks import STATE_DIM, Z_DIM, HistoryModel, PolicyHead, VisionPipeline, build_pipeline
-from skywire.history import HistoryBuffer
+from skydodge.policies.detector import Detector, fingerprint
+from skydodge.policies.export import export_pipeline, random_inputs
+from skydodge.policies.networks import STATE_DIM, Z_DIM, HistoryModel, PolicyHead, VisionPipeline, build_pipeline
+from skydodge.skywire.history import HistoryBuffer
 
 
 def _parts(seed: int = 0, k: int = 5):

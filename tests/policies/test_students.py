@@ -3,9 +3,8 @@
 import numpy as np
 import pytest
 import torch
-
-from policies.networks import TeacherPolicy
-from policies.students import StudentTrainConfig, load_history_model, train_history_model
+from skydodge.policies.networks import TeacherPolicy
+from skydodge.policies.students import StudentTrainConfig, load_history_model, train_history_model
 
 
 def _dataset(path, teacher: TeacherPolicy, n_eps: int = 40, steps: int = 25, seed: int = 0):
@@ -54,7 +53,7 @@ def test_ddm_training_lowers_its_validation_losses(tmp_path, teacher, action_wei
 
 
 def test_a_ddm_ships_the_head_it_was_trained_through(tmp_path, teacher):
-    from policies.networks import build_exportable
+    from skydodge.policies.networks import build_exportable
 
     data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
     cfg = StudentTrainConfig(kind="ddm", history=4, epochs=1, batch_size=32)
@@ -152,9 +151,9 @@ def test_a_transformer_fine_tune_can_extend_its_history_from_its_oldest_position
 
 
 def test_a_smaller_ddm_distilled_from_a_trained_one_learns_its_outputs_and_flies_its_head(tmp_path, teacher):
-    from policies.networks import build_exportable
-    from policies.students import distilled_targets, features, load_policy_data
-    from skywire.history import history_indices
+    from skydodge.policies.networks import build_exportable
+    from skydodge.policies.students import distilled_targets, features, load_policy_data
+    from skydodge.skywire.history import history_indices
 
     data = _dataset(tmp_path / "d.npz", teacher)
     src_cfg = StudentTrainConfig(kind="ddm", history=4, epochs=2, batch_size=32, lr=2e-3)
@@ -191,8 +190,8 @@ def test_a_smaller_ddm_distilled_from_a_trained_one_learns_its_outputs_and_flies
 
 
 def test_a_shallower_model_starts_from_evenly_spaced_blocks_of_its_source():
-    from policies.networks import HistoryModel
-    from policies.students import start_from_blocks
+    from skydodge.policies.networks import HistoryModel
+    from skydodge.policies.students import start_from_blocks
 
     torch.manual_seed(0)
     src = HistoryModel("transformer", 8, 4, layers=6)
@@ -215,7 +214,7 @@ def test_a_shallower_model_starts_from_evenly_spaced_blocks_of_its_source():
 
 
 def test_a_ddm_distilled_across_detectors_learns_the_sources_outputs_on_the_sources_embedding(tmp_path, teacher):
-    from policies.students import distilled_targets, features, load_policy_data
+    from skydodge.policies.students import distilled_targets, features, load_policy_data
 
     # The same steps embedded by two "detectors": B's embedding is A's with its channels permuted.
     a = dict(np.load(_dataset(tmp_path / "a.npz", teacher)))

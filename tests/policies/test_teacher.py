@@ -3,11 +3,10 @@
 import numpy as np
 import pytest
 import torch
-
-from policies.evaluate import EvalConfig, evaluate
-from policies.networks import ExtrinsicsEncoder, PolicyHead, TeacherPolicy
-from policies.teacher import TrainConfig, load_teacher, make_ppo, phase_env, save_teacher
-from simbridge.config import WorldConfig
+from skydodge.policies.evaluate import EvalConfig, evaluate
+from skydodge.policies.networks import ExtrinsicsEncoder, PolicyHead, TeacherPolicy
+from skydodge.policies.teacher import TrainConfig, load_teacher, make_ppo, phase_env, save_teacher
+from skydodge.simbridge.config import WorldConfig
 
 
 def _linear_shapes(module):
@@ -45,7 +44,7 @@ def test_load_rejects_other_files(tmp_path):
 
 @pytest.mark.slow
 def test_shipped_teacher_clears_floor_without_projectiles():
-    from companion.runtime import TeacherRuntime, default_zoo
+    from skydodge.companion.runtime import TeacherRuntime, default_zoo
 
     if not (default_zoo() / "teacher.pt").exists():
         pytest.fail("policies/zoo/teacher.pt is missing")
@@ -58,7 +57,7 @@ def test_shipped_teacher_clears_floor_without_projectiles():
 def test_the_progress_bar_shows_on_a_fresh_out_dir_too(tmp_path, earlier_log):
     from types import SimpleNamespace
 
-    from policies.teacher import LOG_FIELDS, CurriculumLogger
+    from skydodge.policies.teacher import LOG_FIELDS, CurriculumLogger
 
     if earlier_log:
         (tmp_path / "log.csv").write_text(",".join(LOG_FIELDS) + "\n")

@@ -1,8 +1,7 @@
 """The SB3 VecEnv over the batched engine: auto-reset, episode reports, seeding."""
 
 import numpy as np
-
-from policies.vec_env import GateDodgeVecEnv
+from skydodge.policies.vec_env import GateDodgeVecEnv
 
 
 def test_vecenv_auto_resets_and_reports_episodes():

@@ -2,15 +2,14 @@
 
 import numpy as np
 import pytest
-
-from companion.runtime import default_zoo, image_tensor, load_model
-from policies.detector import GEOMETRY_DIM
-from policies.detector_metrics import _iou
-from policies.evaluate import EvalConfig, evaluate, layout_course
-from simbridge.config import WorldConfig
-from simbridge.rewards import RewardConfig
-from simbridge.rollout import ObsPolicy
-from simbridge.scripted import ScriptedController
+from skydodge.companion.runtime import default_zoo, image_tensor, load_model
+from skydodge.policies.detector import GEOMETRY_DIM
+from skydodge.policies.detector_metrics import _iou
+from skydodge.policies.evaluate import EvalConfig, evaluate, layout_course
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.rollout import ObsPolicy
+from skydodge.simbridge.scripted import ScriptedController
 
 pytestmark = pytest.mark.slow
 GEOMETRY_OFFSET = 128 - GEOMETRY_DIM
@@ -26,7 +25,7 @@ def _require(name: str):
 def _scripted_frames(world: WorldConfig, seeds=(1000, 1001), steps: int = 120, every: int = 6) -> list:
     """Labelled frames (simbridge.world.Frame) of the scripted controller flying the layouts ``seeds``:
     one every ``every`` control steps, up to ``steps`` steps or the episode's end per layout."""
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     sim = PyBulletWorld(world, RewardConfig.for_phase(2))
     ctl = ScriptedController(world.airframe)
@@ -78,7 +77,7 @@ INT8_FLOORS = ("ddmp", "student-transformer")  # policies with an int8 graph: th
 
 @pytest.mark.parametrize(("name", "runtime"), [(n, "onnx") for n in FLOORS] + [(n, "onnx-int8") for n in INT8_FLOORS])
 def test_shipped_vision_policy_clears_floor(name, runtime):
-    from companion.runtime import make_policy
+    from skydodge.companion.runtime import make_policy
 
     _require("detector.onnx")
     policy = make_policy(name, runtime)
@@ -87,7 +86,7 @@ def test_shipped_vision_policy_clears_floor(name, runtime):
 
 
 def test_scripted_policy_is_privileged_and_vision_policies_are_not():
-    from companion.runtime import make_policy
+    from skydodge.companion.runtime import make_policy
 
     _require("detector.onnx")
     assert ObsPolicy(ScriptedController()).privileged
@@ -97,7 +96,7 @@ def test_scripted_policy_is_privileged_and_vision_policies_are_not():
 
 
 def test_vision_runtime_times_each_stage_of_its_tick():
-    from companion.runtime import make_policy
+    from skydodge.companion.runtime import make_policy
 
     _require("detector.onnx")
     policy = make_policy("ddmp", "onnx")
@@ -117,7 +116,7 @@ def rendered_frames():
     Rendered, not noise: on noise images the detector's projectile confidences saturate and tie
     across cells, where torch and onnxruntime may pick different boxes (policies.export.TIE_FRACTION).
     """
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     world = WorldConfig().with_projectiles(False)
     sim = PyBulletWorld(world, RewardConfig.for_phase(2))
@@ -141,7 +140,7 @@ def rendered_frames():
 @pytest.mark.parametrize("name", list(FLOORS))
 def test_onnx_and_torch_runtimes_fly_the_same_actions_through_an_episode_reset(name, rendered_frames):
     """The runtimes' histories: the pipeline graph's ``past`` on onnx, the same module on torch."""
-    from companion.runtime import make_policy
+    from skydodge.companion.runtime import make_policy
 
     _require("detector.onnx")
     frames, states = rendered_frames
@@ -166,9 +165,8 @@ def test_a_zoo_whose_detector_is_not_the_one_its_policy_was_trained_on_is_refuse
     import shutil
 
     import torch
-
-    from companion.runtime import make_policy
-    from policies.export import export_pipeline
+    from skydodge.companion.runtime import make_policy
+    from skydodge.policies.export import export_pipeline
 
     for f in ("detector.pt", "ddm.pt"):  # the head's weights ship inside ddm.pt
         shutil.copy(_require(f), tmp_path)
@@ -184,12 +182,11 @@ def test_ranked_detector_names_current_and_next_gate_where_ground_truth_says():
     # The onboard detector (the ranked design) on frames of two layouts it
     # never saw, its boxes refined as bench detector's map50_refined; labels in view order, as it learned.
     import torch
-
-    from policies.detector import MIN_CONF
-    from policies.detector_data import relabel_visible
-    from policies.detector_metrics import detections
-    from policies.networks import build_exportable
-    from simbridge.camera import CLASS_NAMES
+    from skydodge.policies.detector import MIN_CONF
+    from skydodge.policies.detector_data import relabel_visible
+    from skydodge.policies.detector_metrics import detections
+    from skydodge.policies.networks import build_exportable
+    from skydodge.simbridge.camera import CLASS_NAMES
 
     blob = torch.load(_require("detector.pt"), map_location="cpu", weights_only=True)
     model = build_exportable("detector", blob).eval()

@@ -11,7 +11,7 @@ import pytest
 PARENT = """
 import multiprocessing as mp, os, time
 from concurrent.futures import ProcessPoolExecutor
-from policies.vision import die_with_parent
+from skydodge.policies.vision import die_with_parent
 
 if __name__ == "__main__":
     with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
@@ -52,8 +52,9 @@ def test_a_killed_parent_takes_its_render_workers_with_it(tmp_path):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux-only")
 def test_a_worker_whose_parent_is_already_gone_exits():
-    code = ("import os, sys; from policies.vision import die_with_parent; "
+    code = ("import os, sys; from skydodge.policies.vision import die_with_parent; "
             "die_with_parent(os.getppid() + 1); sys.exit(0)")  # as if the parent had died before this ran
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 1
-    code = "import os, sys; from policies.vision import die_with_parent; die_with_parent(os.getppid()); sys.exit(0)"
+    code = ("import os, sys; from skydodge.policies.vision import die_with_parent; die_with_parent(os.getppid()); "
+            "sys.exit(0)")
     assert subprocess.run([sys.executable, "-c", code], timeout=120).returncode == 0

@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from simbridge.airframe import Airframe
+from skydodge.simbridge.airframe import Airframe
 
 
 def test_hover_command_balances_weight():

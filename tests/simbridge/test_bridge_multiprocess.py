@@ -17,7 +17,7 @@ from tests.conftest import TEST_SIGNING_KEY
 
 pytestmark = pytest.mark.multiprocess
 
-CLI = [sys.executable, "-m", "tools.cli"]
+CLI = [sys.executable, "-m", "skydodge.tools.cli"]
 
 
 def start_sitl(tmp: Path, *args: str) -> tuple[subprocess.Popen, dict]:
@@ -50,10 +50,10 @@ def stop(*procs):
 
 @pytest.mark.parametrize("spin_s", [0.0, 0.001], ids=["blocking", "polling"])
 def test_fly_over_tcp_matches_in_process_eval(teacher_zoo, spin_s):
-    from companion.runtime import make_policy
-    from policies.evaluate import EvalConfig, evaluate
-    from simbridge.config import WorldConfig
-    from tools.sitl import fly
+    from skydodge.companion.runtime import make_policy
+    from skydodge.policies.evaluate import EvalConfig, evaluate
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.tools.sitl import fly
 
     cfg = EvalConfig(layouts=2, seconds=2.0, seed_base=3)
     wire = fly("teacher", "onnx", cfg, zoo=teacher_zoo, spin_s=spin_s)
@@ -73,11 +73,11 @@ def test_fly_over_tcp_matches_in_process_eval(teacher_zoo, spin_s):
 
 def test_other_rates_and_airframe_travel_to_the_companion(teacher_zoo):
     """ctrl_hz reaches the companion in SKYDODGE_EPISODE, thrust-to-weight through fly(): still the same episodes."""
-    from companion.runtime import make_policy
-    from policies.evaluate import EvalConfig, evaluate
-    from simbridge.config import WorldConfig
-    from skywire.config import load_config
-    from tools.sitl import fly
+    from skydodge.companion.runtime import make_policy
+    from skydodge.policies.evaluate import EvalConfig, evaluate
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire.config import load_config
+    from skydodge.tools.sitl import fly
 
     overrides = ("ctrl_hz=48", "airframe.thrust_to_weight=2.5")
     cfg = EvalConfig(layouts=1, seconds=1.5, seed_base=1)
@@ -177,9 +177,9 @@ def test_a_lost_companion_is_reported_within_the_timeout(tmp_path, teacher_zoo, 
 
 def test_disarmed_commands_keep_the_rotors_off(tmp_path):
     """A companion that answers every sample disarmed (at full command): the drone falls, IMU reads ~0."""
-    from simbridge.bridge import BridgeConfig, SitlBridge
-    from simbridge.config import WorldConfig
-    from skywire import mavlink as mv
+    from skydodge.simbridge.bridge import BridgeConfig, SitlBridge
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.skywire import mavlink as mv
 
     cfg = BridgeConfig(port=0, layouts=1, seconds=0.1, projectiles=False, companion_timeout_s=5.0, linger_s=0.2)
     bridge = SitlBridge(WorldConfig(start_pos_noise_m=0.0, start_att_noise_deg=0.0, start_vel_noise_m_s=0.0), cfg)
@@ -217,8 +217,8 @@ def test_disarmed_commands_keep_the_rotors_off(tmp_path):
 
 
 def test_signed_link(tmp_path, teacher_zoo):
-    from policies.evaluate import EvalConfig
-    from tools.sitl import fly
+    from skydodge.policies.evaluate import EvalConfig
+    from skydodge.tools.sitl import fly
 
     res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=1.0), zoo=teacher_zoo, signing_key=TEST_SIGNING_KEY)
     br, comp = res["wire"]["bridge"], res["wire"]["companion"]
@@ -249,9 +249,8 @@ def test_signing_rejects_unsigned_peers(tmp_path, teacher_zoo, side):
 
 def test_camera_stream_and_recording(tmp_path, teacher_zoo):
     import cv2
-
-    from policies.evaluate import EvalConfig
-    from tools.sitl import fly
+    from skydodge.policies.evaluate import EvalConfig
+    from skydodge.tools.sitl import fly
 
     video = tmp_path / "out.mp4"
     res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=0.5), zoo=teacher_zoo, camera=True, record=str(video))
@@ -266,11 +265,11 @@ def test_camera_stream_and_recording(tmp_path, teacher_zoo):
 
 
 def test_tlog_replays_through_the_same_decode_path(tmp_path, teacher_zoo):
-    from companion.app import replay
-    from companion.config import CompanionConfig
-    from companion.runtime import make_policy
-    from policies.evaluate import EvalConfig
-    from tools.sitl import fly
+    from skydodge.companion.app import replay
+    from skydodge.companion.config import CompanionConfig
+    from skydodge.companion.runtime import make_policy
+    from skydodge.policies.evaluate import EvalConfig
+    from skydodge.tools.sitl import fly
 
     tlog = tmp_path / "run.tlog"
     res = fly("teacher", "onnx", EvalConfig(layouts=1, seconds=1.0), zoo=teacher_zoo, tlog=str(tlog))
@@ -287,25 +286,27 @@ def test_tlog_replays_through_the_same_decode_path(tmp_path, teacher_zoo):
 
 
 def test_onnx_companion_imports_no_torch_or_simbridge(teacher_zoo):
-    code = ("import sys; from companion.app import Companion; from companion.config import CompanionConfig; "
-            "from companion.runtime import make_policy; import numpy as np; "
+    code = ("import sys; from skydodge.companion.app import Companion; "
+            "from skydodge.companion.config import CompanionConfig; "
+            "from skydodge.companion.runtime import make_policy; import numpy as np; "
             f"p = make_policy('teacher', 'onnx', __import__('pathlib').Path({str(teacher_zoo)!r})); "
             "p.act(np.zeros(13, np.float32), np.zeros(20, np.float32), None); Companion(CompanionConfig(), policy=p); "
-            "bad = [m for m in ('torch', 'simbridge', 'pybullet', 'policies') if m in sys.modules]; "
+            "bad = [m for m in ('torch', 'skydodge.simbridge', 'pybullet', 'skydodge.policies') if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 
 
 def test_int8_ddmp_runs_on_onnxruntime_alone():
-    from companion.runtime import default_zoo
+    from skydodge.companion.runtime import default_zoo
 
     if not (default_zoo() / "ddm.int8.onnx").is_file():
         pytest.skip("no shipped int8 DDM")
-    code = ("import sys; import numpy as np; from companion.runtime import make_policy; "
+    code = ("import sys; import numpy as np; from skydodge.companion.runtime import make_policy; "
             "p = make_policy('ddmp', 'onnx-int8'); "
             "a = p.act(np.zeros(13, np.float32), None, np.zeros((120, 160, 3), np.uint8)); "
             "assert a.shape == (4,) and np.all(np.abs(a) <= 1.0); "
-            "bad = [m for m in ('torch', 'simbridge', 'pybullet', 'policies', 'onnx') if m in sys.modules]; "
+            "bad = [m for m in ('torch', 'skydodge.simbridge', 'pybullet', 'skydodge.policies', 'onnx') "
+            "if m in sys.modules]; "
             "assert not bad, bad")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
 

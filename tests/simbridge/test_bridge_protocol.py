@@ -2,12 +2,12 @@
 
 import numpy as np
 import pytest
+from skydodge.simbridge import bridge as br
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.skywire import frames
+from skydodge.skywire import mavlink as mv
 
-from simbridge import bridge as br
-from simbridge.config import WorldConfig
-from simbridge.rewards import RewardConfig
-from skywire import frames
-from skywire import mavlink as mv
 from tests.conftest import TEST_SIGNING_KEY
 
 SENSOR = (123456789, 0.1, -0.2, -9.81, 0.01, -0.02, 0.03, 0.21, 0.0, 0.43, 1013.25, 0.0, 12.5, 14.9, 0x1BFF, 0)
@@ -143,7 +143,7 @@ def test_sensor_sample_matches_frames_module():
 
 
 def _world(z_m: float):
-    from simbridge.world import PyBulletWorld
+    from skydodge.simbridge.world import PyBulletWorld
 
     world = PyBulletWorld(WorldConfig().with_projectiles(False), RewardConfig.for_phase(2))
     world.reset(np.random.default_rng(0), noise=False)
@@ -180,8 +180,8 @@ def test_hil_sensor_reads_minus_g_at_rest_and_zero_in_free_fall():
 
 def test_decoded_state_matches_the_in_process_observation():
     """Bridge encode -> pymavlink decode -> companion state == simbridge's obs[:13] (up to the wire's units)."""
-    from companion.state import StateDecoder
-    from simbridge.world import PyBulletWorld
+    from skydodge.companion.state import StateDecoder
+    from skydodge.simbridge.world import PyBulletWorld
 
     d = mv.dialect()
     world = PyBulletWorld(WorldConfig().with_projectiles(False), RewardConfig.for_phase(2))
@@ -214,8 +214,8 @@ def test_decoded_state_matches_the_in_process_observation():
 
 
 def test_state_bounds_mirror_the_simulator():
-    from companion.state import STATE_HIGH
-    from simbridge.sim import OBS_HIGH, STATE_DIM
+    from skydodge.companion.state import STATE_HIGH
+    from skydodge.simbridge.sim import OBS_HIGH, STATE_DIM
 
     np.testing.assert_array_equal(STATE_HIGH, OBS_HIGH[:STATE_DIM])
 

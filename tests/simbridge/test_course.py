@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from simbridge.config import CourseConfig
-from simbridge.course import crossing, frame_distance, generate_courses, to_gate_frame
+from skydodge.simbridge.config import CourseConfig
+from skydodge.simbridge.course import crossing, frame_distance, generate_courses, to_gate_frame
 
 CFG = CourseConfig()
 H_IN = CFG.gate_opening_m / 2

@@ -8,10 +8,9 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
+import skydodge.simbridge  # noqa: F401 - registers the env id
 from gymnasium.utils.env_checker import check_env
-
-import simbridge  # noqa: F401 - registers the env id
-from simbridge.envs import ENV_ID, GateDodgeEnv
+from skydodge.simbridge.envs import ENV_ID, GateDodgeEnv
 
 
 @pytest.mark.parametrize("phase", [1, 2, 3])
@@ -60,19 +59,20 @@ def test_env_needs_neither_torch_nor_sb3():
         import sys
         class Block:
             def find_spec(self, name, path=None, target=None):
-                if name.split(".")[0] in ("torch", "stable_baselines3", "policies", "onnx"):
+                if name.split(".")[0] in ("torch", "stable_baselines3", "onnx") or name.startswith("skydodge.policies"):
                     raise ImportError(f"blocked: {name}")
         sys.meta_path.insert(0, Block())
         import gymnasium as gym
         import numpy as np
-        import simbridge
+        import skydodge.simbridge
         env = gym.make("skydodge/GateDodge-v0", phase=3)
         obs, _ = env.reset(seed=0)
         for _ in range(20):
             obs, r, term, trunc, info = env.step(np.zeros(4, np.float32))
         env.close()
         assert obs.shape == (33,)
-        assert not any(m.split(".")[0] in ("torch", "stable_baselines3", "policies") for m in sys.modules)
+        assert not any(m.split(".")[0] in ("torch", "stable_baselines3") or m.startswith("skydodge.policies")
+                       for m in sys.modules)
         print("ok")
     """)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from skywire import frames as F
+from skydodge.skywire import frames as F
 
 
 def test_enu_ned_swap_known_vectors():

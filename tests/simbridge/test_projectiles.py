@@ -2,16 +2,15 @@
 
 import numpy as np
 import pytest
-
-from simbridge.config import CameraConfig, ProjectileConfig
-from simbridge.projectiles import (
+from skydodge.simbridge.config import CameraConfig, ProjectileConfig
+from skydodge.simbridge.projectiles import (
     ProjectileState,
     ballistic_position,
     closest_approach,
     intercept_velocity,
     launch,
 )
-from skywire.frames import rpy_to_quat
+from skydodge.skywire.frames import rpy_to_quat
 
 
 @pytest.mark.parametrize("t", [0.5, 1.0, 1.7])

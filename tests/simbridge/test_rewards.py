@@ -2,8 +2,7 @@
 
 import numpy as np
 import pytest
-
-from simbridge.rewards import RewardConfig, reward_terms
+from skydodge.simbridge.rewards import RewardConfig, reward_terms
 
 
 def _terms(cfg, **kw):

@@ -3,9 +3,8 @@
 from types import SimpleNamespace
 
 import numpy as np
-
-from simbridge.plotting import episode_colours
-from simbridge.rollout import _record_projectiles
+from skydodge.simbridge.plotting import episode_colours
+from skydodge.simbridge.rollout import _record_projectiles
 
 
 def _sim(active, t0, pos):
@@ -31,7 +30,7 @@ def test_each_episode_gets_its_own_colour():
 
 
 def test_overlay_writes_text_on_a_dark_band_and_leaves_the_rest():
-    from simbridge.video import overlay
+    from skydodge.simbridge.video import overlay
 
     img = np.full((120, 200, 3), 128, np.uint8)
     out = overlay(img, ["t 1.00 s", "gate 2/5"])
@@ -42,8 +41,7 @@ def test_overlay_writes_text_on_a_dark_band_and_leaves_the_rest():
 
 def test_h264_writer_pads_odd_sizes_and_writes_every_frame(tmp_path):
     import cv2
-
-    from simbridge.video import H264Writer
+    from skydodge.simbridge.video import H264Writer
 
     w = H264Writer(tmp_path / "v.mp4", fps=24)
     for i in range(7):

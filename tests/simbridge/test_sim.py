@@ -2,14 +2,13 @@
 
 import numpy as np
 import pytest
-
-from simbridge.config import WorldConfig
-from simbridge.course import generate_courses
-from simbridge.rewards import RewardConfig
-from simbridge.scripted import ScriptedController
-from simbridge.sim import CAUSE, OBS_DIM, GateDodgeSim
-from simbridge.world import PyBulletWorld
-from skywire.config import ConfigError, load_config
+from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.course import generate_courses
+from skydodge.simbridge.rewards import RewardConfig
+from skydodge.simbridge.scripted import ScriptedController
+from skydodge.simbridge.sim import CAUSE, OBS_DIM, GateDodgeSim
+from skydodge.simbridge.world import PyBulletWorld
+from skydodge.skywire.config import ConfigError, load_config
 
 
 def _fly(sim, steps, seed, actions=None):

@@ -5,8 +5,7 @@ import subprocess
 import sys
 
 import pytest
-
-from skywire.affinity import allowed_cpus, format_cpus, parse_cpus, pin_cpus, sitl_split
+from skydodge.skywire.affinity import allowed_cpus, format_cpus, parse_cpus, pin_cpus, sitl_split
 
 linux_only = pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
 
@@ -36,7 +35,7 @@ def test_pin_refuses_cores_this_process_may_not_use():
 def test_pin_is_what_the_kernel_reports():
     # In a child process: pinning the test runner would slow every test after this one.
     core = allowed_cpus()[-1]
-    code = ("import os; from skywire.affinity import pin_cpus; "
+    code = ("import os; from skydodge.skywire.affinity import pin_cpus; "
             f"print(pin_cpus([{core}]), sorted(os.sched_getaffinity(0)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == [f"({core},)", f"[{core}]"]

@@ -4,8 +4,7 @@ import logging
 
 import pytest
 from click.testing import CliRunner
-
-from tools.cli import main
+from skydodge.tools.cli import main
 
 
 def test_version():
@@ -18,7 +17,7 @@ def test_version():
 @pytest.mark.parametrize("args", [["-v", "eval"], ["eval", "-v"]])
 def test_verbose_before_or_after_the_subcommand(args, monkeypatch):
     levels = []
-    monkeypatch.setattr("policies.evaluate.evaluate",
+    monkeypatch.setattr("skydodge.policies.evaluate.evaluate",
                         lambda *a, **k: levels.append(logging.getLogger().level) or _no_result())
     res = CliRunner().invoke(main, args + ["--policy", "scripted", "--layouts", "1", "--seconds", "1", "--json"])
     assert res.exit_code == 0, res.output
@@ -44,7 +43,7 @@ def test_a_missing_extra_is_one_line(monkeypatch):
     def no_torch(*a, **k):
         raise ModuleNotFoundError("No module named 'torch'", name="torch")
 
-    monkeypatch.setattr("tools.policies.build_policy", no_torch)
+    monkeypatch.setattr("skydodge.tools.policies.build_policy", no_torch)
     res = CliRunner().invoke(main, ["eval", "--policy", "teacher", "--layouts", "1"])
     assert res.exit_code == 1
     assert res.output.strip() == ("Error: `skydodge eval` needs the train extra (no module 'torch'): "
@@ -55,14 +54,14 @@ def test_an_unknown_missing_module_is_not_hidden(monkeypatch):
     def gone(*a, **k):
         raise ModuleNotFoundError("No module named 'nosuchthing'", name="nosuchthing")
 
-    monkeypatch.setattr("tools.policies.build_policy", gone)
+    monkeypatch.setattr("skydodge.tools.policies.build_policy", gone)
     res = CliRunner().invoke(main, ["eval", "--policy", "teacher", "--layouts", "1"])
     assert isinstance(res.exception, ModuleNotFoundError)
 
 
 def test_fly_checks_its_policy_and_camera_before_starting_anything(monkeypatch):
     started = []
-    monkeypatch.setattr("tools.sitl.fly", lambda *a, **k: started.append(a))
+    monkeypatch.setattr("skydodge.tools.sitl.fly", lambda *a, **k: started.append(a))
     res = CliRunner().invoke(main, ["fly", "--policy", "nosuch"])
     assert res.exit_code == 2 and "nosuch" in res.output
     res = CliRunner().invoke(main, ["fly", "--policy", "ddmp", "--no-camera"])

@@ -3,8 +3,7 @@
 import json
 
 from click.testing import CliRunner
-
-from tools.cli import main
+from skydodge.tools.cli import main
 
 
 def test_help_lists_commands():

@@ -6,9 +6,8 @@ import socket
 
 import pytest
 from click.testing import CliRunner
-
-from skywire.affinity import sitl_split
-from tools.cli import main
+from skydodge.skywire.affinity import sitl_split
+from skydodge.tools.cli import main
 
 pytestmark = pytest.mark.multiprocess
 
@@ -143,8 +142,8 @@ def test_fly_leaves_no_orphans_when_interrupted(teacher_zoo, sig):
 
     # SIGINT as a terminal's Ctrl-C finds it: a test run started in the background without job control
     # inherits SIGINT ignored (POSIX shells), and Python keeps it ignored.
-    fly = subprocess.Popen([sys.executable, "-m", "tools.cli", "fly", "--zoo", str(teacher_zoo), "--layouts", "1",
-                            "--seconds", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    fly = subprocess.Popen([sys.executable, "-m", "skydodge.tools.cli", "fly", "--zoo", str(teacher_zoo),
+                            "--layouts", "1", "--seconds", "600"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         t0 = time.monotonic()

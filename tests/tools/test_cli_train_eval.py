@@ -4,8 +4,7 @@ import json
 
 import pytest
 from click.testing import CliRunner
-
-from tools.cli import main
+from skydodge.tools.cli import main
 
 TINY = ["--set", "n_envs=8", "--set", "n_steps=16", "--set", "batch_size=64", "--set", "n_epochs=1",
         "--no-progress"]

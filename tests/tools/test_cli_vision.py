@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-
-from policies.detector import fingerprint
-from policies.networks import build_exportable
-from simbridge.camera import CLASS_NAMES
-from tools.cli import main
+from skydodge.policies.detector import fingerprint
+from skydodge.policies.networks import build_exportable
+from skydodge.simbridge.camera import CLASS_NAMES
+from skydodge.tools.cli import main
 
 TINY_VISION = ["--set", "detector_frames=24", "--set", "detector.epochs=1", "--set", "detector.batch_size=8",
                "--set", "round0_steps=60", "--set", "dagger_rounds=1", "--set", "dagger_steps=30",

@@ -1,11 +1,10 @@
 """The shipped teacher over the wire (two processes, MAVLink) scores like the in-process evaluator."""
 
 import pytest
-
-from companion.runtime import TeacherRuntime, default_zoo
-from policies.evaluate import EvalConfig, evaluate
-from simbridge.config import WorldConfig
-from tools.sitl import fly
+from skydodge.companion.runtime import TeacherRuntime, default_zoo
+from skydodge.policies.evaluate import EvalConfig, evaluate
+from skydodge.simbridge.config import WorldConfig
+from skydodge.tools.sitl import fly
 
 pytestmark = [pytest.mark.slow, pytest.mark.multiprocess]
 

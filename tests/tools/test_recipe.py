@@ -6,9 +6,8 @@ from pathlib import Path
 import pytest
 import yaml
 from click.testing import CliRunner
-
-from tools.cli import main
-from tools.recipe import RecipeError, load_recipe, run_recipe, shipped
+from skydodge.tools.cli import main
+from skydodge.tools.recipe import RecipeError, load_recipe, run_recipe, shipped
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -10,8 +10,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-
-from tools.cli import main
+from skydodge.tools.cli import main
 
 PIN = Path(__file__).parent.parent / "data" / "eval_pin_ddmp_70ea1b8.json"
 
