@@ -738,12 +738,14 @@ def export_cmd(policy_name: str, zoo: str | None, out_dir: str, tol: float, as_j
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--all-frames", is_flag=True,
               help="Score every frame, not the held-out split of training (frames rendered with another seed).")
+@click.option("--latency-calls", "n", type=click.IntRange(min=1), default=300, show_default=True,
+              help="Timed calls per latency measurement (after 20 warm-up calls).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
-def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, as_json: bool) -> None:
+def bench_detector_cmd(data_dir: str, zoo: str | None, all_frames: bool, n: int, as_json: bool) -> None:
     """Detector: mAP@0.5 per class on labelled frames, and CPU latency at the camera resolution."""
     from skydodge.tools.bench import bench_detector
 
-    res = bench_detector(data_dir, zoo=zoo, all_frames=all_frames)
+    res = bench_detector(data_dir, zoo=zoo, all_frames=all_frames, n=n)
     _echo_result(res, as_json)
 
 

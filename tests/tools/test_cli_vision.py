@@ -68,7 +68,7 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     (tmp_path / "z").mkdir()
     (tmp_path / "z" / "detector.pt").write_bytes((tmp_path / "d.pt").read_bytes())
     r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
-                                  "--all-frames", "--json"])
+                                  "--all-frames", "--latency-calls", "5", "--json"])
     assert r.exit_code == 0, r.output
     bench = json.loads(r.output)
     assert bench["frames"] == 6
@@ -113,7 +113,7 @@ def test_single_step_commands(vision_run, tmp_path, teacher_zoo):
     r = CliRunner().invoke(main, [*tune, *design, "--set", "seed=1", "--out", str(tmp_path / "bad.pt")])
     assert r.exit_code != 0 and "held-out" in r.output and not (tmp_path / "bad.pt").exists()
     r = CliRunner().invoke(main, ["bench", "detector", "--data", str(tmp_path / "f"), "--zoo", str(tmp_path / "z"),
-                                  "--all-frames", "--json"])
+                                  "--all-frames", "--latency-calls", "5", "--json"])
     assert r.exit_code == 0, r.output
     bench = json.loads(r.output)
     assert bench["labels"] == "visible" and bench["map50"] == bench["map50_embedding_rule"]
