@@ -17,6 +17,8 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -94,124 +96,186 @@ def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
     return protocol_result(runs, cfg, res["n_gates"])
 
 
-def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None = None, zoo: str | Path | None = None,
-        config_path: str | None = None, overrides: tuple[str, ...] = (), camera: bool = False,
-        record: str | None = None, signing_key: str | None = None, port: int = 0, tlog: str | None = None,
-        companion_timeout_s: float = 5.0, timeout_s: float | None = None, workdir: str | Path | None = None,
-        verbose: int = 0, companion_overrides: tuple[str, ...] = (), spin_s: float = 0.001,
-        pin: bool = False, progress: bool = False) -> dict[str, Any]:
-    """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
+@dataclass(frozen=True)
+class LinkOptions:
+    """How ``fly`` runs the two processes and links them (the protocol and the policy are fly's own arguments).
 
     ``spin_s`` > 0 makes both processes poll that long for the other's message before blocking
     (bridge ``--spin``, companion ``spin_s``). ``pin`` puts the companion alone on the last allowed
-    core and the bridge on the others (:func:`skydodge.skywire.affinity.sitl_split`; no pinning with one core).
-    ``progress`` shows a bar over the protocol's simulated seconds (on a terminal).
-    Returns :func:`skydodge.policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError` when
-    either side fails (with both processes' log tails).
+    core and the bridge on the others (:func:`skydodge.skywire.affinity.sitl_split`; no pinning with
+    one core). ``progress`` shows a bar over the protocol's simulated seconds (on a terminal).
+    ``timeout_s`` None: 120 s plus twice the protocol's sim time (four times with the camera).
+    """
+
+    camera: bool = False
+    record: str | None = None
+    signing_key: str | None = None
+    port: int = 0
+    tlog: str | None = None
+    companion_timeout_s: float = 5.0
+    timeout_s: float | None = None
+    workdir: str | Path | None = None
+    verbose: int = 0
+    companion_overrides: tuple[str, ...] = ()
+    spin_s: float = 0.001
+    pin: bool = False
+    progress: bool = False
+
+
+class _Files:
+    """The files the two processes and fly exchange, in one work folder."""
+
+    def __init__(self, wd: Path) -> None:
+        self.wd = wd
+        self.ready, self.results, self.stats = wd / "ready.json", wd / "bridge.json", wd / "companion.json"
+        self.progress, self.key = wd / "progress.json", wd / "signing.key"
+        self.sitl_log, self.comp_log = wd / "sitl.log", wd / "companion.log"
+
+
+def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None = None, zoo: str | Path | None = None,
+        config_path: str | None = None, overrides: tuple[str, ...] = (), link: LinkOptions | None = None,
+        **link_fields: Any) -> dict[str, Any]:
+    """Fly ``policy`` through the evaluator's protocol over MAVLink between two processes.
+
+    ``link`` (or its fields as keywords) says how the processes run and are linked (:class:`LinkOptions`).
+    Returns :func:`skydodge.policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError`
+    when either side fails (with both processes' log tails).
     """
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
     cfg = cfg or EvalConfig()
-    camera = camera or policy in VISION_POLICIES  # a vision policy flies on the camera stream
+    link = replace(link or LinkOptions(), **link_fields)
+    if policy in VISION_POLICIES and not link.camera:  # a vision policy flies on the camera stream
+        link = replace(link, camera=True)
     world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
-    # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
-    companion_overrides = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={spin_s}") + tuple(
-        companion_overrides)
-    tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if workdir is None else None
-    wd = Path(tmp.name if tmp is not None else workdir)
-    wd.mkdir(parents=True, exist_ok=True)
-    ready, results, stats = wd / "ready.json", wd / "bridge.json", wd / "companion.json"
-    progress_file = wd / "progress.json"
-    for p in (ready, results, stats, progress_file):
-        p.unlink(missing_ok=True)
-    key_args: list[str] = []
-    if signing_key:
-        from skydodge.skywire.mavlink import parse_signing_key
+    tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if link.workdir is None else None
+    files = _Files(Path(tmp.name if tmp is not None else link.workdir))
+    try:
+        files.wd.mkdir(parents=True, exist_ok=True)
+        for f in (files.ready, files.results, files.stats, files.progress):
+            f.unlink(missing_ok=True)
+        key_args = _signing_key_args(link.signing_key, files)
+        split = sitl_split() if link.pin else None
+        sitl_cmd = _sitl_command(cfg, link, files, key_args, split, config_path, overrides)
+        t0 = time.monotonic()
+        bridge_res, comp_stats, comp_exit = _run_pair(
+            sitl_cmd, lambda info: _companion_command(policy, runtime, zoo, world, link, files, key_args, split, info),
+            cfg, link, files, t0)
+    finally:
+        if tmp is not None:
+            tmp.cleanup()
+    out = metrics_from_bridge(bridge_res)
+    out["policy"], out["runtime"] = policy, runtime
+    out["wire"] = {"bridge": bridge_res["stats"], "companion": comp_stats, "companion_exit": comp_exit,
+                   "wall_s": round(time.monotonic() - t0, 2)}
+    return out
 
-        key_file = wd / "signing.key"
-        key_file.write_text(parse_signing_key(signing_key).hex())
-        key_file.chmod(0o600)
-        key_args = ["--signing-key", str(key_file)]
-    vflags = ["-" + "v" * verbose] if verbose else []
-    split = sitl_split() if pin else None
-    sitl_cmd = _cli() + vflags + [
-        "sitl", "--port", str(port), "--camera-port", "0", "--layouts", str(cfg.layouts),
+
+def _signing_key_args(signing_key: str | None, files: _Files) -> list[str]:
+    """Both sides read the key from a private file (never from the command line, which ps shows)."""
+    if not signing_key:
+        return []
+    from skydodge.skywire.mavlink import parse_signing_key
+
+    files.key.write_text(parse_signing_key(signing_key).hex())
+    files.key.chmod(0o600)
+    return ["--signing-key", str(files.key)]
+
+
+def _verbosity_flags(link: LinkOptions) -> list[str]:
+    return ["-" + "v" * link.verbose] if link.verbose else []
+
+
+def _sitl_command(cfg: EvalConfig, link: LinkOptions, files: _Files, key_args: list[str],
+                  split: tuple[tuple[int, ...], tuple[int, ...]] | None, config_path: str | None,
+                  overrides: tuple[str, ...]) -> list[str]:
+    cmd = _cli() + _verbosity_flags(link) + [
+        "sitl", "--port", str(link.port), "--camera-port", "0", "--layouts", str(cfg.layouts),
         "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
-        "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(results),
-        "--ready-file", str(ready), "--progress-file", str(progress_file),
-        "--companion-timeout", str(companion_timeout_s),
-        "--camera" if camera else "--no-camera", "--spin", str(spin_s)] + key_args
+        "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(files.results),
+        "--ready-file", str(files.ready), "--progress-file", str(files.progress),
+        "--companion-timeout", str(link.companion_timeout_s),
+        "--camera" if link.camera else "--no-camera", "--spin", str(link.spin_s)] + key_args
     if split:
-        sitl_cmd += ["--cpus", format_cpus(split[0])]
-    if record:
-        sitl_cmd += ["--record", str(record)]
+        cmd += ["--cpus", format_cpus(split[0])]
+    if link.record:
+        cmd += ["--record", str(link.record)]
     if config_path:
-        sitl_cmd += ["--config", str(config_path)]
+        cmd += ["--config", str(config_path)]
     for o in overrides:
-        sitl_cmd += ["--set", o]
+        cmd += ["--set", o]
+    return cmd
+
+
+def _companion_command(policy: str, runtime: str, zoo: str | Path | None, world: Any, link: LinkOptions,
+                       files: _Files, key_args: list[str], split: tuple[tuple[int, ...], tuple[int, ...]] | None,
+                       info: dict[str, Any]) -> list[str]:
+    """The companion's command line, once the bridge has said where it listens (``info``)."""
+    # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
+    sets = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={link.spin_s}", *link.companion_overrides)
+    cmd = _cli() + _verbosity_flags(link) + [
+        "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
+        "--runtime", runtime, "--stats-json", str(files.stats)] + key_args
+    if split:
+        cmd += ["--cpus", format_cpus(split[1])]
+    if zoo:
+        cmd += ["--zoo", str(zoo)]
+    if link.camera:
+        cmd += ["--camera", f"sim:tcp:{info['host']}:{info['camera_port']}"]
+    if link.tlog:
+        cmd += ["--tlog", str(link.tlog)]
+    for o in sets:
+        cmd += ["--set", o]
+    return cmd
+
+
+def _run_pair(sitl_cmd: list[str], companion_cmd: Callable[[dict[str, Any]], list[str]], cfg: EvalConfig,
+              link: LinkOptions, files: _Files, t0: float) -> tuple[dict[str, Any], dict[str, Any] | None, int | None]:
+    """Start the bridge, then the companion once the bridge listens; wait for the flight; stop both on every
+    way out. Returns (the bridge's results, the companion's statistics, the companion's exit code)."""
+    timeout_s = link.timeout_s
     if timeout_s is None:
-        timeout_s = 120.0 + 2.0 * cfg.layouts * cfg.seconds * (4.0 if camera or record else 1.0)
+        timeout_s = 120.0 + 2.0 * cfg.layouts * cfg.seconds * (4.0 if link.camera or link.record else 1.0)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    sitl_log, comp_log = wd / "sitl.log", wd / "companion.log"
     sitl = comp = None
-    t0 = time.monotonic()
     old_term = _raise_on_sigterm()
     try:
-        with open(sitl_log, "wb") as so:
+        with open(files.sitl_log, "wb") as so:
             sitl = subprocess.Popen(sitl_cmd, stdout=so, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                                     env=env, start_new_session=True)
-        while not ready.is_file():
+        while not files.ready.is_file():
             if sitl.poll() is not None:
-                raise SitlError(f"sitl exited ({sitl.returncode}) before listening:\n{_tail(sitl_log)}")
+                raise SitlError(f"sitl exited ({sitl.returncode}) before listening:\n{_tail(files.sitl_log)}")
             if time.monotonic() - t0 > 120:
-                raise SitlError(f"sitl did not start listening within 120 s:\n{_tail(sitl_log)}")
+                raise SitlError(f"sitl did not start listening within 120 s:\n{_tail(files.sitl_log)}")
             time.sleep(0.05)
-        info = json.loads(ready.read_text())
-        comp_cmd = _cli() + vflags + [
-            "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
-            "--runtime", runtime, "--stats-json", str(stats)] + key_args
-        if split:
-            comp_cmd += ["--cpus", format_cpus(split[1])]
-        if zoo:
-            comp_cmd += ["--zoo", str(zoo)]
-        if camera:
-            comp_cmd += ["--camera", f"sim:tcp:{info['host']}:{info['camera_port']}"]
-        if tlog:
-            comp_cmd += ["--tlog", str(tlog)]
-        for o in companion_overrides:
-            comp_cmd += ["--set", o]
-        with open(comp_log, "wb") as co:
-            comp = subprocess.Popen(comp_cmd, stdout=co, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                    env=env, start_new_session=True)
+        with open(files.comp_log, "wb") as co:
+            comp = subprocess.Popen(companion_cmd(json.loads(files.ready.read_text())), stdout=co,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                    start_new_session=True)
         try:
-            _wait_with_progress(sitl, timeout_s - (time.monotonic() - t0), progress_file,
-                                cfg.layouts * cfg.seconds if progress else None, comp, comp_log)
+            _wait_with_progress(sitl, timeout_s - (time.monotonic() - t0), files.progress,
+                                cfg.layouts * cfg.seconds if link.progress else None, comp, files.comp_log)
         except subprocess.TimeoutExpired:
-            raise SitlError(f"flight did not finish within {timeout_s:.0f} s\n--- sitl:\n{_tail(sitl_log)}\n"
-                            f"--- companion:\n{_tail(comp_log)}") from None
+            raise SitlError(f"flight did not finish within {timeout_s:.0f} s\n--- sitl:\n{_tail(files.sitl_log)}\n"
+                            f"--- companion:\n{_tail(files.comp_log)}") from None
         try:
             comp.wait(10.0)
         except subprocess.TimeoutExpired:
             log.warning("companion still running 10 s after the bridge ended; stopping it")
-        bridge_res = json.loads(results.read_text()) if results.is_file() else None
-        comp_stats = json.loads(stats.read_text()) if stats.is_file() else None
+        bridge_res = json.loads(files.results.read_text()) if files.results.is_file() else None
+        comp_stats = json.loads(files.stats.read_text()) if files.stats.is_file() else None
         if sitl.returncode != 0 or bridge_res is None or bridge_res.get("error"):
             why = bridge_res.get("error") if bridge_res else "no results"
             raise SitlError(f"sitl failed (exit {sitl.returncode}): {why}; companion exit {comp.poll()}"
-                            f"\n--- sitl:\n{_tail(sitl_log)}\n--- companion:\n{_tail(comp_log)}")
+                            f"\n--- sitl:\n{_tail(files.sitl_log)}\n--- companion:\n{_tail(files.comp_log)}")
     finally:
         _stop(comp)
         _stop(sitl)
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
-        if tmp is not None:
-            tmp.cleanup()
-    out = metrics_from_bridge(bridge_res)
-    out["policy"], out["runtime"] = policy, runtime
-    out["wire"] = {"bridge": bridge_res["stats"], "companion": comp_stats, "companion_exit": comp.returncode,
-                   "wall_s": round(time.monotonic() - t0, 2)}
-    return out
+    return bridge_res, comp_stats, comp.returncode
 
 
 def _wait_with_progress(sitl: subprocess.Popen, timeout_s: float, progress_file: Path, total_s: float | None,
