@@ -199,92 +199,36 @@ class GateDodgeSim:
 
     def update_task(self, action: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray,
                                                                                  np.ndarray, np.ndarray, StepEvents]:
-        """Task logic over the physics path since the last call; returns obs, reward, term., trunc., events."""
+        """Task logic over the physics path since the last call; returns obs, reward, term., trunc., events.
+
+        The episode-end checks run in order, the first that holds names the cause: projectile hit,
+        gate frame, ground, tilt, bounds, missed gate.
+        """
         w, ph = self.world, self.physics
         path = np.concatenate(self._path_chunks, axis=1) if len(self._path_chunks) > 1 else self._path_chunks[0]
         self._path_chunks = []
         n_sub = path.shape[1] - 1
-        dt = w.physics_dt_s
         t_prev = self.t_s.copy()
-        self.t_s = self.t_s + n_sub * dt
+        self.t_s = self.t_s + n_sub * w.physics_dt_s
         self.steps += 1
-        rows = np.arange(self.n)
         pos = ph.pos_m
         r_wb = quat_to_matrix(ph.quat_xyzw)
-        cause = np.zeros(self.n, dtype=np.int64)
         # Geometry is checked on a few samples of the path (every <= 4.2 ms at the defaults).
         sample = _path_samples(n_sub)
         path = path[:, sample]
-
-        # Projectiles: closest approach along both paths over the step.
-        pc = w.projectiles
-        r_sum = w.airframe.collision_radius_m + pc.radius_m
-        hit = np.zeros_like(self.proj.active)
-        gone = np.zeros_like(self.proj.active)
-        if self.proj.active.any():
-            tau = (t_prev[:, None] + dt * sample[None, :])[:, None, :] - self.proj.t0[:, :, None]
-            proj_path = ballistic_position(self.proj.p0[:, :, None], self.proj.v0[:, :, None], tau)
-            hit = self.proj.active & (closest_approach(path, proj_path) < r_sum)
-            age = self.t_s[:, None] - self.proj.t0
-            landed = proj_path[:, :, -1, 2] < pc.radius_m
-            gone = self.proj.active & ~hit & ((age > self.proj.t_hit + pc.pass_margin_s) | landed)
-            self.proj.active &= ~(hit | gone)
-            cause[hit.any(axis=1)] = CAUSE["projectile"]
-
-        # Gates: frame contact of the current gate and of the gate nearest the drone, along the path.
-        passed = np.zeros(self.n, dtype=bool)
-        if self.phase > 1:
-            cc = w.course
-            gi = np.minimum(self.gate_idx, cc.n_gates - 1)
-            d_gates = self.gate_centres - pos[:, None]
-            near = np.argmin(np.einsum("ngi,ngi->ng", d_gates, d_gates), axis=1)
-            local = to_gate_frame(path, self.gate_centres[rows, gi], self.gate_yaws[rows, gi])
-            r_drone = w.airframe.collision_radius_m
-            frame_hit = (frame_distance(local, cc) < r_drone).any(axis=1)
-            if (near != gi).any():
-                local_near = to_gate_frame(path, self.gate_centres[rows, near], self.gate_yaws[rows, near])
-                frame_hit |= (frame_distance(local_near, cc) < r_drone).any(axis=1)
-            _, inside = crossing(local[:, :-1], local[:, 1:], cc)
-            passed = inside.any(axis=1) & (self.gate_idx < cc.n_gates)
-            missed = (local[:, -1, 0] > MISSED_GATE_M) & ~passed
-            cause[frame_hit & (cause == 0)] = CAUSE["gate"]
-        else:
-            missed = np.zeros(self.n, dtype=bool)
-
-        # Ground, tilt, bounds.
-        cause[(path[:, :, 2].min(axis=1) < w.airframe.collision_radius_m) & (cause == 0)] = CAUSE["ground"]
-        cause[(r_wb[:, 2, 2] < np.cos(np.radians(w.tilt_limit_deg))) & (cause == 0)] = CAUSE["tilt"]
-        out = ((pos[:, :2] < self.bounds_lo) | (pos[:, :2] > self.bounds_hi)).any(axis=1) | (pos[:, 2] > w.ceiling_m)
-        cause[out & (cause == 0)] = CAUSE["bounds"]
-        cause[missed & (cause == 0)] = CAUSE["missed"]
+        cause = np.zeros(self.n, dtype=np.int64)
+        gone = self._projectile_hits(path, t_prev, sample, cause)
+        passed, missed = self._gate_checks(path, pos, cause)
+        self._body_checks(path, pos, r_wb, missed, cause)
         crashed = cause != 0
         passed &= ~crashed
-
-        # Progress towards the target that was current during this step.
-        dist_now = _norm(self._target_pos() - pos)
-        progress = self.prev_dist - dist_now
-        self.gate_idx += passed
-        self.gates_passed += passed
-        success = self.gate_idx >= w.course.n_gates if self.phase > 1 else np.zeros(self.n, dtype=bool)
-        self.prev_dist = np.where(passed, _norm(self._target_pos() - pos), dist_now) if passed.any() else dist_now
-
+        progress, dist_now, success = self._advance_gates(passed, pos)
         # Launch new projectiles where the episode goes on.
         alive = ~crashed & ~success
-        fired = launch(self.proj, pc, w.camera, rng, self.t_s, pos, ph.quat_xyzw, ph.vel_m_s) & alive
+        fired = launch(self.proj, w.projectiles, w.camera, rng, self.t_s, pos, ph.quat_xyzw, ph.vel_m_s) & alive
         self.proj.active[~alive] = False
         self.fired_total += fired
-
-        # Reward.
-        proj_now = self.proj.position(self.t_s)
-        gap = _norm(proj_now - pos[:, None]) - r_sum
-        gate_cos = np.zeros(self.n)
-        if self.reward_cfg.perception > 0.0:
-            eye, r_wc = camera_pose_world(pos, ph.quat_xyzw, w.camera, r_wb)
-            to_gate = self._target_pos() - eye
-            gate_cos = np.einsum("ni,ni->n", r_wc[:, :, 2], to_gate) / np.maximum(np.linalg.norm(to_gate, axis=1), 1e-6)
-        terms = reward_terms(self.reward_cfg, progress_m=progress, dist_m=dist_now, passed=passed, crashed=crashed,
-                             proj_gap_m=gap, proj_active=self.proj.active, omega_b_rad_s=ph.omega_b_rad_s,
-                             gate_cos=gate_cos, action_delta=action - self.prev_action)
+        terms = self._reward_terms(action, pos, r_wb, progress, dist_now, passed, crashed)
         reward = sum(terms.values())
         self.prev_action = action
         terminated = crashed | success
@@ -292,6 +236,81 @@ class GateDodgeSim:
         events = StepEvents(gate_passed=passed, crash_cause=cause, success=success, fired=fired,
                             avoided=gone.sum(axis=1), terms=terms)
         return self.observe(r_wb), reward, terminated, truncated, events
+
+    def _projectile_hits(self, path: np.ndarray, t_prev: np.ndarray, sample: np.ndarray,
+                         cause: np.ndarray) -> np.ndarray:
+        """Closest approach along both paths over the step: hits end the episode (``cause``); projectiles
+        past their intercept or landed are retired. Returns the retired ones (n, k) (avoided)."""
+        pc, dt = self.world.projectiles, self.world.physics_dt_s
+        gone = np.zeros_like(self.proj.active)
+        if not self.proj.active.any():
+            return gone
+        r_sum = self.world.airframe.collision_radius_m + pc.radius_m
+        tau = (t_prev[:, None] + dt * sample[None, :])[:, None, :] - self.proj.t0[:, :, None]
+        proj_path = ballistic_position(self.proj.p0[:, :, None], self.proj.v0[:, :, None], tau)
+        hit = self.proj.active & (closest_approach(path, proj_path) < r_sum)
+        age = self.t_s[:, None] - self.proj.t0
+        landed = proj_path[:, :, -1, 2] < pc.radius_m
+        gone = self.proj.active & ~hit & ((age > self.proj.t_hit + pc.pass_margin_s) | landed)
+        self.proj.active &= ~(hit | gone)
+        cause[hit.any(axis=1)] = CAUSE["projectile"]
+        return gone
+
+    def _gate_checks(self, path: np.ndarray, pos: np.ndarray, cause: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Frame contact of the current gate and of the gate nearest the drone (``cause``), passes through
+        the current gate's opening, and flying past it. Returns (passed, missed), each (n,)."""
+        if self.phase == 1:
+            return np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool)
+        cc, rows = self.world.course, np.arange(self.n)
+        gi = np.minimum(self.gate_idx, cc.n_gates - 1)
+        d_gates = self.gate_centres - pos[:, None]
+        near = np.argmin(np.einsum("ngi,ngi->ng", d_gates, d_gates), axis=1)
+        local = to_gate_frame(path, self.gate_centres[rows, gi], self.gate_yaws[rows, gi])
+        r_drone = self.world.airframe.collision_radius_m
+        frame_hit = (frame_distance(local, cc) < r_drone).any(axis=1)
+        if (near != gi).any():
+            local_near = to_gate_frame(path, self.gate_centres[rows, near], self.gate_yaws[rows, near])
+            frame_hit |= (frame_distance(local_near, cc) < r_drone).any(axis=1)
+        _, inside = crossing(local[:, :-1], local[:, 1:], cc)
+        passed = inside.any(axis=1) & (self.gate_idx < cc.n_gates)
+        missed = (local[:, -1, 0] > MISSED_GATE_M) & ~passed
+        cause[frame_hit & (cause == 0)] = CAUSE["gate"]
+        return passed, missed
+
+    def _body_checks(self, path: np.ndarray, pos: np.ndarray, r_wb: np.ndarray, missed: np.ndarray,
+                     cause: np.ndarray) -> None:
+        """Ground, tilt, bounds, then a missed gate, each where no earlier cause holds."""
+        w = self.world
+        cause[(path[:, :, 2].min(axis=1) < w.airframe.collision_radius_m) & (cause == 0)] = CAUSE["ground"]
+        cause[(r_wb[:, 2, 2] < np.cos(np.radians(w.tilt_limit_deg))) & (cause == 0)] = CAUSE["tilt"]
+        out = ((pos[:, :2] < self.bounds_lo) | (pos[:, :2] > self.bounds_hi)).any(axis=1) | (pos[:, 2] > w.ceiling_m)
+        cause[out & (cause == 0)] = CAUSE["bounds"]
+        cause[missed & (cause == 0)] = CAUSE["missed"]
+
+    def _advance_gates(self, passed: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Progress towards the target that was current during this step, then the next gate where one was
+        passed. Returns (progress m, distance to the target m, success), each (n,)."""
+        dist_now = _norm(self._target_pos() - pos)
+        progress = self.prev_dist - dist_now
+        self.gate_idx += passed
+        self.gates_passed += passed
+        success = self.gate_idx >= self.world.course.n_gates if self.phase > 1 else np.zeros(self.n, dtype=bool)
+        self.prev_dist = np.where(passed, _norm(self._target_pos() - pos), dist_now) if passed.any() else dist_now
+        return progress, dist_now, success
+
+    def _reward_terms(self, action: np.ndarray, pos: np.ndarray, r_wb: np.ndarray, progress: np.ndarray,
+                      dist_now: np.ndarray, passed: np.ndarray, crashed: np.ndarray) -> dict[str, np.ndarray]:
+        w, ph = self.world, self.physics
+        r_sum = w.airframe.collision_radius_m + w.projectiles.radius_m
+        gap = _norm(self.proj.position(self.t_s) - pos[:, None]) - r_sum
+        gate_cos = np.zeros(self.n)
+        if self.reward_cfg.perception > 0.0:
+            eye, r_wc = camera_pose_world(pos, ph.quat_xyzw, w.camera, r_wb)
+            to_gate = self._target_pos() - eye
+            gate_cos = np.einsum("ni,ni->n", r_wc[:, :, 2], to_gate) / np.maximum(np.linalg.norm(to_gate, axis=1), 1e-6)
+        return reward_terms(self.reward_cfg, progress_m=progress, dist_m=dist_now, passed=passed, crashed=crashed,
+                            proj_gap_m=gap, proj_active=self.proj.active, omega_b_rad_s=ph.omega_b_rad_s,
+                            gate_cos=gate_cos, action_delta=action - self.prev_action)
 
     # --- observation --------------------------------------------------------------------------------
     def observe(self, r_wb: np.ndarray | None = None) -> np.ndarray:
