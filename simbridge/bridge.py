@@ -132,6 +132,7 @@ class BridgeStats:
     stale_commands: int = 0
     resent_samples: int = 0
     future_commands: int = 0
+    own_clock_commands: int = 0  # answers whose time_usec is no sample's (a client's own clock): taken by order
     not_lockstep_commands: int = 0
     bad_commands: int = 0  # non-finite rotor commands (flown as rotors off)
     disarmed_steps: int = 0
@@ -364,18 +365,29 @@ class SitlBridge:
         return self._parser.feed(data)
 
     def _take_commands(self, frames: list[mv.Frame], t_usec: int) -> tuple | None:
-        """Latest actuator command for sample ``t_usec`` among ``frames`` (others are counted and dropped)."""
+        """Latest actuator command for sample ``t_usec`` among ``frames`` (others are counted and dropped).
+
+        As PX4's simulators do, a command answers the sample it follows: the bridge advances once per
+        control message. ``time_usec`` is checked only when it carries a sample's time (as skydodge's
+        companion stamps it): an earlier sample's is a late answer to a resent sample (stale), a later
+        sample's cannot be (future). A client that stamps its own clock is answered by order
+        (``own_clock_commands``).
+        """
         got = None
         decode = mv.FrameParser.decode
+        hz = self.world.physics_hz
         for fr in frames:
             if fr.name == "HIL_ACTUATOR_CONTROLS":
                 m = decode(fr)
                 st = self.stats
                 st.commands += 1
-                if m["time_usec"] > t_usec:
+                ts = m["time_usec"]
+                if time_usec_of_step(step_of_time_usec(ts, hz), hz) != ts:  # not a sample's time: its own clock
+                    st.own_clock_commands += 1
+                elif ts > t_usec:
                     st.future_commands += 1
                     continue
-                if not self.cfg.realtime and m["time_usec"] < t_usec:
+                elif not self.cfg.realtime and ts < t_usec:
                     st.stale_commands += 1
                     continue
                 if not self.cfg.realtime and not (m["flags"] & self._lockstep_flag):

@@ -322,3 +322,36 @@ def test_realtime_mode_paces_to_the_wall_clock(tmp_path, teacher_zoo):
     st = json.loads((tmp_path / "bridge.json").read_text())["stats"]
     assert 0.7 < st["realtime_factor"] <= 1.05
     assert st["commands"] > 0.8 * st["steps"] and st["not_lockstep_commands"] == 0
+
+
+def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypatch):
+    """Written from PX4's SimulatorMavlink behaviour, with plain pymavlink (common dialect, none of ours):
+    it answers every HIL_SENSOR once, stamped with its own clock, and never echoes the sample's time."""
+    from pymavlink import mavutil
+    from skydodge.simbridge.bridge import step_of_time_usec, time_usec_of_step
+
+    sitl, info = start_sitl(tmp_path, "--seed", "4", "--seconds", "0.5", "--no-projectiles")
+    try:
+        monkeypatch.setenv("MAVLINK20", "1")
+        link = mavutil.mavlink_connection(f"tcp:127.0.0.1:{info['port']}", source_system=1, source_component=191,
+                                          dialect="common")
+        boot = time.monotonic()
+        samples = 0
+        while samples < 10_000:
+            m = link.recv_match(type=["HIL_SENSOR"], blocking=True, timeout=5)
+            if m is None:
+                break
+            samples += 1
+            own_clock_us = int((time.monotonic() - boot) * 1e6) + 7  # PX4's hrt time since its boot
+            if own_clock_us == time_usec_of_step(step_of_time_usec(own_clock_us, 240), 240):
+                own_clock_us += 1  # one in ~4,000 readings is some sample's time, which the bridge checks
+            link.mav.hil_actuator_controls_send(own_clock_us, [0.6] * 4 + [0.0] * 12,
+                                                mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 1)
+        assert sitl.wait(30) == 0, (tmp_path / "sitl.log").read_text()
+    finally:
+        stop(sitl)
+    res = json.loads((tmp_path / "bridge.json").read_text())
+    st = res["stats"]
+    assert st["steps"] >= 120 and st["own_clock_commands"] == st["commands"] >= st["steps"]
+    assert st["future_commands"] == st["stale_commands"] == 0 and len(res["episodes"]) >= 1
+    assert samples >= st["steps"]

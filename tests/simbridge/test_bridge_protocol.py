@@ -226,7 +226,25 @@ def test_non_finite_commands_are_flown_as_rotors_off():
     b._build_packers()
     p = mv.FrameParser()
     enc = mv.Encoder(1, 191).packer("HIL_ACTUATOR_CONTROLS")
-    got = b._take_commands(p.feed(enc(100, [float("nan"), 0.5, 0.5, 0.5], 128, 1)), 100)
+    t1, t2 = br.time_usec_of_step(1, 240), br.time_usec_of_step(2, 240)
+    got = b._take_commands(p.feed(enc(t1, [float("nan"), 0.5, 0.5, 0.5], 128, 1)), t1)
     assert got == ([0.0] * 4, False) and b.stats.bad_commands == 1
-    got = b._take_commands(p.feed(enc(200, [0.5, 0.5, 0.5, 0.5], 128, 1) + enc(150, [1.0] * 4, 128, 1)), 200)
+    got = b._take_commands(p.feed(enc(t2, [0.5, 0.5, 0.5, 0.5], 128, 1) + enc(t1, [1.0] * 4, 128, 1)), t2)
     assert got == ([0.5] * 4, True) and b.stats.stale_commands == 1
+
+
+def test_commands_answer_the_sample_they_follow_whatever_clock_stamps_them():
+    """PX4's simulators advance once per control message: a client that stamps its own clock is answered by
+    order; a time that is a sample's is checked (a resent sample's late answer is stale, a later one's future)."""
+    b = br.SitlBridge(WorldConfig(), br.BridgeConfig())
+    b._enc = mv.Encoder(1, 1)
+    b._build_packers()
+    p = mv.FrameParser()
+    enc = mv.Encoder(1, 191).packer("HIL_ACTUATOR_CONTROLS")
+    t5 = br.time_usec_of_step(5, 240)
+    for own_clock in (123, 9_876_543_211, t5 + 1):  # PX4's boot clock, far ahead, or just off a sample's time
+        assert b._take_commands(p.feed(enc(own_clock, [0.25] * 4, 128, 1)), t5) == ([0.25] * 4, True)
+    assert b.stats.own_clock_commands == 3
+    assert b._take_commands(p.feed(enc(br.time_usec_of_step(6, 240), [0.25] * 4, 128, 1)), t5) is None
+    assert b._take_commands(p.feed(enc(br.time_usec_of_step(4, 240), [0.25] * 4, 128, 1)), t5) is None
+    assert b.stats.future_commands == 1 and b.stats.stale_commands == 1
