@@ -68,6 +68,7 @@ class Companion:
         self.cpus: tuple[int, ...] | None = None  # the cores open() pinned the process to
         self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz)
         self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
+        self.tick_errors = 0  # ticks that raised (bad input deep in a stage): flown as the failsafe
         self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
         self.frame_wait = TickTimer()  # waiting for the tick's camera frame to arrive (I/O, not compute)
         self.warm = TickTimer()  # the warm-ups before ticks (cfg.warm_before_tick)
@@ -213,6 +214,11 @@ class Companion:
             self.held = tuple((h + a * (1.0 - h)).tolist())
             self.prev_action = a
             self.failsafe.clear()
+        except Exception as exc:  # whatever the input did to a stage, the drone gets the failsafe, not a crash
+            self.tick_errors += 1
+            if self.tick_errors <= 3:
+                log.exception("tick at %d us failed", sample.time_usec)
+            self._fail(f"tick error: {type(exc).__name__}: {exc}")
         finally:
             self.timer.add(time.perf_counter() - t0 - waited + self._late_s)
 
@@ -319,6 +325,8 @@ class Companion:
             "stage_ms": self.policy.stage_ms() if hasattr(self.policy, "stage_ms") else {},
             "failsafe": {"entries": self.failsafe.entries, "by_reason": self.failsafe.by_reason},
             "bad_data": link.bad_data if link else 0, "framing": link.framing_stats() if link else {},
+            "bad_values": dict(self.decoder.bad_data), "tick_errors": self.tick_errors,
+            "camera_errors": dict(getattr(self.camera, "errors", {})),
             "messages_in": link.messages_in if link else 0,
             "signing": link.signing_stats() if link else {},
             "camera_frames": getattr(self.camera, "frames", 0),
@@ -329,8 +337,27 @@ class Companion:
         } | rss_mb()
 
 
+def check_writable(path: str | Path, what: str) -> None:
+    """Refuse, before anything flies, an output file that could not be written (its folder must exist)."""
+    p = Path(path)
+    if p.is_dir():
+        raise ValueError(f"{what} {p} is a folder, not a file")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise ValueError(f"{what} {p}: no folder {parent}")
+    if not os.access(parent, os.W_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise ValueError(f"{what} {p} is not writable")
+
+
 def run_companion(cfg: CompanionConfig) -> tuple[int, dict[str, Any]]:
     """Open, fly until the run ends or the link is lost, write the stats; returns (exit code, stats)."""
+    for path, what in ((cfg.stats_json, "--stats-json"), (cfg.tlog, "--tlog")):
+        if path:
+            try:
+                check_writable(path, what)
+            except ValueError as exc:
+                log.error("companion setup failed: %s", exc)
+                return EXIT_SETUP, {"exit_reason": f"setup failed: {exc}"}
     comp = Companion(cfg)
     try:
         comp.open()

@@ -50,6 +50,7 @@ class SimStreamCamera:
         self.latest: CameraFrame | None = None
         self.recent: deque[CameraFrame] = deque(maxlen=8)
         self.frames = 0
+        self.closed = False
 
     def open(self) -> SimStreamCamera:
         deadline = time.monotonic() + self.connect_timeout_s
@@ -66,12 +67,32 @@ class SimStreamCamera:
         self.reader = FrameReader(self.sock)
         return self
 
+    @property
+    def errors(self) -> dict[str, int]:
+        """Stream errors by kind (bad headers skipped, payloads that did not decode, dropped frames, closed)."""
+        out = dict(self.reader.errors) if self.reader is not None else {}
+        if self.closed:
+            out["closed"] = 1
+        return out
+
     def poll(self) -> None:
-        """Take in whatever frames have arrived (keeps the sender's socket drained)."""
-        for hdr, rgb in self.reader.poll():
+        """Take in whatever frames have arrived (keeps the sender's socket drained). Never raises: a closed
+        stream is logged once and delivers no more frames (a vision policy then gets the failsafe)."""
+        if self.closed or self.reader is None:
+            return
+        try:
+            frames = self.reader.poll()
+        except OSError as exc:  # ConnectionError and friends: the sender is gone
+            self.closed = True
+            log.error("camera stream %s:%d lost: %s", self.host, self.port, exc)
+            return
+        for hdr, rgb in frames:
             self.latest = CameraFrame(rgb, hdr.time_usec, hdr.frame_id)
             self.recent.append(self.latest)
             self.frames += 1
+        if self.reader.closed:
+            self.closed = True
+            log.error("camera stream %s:%d closed by the sender", self.host, self.port)
 
     def frame_for(self, time_usec: int, timeout_s: float, max_age_usec: int) -> CameraFrame | None:
         """The frame of sample ``time_usec``: wait up to ``timeout_s`` for it, else the newest one not
@@ -82,7 +103,7 @@ class SimStreamCamera:
             if self.latest is not None and self.latest.time_usec >= time_usec:
                 break
             left = deadline - time.monotonic()
-            if left <= 0:
+            if left <= 0 or self.closed:
                 break
             select.select([self.sock], [], [], left)
         for f in reversed(self.recent):

@@ -5,7 +5,8 @@ from __future__ import annotations
 import math
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, model_validator
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, field_validator, model_validator
+from skydodge.skywire.mavlink import check_signing_key
 
 
 class CompanionConfig(BaseModel):
@@ -57,6 +58,8 @@ class CompanionConfig(BaseModel):
     tlog: str | None = Field(None, description="write a .tlog of the link here")
     stats_json: str | None = Field(None, description="write tick timings and link statistics here at exit")
     exit_on_run_end: bool = Field(True, description="exit when the SITL bridge reports the end of its run")
+
+    _key_parses = field_validator("signing_key")(check_signing_key)
 
     @model_validator(mode="after")
     def _rates(self) -> CompanionConfig:

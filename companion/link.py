@@ -74,7 +74,6 @@ class Link:
             port.settimeout(5.0)  # sends only; reads are preceded by select
             port.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         if self.tlog_path is not None:
-            self.tlog_path.parent.mkdir(parents=True, exist_ok=True)
             self._tlog = open(self.tlog_path, "wb")  # noqa: SIM115 - closed in close()
         return self
 

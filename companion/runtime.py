@@ -37,6 +37,15 @@ class Model(Protocol):
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]: ...
 
 
+class ModelFileError(ValueError):
+    """A model file that exists but does not load (corrupt, truncated, not a model)."""
+
+
+def corrupt(path: Path, exc: BaseException) -> ModelFileError:
+    detail = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+    return ModelFileError(f"model {path.name} in {path.parent} is corrupt or truncated ({detail})")
+
+
 class OnnxModel:
     """An onnxruntime session with named float32 inputs/outputs, single-threaded by default.
 
@@ -55,7 +64,10 @@ class OnnxModel:
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         if batch is not None:
             opts.add_free_dimension_override_by_name("batch", batch)
-        self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own types (InvalidProtobuf, Fail, ...)
+            raise corrupt(path, exc) from None
         self.outputs = [o.name for o in self.session.get_outputs()]
         self.history_len = history_len({i.name: i.shape for i in self.session.get_inputs()})
 
@@ -133,7 +145,7 @@ DETECTOR_HW = IMAGE_HW
 def image_tensor(frame: Any) -> np.ndarray:
     """Camera frame (``.rgb`` or an array, H x W x 3 uint8) -> (1, 3, 120, 160) float32 in [0, 1]."""
     rgb = np.asarray(getattr(frame, "rgb", frame))
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
         raise ValueError(f"expected an H x W x 3 RGB frame, got shape {rgb.shape}")
     if rgb.shape[:2] != DETECTOR_HW:
         import cv2

@@ -25,6 +25,7 @@ sample, is a multiple of ``physics_hz / ctrl_hz``. SKYDODGE_* messages are SITL-
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -35,6 +36,12 @@ from skydodge.skywire.frames import frd_to_flu, ned_to_enu, rpy_enu_flu_of_ned_f
 log = logging.getLogger(__name__)
 
 # Clip bounds of the state: the same as simbridge.sim.OBS_HIGH[:13] (a test keeps them equal).
+# A received attitude quaternion is used when its squared norm is within this range (float32 on the wire
+# is unit to 1e-7; anything far off is not an attitude).
+QUAT_NORM2_RANGE = (0.81, 1.21)
+# An estimate older than the one held is refused (reordered or replayed), unless it is older by more than
+# this: then the sender's clock restarted (a flight controller rebooted) and the new clock is taken.
+CLOCK_RESET_US = 1_000_000
 STATE_HIGH = np.array([30.0] * 3 + [60.0] * 3 + [np.pi] * 3 + [1.0] * 4, dtype=np.float32)
 STATE_LOW = -STATE_HIGH
 
@@ -78,6 +85,31 @@ class StateDecoder:
         self.privileged: tuple[int, np.ndarray, int] | None = None  # (time_usec, vector, gate index)
         self.last_sample: Sample | None = None
         self.counts: dict[str, int] = {}
+        self.bad_data: dict[str, int] = {}  # decoded values refused, by what was wrong: the estimate is held
+        self._gyro_ok: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def _bad(self, what: str, detail: str) -> None:
+        n = self.bad_data[what] = self.bad_data.get(what, 0) + 1
+        if n <= 3 or n % 1000 == 0:
+            log.warning("bad data (%s, %d so far): %s; holding the last good value", what, n, detail)
+
+    def _take_attitude(self, t_usec: int, q_wxyz: tuple[float, ...]) -> None:
+        """Keep a quaternion only if it is finite and near unit norm (a zero one has no attitude)."""
+        n2 = sum(c * c for c in q_wxyz)
+        if not all(math.isfinite(c) for c in q_wxyz) or not QUAT_NORM2_RANGE[0] <= n2 <= QUAT_NORM2_RANGE[1]:
+            self._bad("attitude", f"quaternion {q_wxyz}")
+        elif self.attitude is not None and 0 < self.attitude[0] - t_usec <= CLOCK_RESET_US:
+            self._bad("attitude_time", f"attitude at {t_usec} us after one at {self.attitude[0]} us")
+        else:
+            self.attitude = (t_usec, q_wxyz)
+
+    def _take_velocity(self, t_usec: int, v_ned: tuple[float, float, float]) -> None:
+        if not all(math.isfinite(c) for c in v_ned):
+            self._bad("velocity", f"velocity {v_ned}")
+        elif self.velocity is not None and 0 < self.velocity[0] - t_usec <= CLOCK_RESET_US:
+            self._bad("velocity_time", f"velocity at {t_usec} us after one at {self.velocity[0]} us")
+        else:
+            self.velocity = (t_usec, v_ned)
 
     @property
     def substeps(self) -> int:
@@ -93,18 +125,24 @@ class StateDecoder:
         self.counts[t] = self.counts.get(t, 0) + 1
         if t == "HIL_SENSOR" or t == "HIGHRES_IMU":  # SITL / a flight controller's IMU (both FRD, SI)
             step = self.step_of(m.time_usec)
+            gyro = (m.xgyro, m.ygyro, m.zgyro)
+            if all(math.isfinite(g) for g in gyro):
+                self._gyro_ok = gyro
+            else:
+                self._bad("gyro", f"gyro {gyro}")
+                gyro = self._gyro_ok
             s = Sample(m.time_usec, step, (step - self._start_step) % self.substeps == 0,
-                       (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc),
+                       gyro, (m.xacc, m.yacc, m.zacc),
                        (step + 1 - self._start_step) % self.substeps == 0)
             self.last_sample = s
             return s
         if t == "HIL_STATE_QUATERNION":
-            self.attitude = (m.time_usec, tuple(m.attitude_quaternion))
-            self.velocity = (m.time_usec, (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01))
+            self._take_attitude(m.time_usec, tuple(m.attitude_quaternion))
+            self._take_velocity(m.time_usec, (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01))
         elif t == "ATTITUDE_QUATERNION":  # a flight controller's EKF attitude (time_boot_ms)
-            self.attitude = (m.time_boot_ms * 1000, (m.q1, m.q2, m.q3, m.q4))
+            self._take_attitude(m.time_boot_ms * 1000, (m.q1, m.q2, m.q3, m.q4))
         elif t == "LOCAL_POSITION_NED":  # a flight controller's EKF velocity, float m/s
-            self.velocity = (m.time_boot_ms * 1000, (m.vx, m.vy, m.vz))
+            self._take_velocity(m.time_boot_ms * 1000, (m.vx, m.vy, m.vz))
         elif t == "SKYDODGE_PRIVILEGED":
             self.privileged = (m.time_usec, np.asarray(m.privileged, dtype=np.float32), m.gate_index)
         elif t == "SKYDODGE_EPISODE":

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from skydodge.companion.runtime import corrupt
 from skydodge.policies.networks import build_exportable, load_pipeline
 from skydodge.skywire.models import IO_NAMES, VISION_POLICIES, checkpoint_of, pipeline_of
 
@@ -42,4 +43,8 @@ def load_torch_model(name: str, zoo: Path, threads: int = 1) -> TorchModel:
     path = zoo / f"{checkpoint_of(name)}.pt"
     if not path.is_file():
         raise FileNotFoundError(f"model not found: {path}")
-    return TorchModel(build_exportable(name, torch.load(path, map_location="cpu", weights_only=True)), name, threads)
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a truncated zip, a pickle that is not a state dict, ...
+        raise corrupt(path, exc) from None
+    return TorchModel(build_exportable(name, blob), name, threads)

@@ -60,7 +60,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt
+from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, field_validator
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
 from skydodge.simbridge.rewards import RewardConfig
@@ -113,6 +113,9 @@ class BridgeConfig(BaseModel):
     record_chase_px: tuple[int, int] = (320, 240)
     progress_file: str | None = Field(None, description="after every episode, write the sim seconds flown and the "
                                       "episodes so far here (JSON), for a progress bar in another process")
+
+
+    _key_parses = field_validator("signing_key")(mv.check_signing_key)
 
 
 class CompanionLost(RuntimeError):

@@ -38,6 +38,7 @@ ENCODING_RGB8 = 0
 ENCODING_JPEG = 1
 ENCODINGS = {ENCODING_RGB8: "rgb8", ENCODING_JPEG: "jpeg"}
 MAX_PAYLOAD = 64 * 1024 * 1024
+MAX_SIDE_PX = 4096  # the largest frame side a reader takes (a header claiming more is refused, not allocated)
 
 
 class CameraStreamError(ValueError):
@@ -69,8 +70,12 @@ class FrameHeader:
             raise CameraStreamError(f"unsupported camera stream version {version}")
         if hlen < HEADER_LEN or enc not in ENCODINGS or plen > MAX_PAYLOAD:
             raise CameraStreamError(f"bad camera header (header_len {hlen}, encoding {enc}, payload {plen})")
+        if not (0 < w <= MAX_SIDE_PX and 0 < h <= MAX_SIDE_PX):
+            raise CameraStreamError(f"bad camera frame size {w}x{h} (1..{MAX_SIDE_PX} px a side)")
         if enc == ENCODING_RGB8 and plen != w * h * 3:
             raise CameraStreamError(f"RGB8 payload of {plen} bytes does not match {w}x{h}")
+        if enc == ENCODING_JPEG and not 0 < plen <= w * h * 3 + 4096:  # a JPEG is never much above raw
+            raise CameraStreamError(f"JPEG payload of {plen} bytes for a {w}x{h} frame")
         return cls(t, fid, w, h, enc, plen), hlen
 
 
@@ -101,40 +106,79 @@ def decode_payload(header: FrameHeader, payload: bytes) -> np.ndarray:
     bgr = cv2.imdecode(np.frombuffer(payload, np.uint8), cv2.IMREAD_COLOR)
     if bgr is None:
         raise CameraStreamError("JPEG payload does not decode")
+    if bgr.shape[:2] != (header.height, header.width):
+        raise CameraStreamError(f"JPEG of {bgr.shape[1]}x{bgr.shape[0]} in a {header.width}x{header.height} frame")
     return np.ascontiguousarray(bgr[:, :, ::-1])
 
 
 class FrameReader:
-    """Incremental reader of a camera stream on a socket (non-blocking use: :meth:`poll`)."""
+    """Incremental reader of a camera stream on a socket (non-blocking use: :meth:`poll`).
 
-    def __init__(self, sock: socket.socket) -> None:
+    Bad input never raises out of :meth:`poll` but the sender closing the stream (ConnectionError): a
+    header that does not parse is skipped up to the next ``SDCF`` magic, a payload that does not decode
+    drops its frame, each counted in :attr:`errors`. At most ``keep`` decoded frames are returned per
+    poll (the newest; older ones of a burst are dropped, counted), and the buffer holds at most one
+    partial frame beyond the chunk being read.
+    """
+
+    def __init__(self, sock: socket.socket, keep: int = 4) -> None:
         self.sock = sock
+        self.keep = keep
         self._buf = bytearray()
         self.frames = 0
         self.bytes_in = 0
+        self.errors: dict[str, int] = {}
+        self.closed = False  # the sender closed the stream (frames read before it are still returned)
+
+    def _error(self, kind: str) -> None:
+        self.errors[kind] = self.errors.get(kind, 0) + 1
 
     def poll(self) -> list[tuple[FrameHeader, np.ndarray]]:
-        """Read what is available without blocking; return the complete frames. Raises on EOF."""
+        """Read what is available without blocking; return the newest complete frames. Once the sender has
+        closed the stream (:attr:`closed`, after the frames that came before it), raises ConnectionError."""
+        if self.closed:
+            raise ConnectionError("camera stream closed by the sender")
+        out: list[tuple[FrameHeader, np.ndarray]] = []
         while True:
             try:
                 chunk = self.sock.recv(1 << 20)
             except (BlockingIOError, InterruptedError):
                 break
             if not chunk:
-                raise ConnectionError("camera stream closed by the sender")
+                self.closed = True
+                break
             self._buf += chunk
             self.bytes_in += len(chunk)
+            out.extend(self._split())
+            if len(out) > self.keep:
+                self.errors["dropped_frames"] = self.errors.get("dropped_frames", 0) + len(out) - self.keep
+                out = out[-self.keep:]
+        return out
+
+    def feed(self, data: bytes) -> list[tuple[FrameHeader, np.ndarray]]:
+        """Decode from bytes rather than the socket (tests, recorded streams)."""
+        self._buf += data
         return self._split()
 
     def _split(self) -> list[tuple[FrameHeader, np.ndarray]]:
         out = []
         buf = self._buf
         while len(buf) >= HEADER_LEN:
-            hdr, hlen = FrameHeader.unpack(bytes(buf[:HEADER_LEN]))
+            try:
+                hdr, hlen = FrameHeader.unpack(bytes(buf[:HEADER_LEN]))
+            except CameraStreamError:
+                self._error("bad_header")
+                nxt = buf.find(MAGIC, 1)  # resynchronise on the next frame's magic
+                del buf[:nxt if nxt > 0 else max(1, len(buf) - len(MAGIC) + 1)]
+                continue
             if len(buf) < hlen + hdr.payload_len:
                 break
             payload = bytes(buf[hlen:hlen + hdr.payload_len])
             del buf[:hlen + hdr.payload_len]
-            out.append((hdr, decode_payload(hdr, payload)))
+            try:
+                out.append((hdr, decode_payload(hdr, payload)))
+            except CameraStreamError:
+                self._error("bad_payload")
+                continue
             self.frames += 1
         return out

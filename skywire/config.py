@@ -26,7 +26,9 @@ def _format_validation_error(exc: ValidationError, model: type[BaseModel]) -> st
     lines = [f"invalid {model.__name__}:"]
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"]) or "(root)"
-        lines.append(f"  {loc}: {err['msg']} (got {err.get('input')!r})")
+        secret = any("key" in str(p) for p in err["loc"])  # never echo a (nearly right) secret to a terminal
+        got = "" if secret else f" (got {err.get('input')!r})"
+        lines.append(f"  {loc}: {err['msg'].removeprefix('Value error, ')}{got}")
     return "\n".join(lines)
 
 
@@ -35,8 +37,14 @@ def read_mapping(path: str | Path) -> dict[str, Any]:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file not found: {path}")
-    text = path.read_text()
-    data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    try:
+        text = path.read_text()
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (OSError, UnicodeDecodeError, ValueError, yaml.YAMLError) as exc:  # JSONDecodeError is a ValueError
+        where = getattr(exc, "problem_mark", None)
+        at = f" (line {where.line + 1}, column {where.column + 1})" if where is not None else ""
+        reason = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ConfigError(f"{path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'}{at}: {reason}") from None
     if data is None:
         return {}
     if not isinstance(data, Mapping):
@@ -59,7 +67,10 @@ def apply_overrides(data: dict[str, Any], overrides: Iterable[str]) -> dict[str,
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
                 raise ConfigError(f"override {item!r}: {p} is not a section")
-        node[parts[-1]] = yaml.safe_load(raw)
+        try:
+            node[parts[-1]] = yaml.safe_load(raw)
+        except yaml.YAMLError:
+            raise ConfigError(f"override {item!r}: the value is not valid YAML") from None
     return out
 
 

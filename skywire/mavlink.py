@@ -204,10 +204,21 @@ def poll_then_wait(recv: Callable[[float], list[_T]], timeout_s: float, spin_s: 
     return recv(timeout_s)
 
 
+def check_signing_key(spec: str | None) -> str | None:
+    """A pydantic validator: the key must parse (a config with a bad key fails when it is built)."""
+    parse_signing_key(spec)
+    return spec
+
+
 def parse_signing_key(spec: str | bytes | None) -> bytes | None:
-    """A 32-byte secret key from 64 hex characters, or from a file holding them (or 32 raw bytes)."""
-    if spec is None or spec == "":
+    """A 32-byte secret key from 64 hex characters, or from a file holding them (or 32 raw bytes).
+
+    None means no signing. An empty key is refused: it would silently turn signing off.
+    """
+    if spec is None:
         return None
+    if isinstance(spec, str) and not spec.strip():
+        raise ValueError("empty signing key: give 64 hex characters or a file holding them (or no key at all)")
     if isinstance(spec, bytes):
         if len(spec) != 32:
             raise ValueError(f"a MAVLink signing key is 32 bytes, got {len(spec)}")
@@ -215,14 +226,19 @@ def parse_signing_key(spec: str | bytes | None) -> bytes | None:
     text = spec.strip()
     path = Path(text)
     if len(text) != 64 and path.is_file():
-        raw = path.read_bytes()
+        try:
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise ValueError(f"signing key file {path}: {exc.strerror}") from None
         if len(raw) == 32:
             return raw
         text = raw.decode("ascii", errors="replace").strip()
     try:
         key = bytes.fromhex(text)
     except ValueError:
-        raise ValueError("signing key must be 64 hex characters or a file holding them") from None
+        looks_like_path = "/" in text or text.startswith(".")  # a near-miss key is never echoed
+        hint = f" (no file {text!r})" if looks_like_path and not path.exists() else ""
+        raise ValueError(f"signing key must be 64 hex characters or a file holding them{hint}") from None
     if len(key) != 32:
         raise ValueError(f"a MAVLink signing key is 32 bytes (64 hex characters), got {len(key)} bytes")
     return key

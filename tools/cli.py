@@ -48,6 +48,12 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except (ConfigError, FileNotFoundError) as exc:
             raise click.UsageError(str(exc)) from None
+        except ValueError as exc:
+            from skydodge.companion.runtime import ModelFileError
+
+            if not isinstance(exc, ModelFileError):
+                raise
+            raise click.ClickException(str(exc)) from None
         except ModuleNotFoundError as exc:
             err = _missing_extra(ctx, exc)
             if err is None:
@@ -666,6 +672,8 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
     except SitlError as exc:
         click.echo(f"fly failed: {exc}", err=True)
         sys.exit(1)
+    except ValueError as exc:  # an output that cannot be written, a bad signing key
+        raise click.UsageError(str(exc)) from None
     if as_json:
         _echo_json(res)
     else:

@@ -141,11 +141,15 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     Returns :func:`skydodge.policies.evaluate.evaluate`'s dict (plus ``wire``); raises :class:`SitlError`
     when either side fails (with both processes' log tails).
     """
+    from skydodge.companion.app import check_writable
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
     cfg = cfg or EvalConfig()
     link = replace(link or LinkOptions(), **link_fields)
+    for path, what in ((link.tlog, "--tlog"), (link.record, "--record")):
+        if path:
+            check_writable(path, what)  # before anything flies, not after the flight
     if policy in VISION_POLICIES and not link.camera:  # a vision policy flies on the camera stream
         link = replace(link, camera=True)
     world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
@@ -174,7 +178,7 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
 
 def _signing_key_args(signing_key: str | None, files: _Files) -> list[str]:
     """Both sides read the key from a private file (never from the command line, which ps shows)."""
-    if not signing_key:
+    if signing_key is None:
         return []
     from skydodge.skywire.mavlink import parse_signing_key
 
