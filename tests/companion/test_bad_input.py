@@ -72,7 +72,8 @@ def test_an_estimate_from_the_past_is_refused_but_a_restarted_clock_is_taken():
     enc = mv.Encoder(1, 1)
     dec = StateDecoder()
     for t_ms in (5_000, 4_990, 5_010, 200):  # reordered by 10 ms: refused; back by 4.8 s: a reboot
-        for m in d.MAVLink(None, 9, 9).parse_buffer(enc.packer("ATTITUDE_QUATERNION")(t_ms, 1, 0, 0, 0, 0, 0, 0, [0] * 4)):
+        data = enc.packer("ATTITUDE_QUATERNION")(t_ms, 1, 0, 0, 0, 0, 0, 0, [0] * 4)
+        for m in d.MAVLink(None, 9, 9).parse_buffer(data):
             dec.on_message(m)
     assert dec.bad_data == {"attitude_time": 1} and dec.attitude[0] == 200_000
 
