@@ -118,8 +118,22 @@ class BridgeConfig(BaseModel):
     _key_parses = field_validator("signing_key")(mv.check_signing_key)
 
 
+def _closed_at_once(conn: socket.socket, wait_s: float = 0.05) -> bool:
+    """Whether a just-accepted connection is already closed by its peer (readable, and EOF on a peek)."""
+    if not select.select([conn], [], [], wait_s)[0]:
+        return False
+    try:
+        return conn.recv(1, socket.MSG_PEEK) == b""
+    except OSError:
+        return True
+
+
 class CompanionLost(RuntimeError):
     """The companion closed the link or stayed silent past the timeout."""
+
+    def __init__(self, message: str, closed: bool = False) -> None:
+        super().__init__(message)
+        self.closed = closed  # the peer hung up (rather than stayed silent)
 
 
 @dataclass
@@ -138,9 +152,11 @@ class BridgeStats:
     own_clock_commands: int = 0  # answers whose time_usec is no sample's (a client's own clock): taken by order
     not_lockstep_commands: int = 0
     bad_commands: int = 0  # non-finite rotor commands (flown as rotors off)
+    clamped_commands: int = 0  # rotor commands outside [0, 1] (flown clamped)
     disarmed_steps: int = 0
     companion_heartbeats: int = 0
     camera_frames: int = 0
+    probes: int = 0  # connections that closed before sending a MAVLink frame (port probes, health checks)
     parser: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -219,6 +235,8 @@ class SitlBridge:
         self._cam: socket.socket | None = None
         self._sim = None
         self._video = None
+        self._confirmed = False  # the MAVLink peer has sent a valid frame: it is the companion, not a probe
+        self._peer_bytes = 0  # bytes the MAVLink peer has sent (a peer that sent any is no probe)
 
     # --- sockets ---------------------------------------------------------------------------------------
     @staticmethod
@@ -230,7 +248,7 @@ class SitlBridge:
         except OSError as exc:
             s.close()
             raise OSError(f"cannot listen on {host}:{port} ({exc.strerror}); use --port 0 for a free port") from None
-        s.listen(1)
+        s.listen(4)
         return s
 
     def open(self) -> SitlBridge:
@@ -279,18 +297,39 @@ class SitlBridge:
         self.close()
 
     def _accept(self) -> None:
-        """Accept the companion's MAVLink connection (and its camera connection when enabled)."""
-        deadline = time.monotonic() + self.cfg.connect_timeout_s
-        pending = [s for s in (self._listen, self._listen_cam) if s is not None]
+        """Accept the companion's MAVLink connection (and its camera connection when enabled, unless held).
+
+        A connection that is closed at once is a port probe: logged, and the bridge keeps listening.
+        (A MAVLink connection that closes later but before its first valid frame is a probe too:
+        :meth:`run` takes it back.) The listening sockets close once the companion's first frame
+        has arrived (:meth:`_read`), so that a second client is refused at once.
+        """
+        deadline = getattr(self, "_connect_deadline", time.monotonic() + self.cfg.connect_timeout_s)
+        pending = [s for s in (self._listen, self._listen_cam if self._cam is None else None) if s is not None]
         while pending:
             left = deadline - time.monotonic()
             if left <= 0:
                 what = "camera stream" if self._sock is not None else "MAVLink link"
                 raise CompanionLost(f"no companion connected to the {what} within {self.cfg.connect_timeout_s:g} s")
-            ready, _, _ = select.select(pending, [], [], min(left, 0.5))
+            watched = [self._sock] if self._sock is not None and self._listen not in pending else []
+            ready, _, _ = select.select(pending + watched, [], [], min(left, 0.5))
+            if watched and watched[0] in ready and _closed_at_once(self._sock, 0.0):
+                log.warning("the MAVLink connection closed without a frame (a port probe?): still listening")
+                self.stats.probes += 1
+                self._sock.close()
+                self._sock = None
+                pending.append(self._listen)
+                continue
             for s in ready:
+                if s is self._sock:
+                    continue
                 conn, addr = s.accept()
                 conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                if _closed_at_once(conn):
+                    log.warning("connection from %s:%d closed at once (a port probe?): still listening", *addr)
+                    self.stats.probes += 1
+                    conn.close()
+                    continue
                 if s is self._listen:
                     self._sock = conn
                     log.info("companion connected from %s:%d", *addr)
@@ -299,6 +338,39 @@ class SitlBridge:
                     conn.settimeout(self.cfg.companion_timeout_s)
                     log.info("camera client connected from %s:%d", *addr)
                 pending.remove(s)
+
+    def _signing_hint(self) -> str:
+        """Why a peer that does send may still look silent: its frames fail the signing checks."""
+        ps = self._parser.stats
+        if ps.unsigned_rejected or ps.bad_signatures:
+            return (f": signature mismatch ({ps.unsigned_rejected} unsigned and {ps.bad_signatures} badly signed "
+                    "frames rejected; both sides need the same --signing-key)")
+        return ""
+
+    def _peer_confirmed(self) -> None:
+        """The companion has sent a valid frame: stop listening, so that a second client is refused at once."""
+        self._confirmed = True
+        for s in (self._listen, self._listen_cam):
+            if s is not None:
+                s.close()
+        self._listen = self._listen_cam = None
+
+    def _take_back_probe(self, exc: CompanionLost) -> bool:
+        """A MAVLink peer that hung up before one valid frame, with nothing flown yet, was a port probe or a
+        health check, not the companion: drop it, start the run afresh, and listen again (True)."""
+        if not exc.closed or self._peer_bytes or self._confirmed or self.stats.steps > 0 or self._listen is None:
+            return False
+        log.warning("a connection closed without a MAVLink frame (a port probe?): %s; still listening", exc)
+        self._sock.close()
+        self._sock = None
+        self._peer_bytes = 0
+        probes = self.stats.probes + 1
+        self.stats = BridgeStats(probes=probes)
+        self.episodes.clear()
+        self.layout_of_episode.clear()
+        self._parser = mv.FrameParser(self.key)
+        return True
+
 
     # --- messages ------------------------------------------------------------------------------------
     def _build_packers(self) -> None:
@@ -362,10 +434,14 @@ class SitlBridge:
         except (BlockingIOError, InterruptedError):
             return []
         except OSError as exc:
-            raise CompanionLost(f"companion link broken ({exc})") from None
+            raise CompanionLost(f"companion link broken ({exc})", closed=True) from None
         if not data:
-            raise CompanionLost("companion closed the link")
-        return self._parser.feed(data)
+            raise CompanionLost("companion closed the link", closed=True)
+        self._peer_bytes += len(data)
+        frames = self._parser.feed(data)
+        if frames and not self._confirmed:
+            self._peer_confirmed()
+        return frames
 
     def _take_commands(self, frames: list[mv.Frame], t_usec: int) -> tuple | None:
         """Latest actuator command for sample ``t_usec`` among ``frames`` (others are counted and dropped).
@@ -402,6 +478,10 @@ class SitlBridge:
                         log.warning("non-finite rotor commands %s for sample %d: rotors off", u, m["time_usec"])
                     got = ([0.0] * 4, False)
                     continue
+                if not all(0.0 <= x <= 1.0 for x in u):  # flown clamped to [0, 1] (command_to_rpm), counted
+                    st.clamped_commands += 1
+                    if st.clamped_commands <= 5:
+                        log.warning("rotor commands %s for sample %d outside [0, 1]: clamped", u, ts)
                 got = (u, bool(m["mode"] & self._armed_flag))
             elif fr.name == "HEARTBEAT":
                 self.stats.companion_heartbeats += 1
@@ -413,27 +493,32 @@ class SitlBridge:
         if self._sim is None:
             self.open()
         self._build_packers()
-        try:
-            self._accept()
-        except CompanionLost as exc:
-            self.error = str(exc)
-            log.error("%s", exc)
-            return EXIT_NO_COMPANION
-        self._next_heartbeat = 0.0
-        self._last_rx = time.monotonic()  # realtime mode: last command's arrival
-        t0 = time.perf_counter()
-        code = EXIT_OK
-        try:
-            self._fly_layouts()
-            self._send(self._pk_event(time_usec_of_step(self.stats.steps, self.world.physics_hz), 0.0, 0,
-                                      self._ev["run_end"], 0, 0))
-        except CompanionLost as exc:
-            self.error = f"{exc} (at sim step {self.stats.steps})"
-            log.error("companion lost: %s", self.error)
-            code = EXIT_COMPANION_LOST
-        finally:
-            self.stats.wall_s = time.perf_counter() - t0
-            self.stats.parser = self._parser.stats.as_dict()
+        self._connect_deadline = time.monotonic() + self.cfg.connect_timeout_s
+        while True:
+            try:
+                self._accept()
+            except CompanionLost as exc:
+                self.error = str(exc)
+                log.error("%s", exc)
+                return EXIT_NO_COMPANION
+            self._next_heartbeat = 0.0
+            self._last_rx = time.monotonic()  # realtime mode: last command's arrival
+            t0 = time.perf_counter()
+            code = EXIT_OK
+            try:
+                self._fly_layouts()
+                self._send(self._pk_event(time_usec_of_step(self.stats.steps, self.world.physics_hz), 0.0, 0,
+                                          self._ev["run_end"], 0, 0))
+            except CompanionLost as exc:
+                if self._take_back_probe(exc):
+                    continue
+                self.error = f"{exc} (at sim step {self.stats.steps})"
+                log.error("companion lost: %s", self.error)
+                code = EXIT_COMPANION_LOST
+            finally:
+                self.stats.wall_s = time.perf_counter() - t0
+                self.stats.parser = self._parser.stats.as_dict()
+            break
         if code == EXIT_OK:
             self._linger()
         return code
@@ -516,7 +601,7 @@ class SitlBridge:
                     left = deadline - now
                     if left <= 0:
                         raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for sample {t_usec} us within "
-                                            f"{cfg.companion_timeout_s:g} s")
+                                            f"{cfg.companion_timeout_s:g} s{self._signing_hint()}")
                     if now >= resend:  # a corrupted frame on the way may have cost the companion this sample
                         resend = now + cfg.resend_after_s
                         st.resent_samples += 1

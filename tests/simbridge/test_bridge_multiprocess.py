@@ -242,6 +242,7 @@ def test_signing_rejects_unsigned_peers(tmp_path, teacher_zoo, side):
     res = json.loads((tmp_path / "bridge.json").read_text())
     if side == "bridge":
         assert res["stats"]["parser"]["unsigned_rejected"] > 0 and res["stats"]["commands"] == 0
+        assert "signature mismatch" in res["error"]
     else:
         stats = json.loads((tmp_path / "companion.json").read_text())
         assert stats["signing"]["unsigned_rejected"] > 0 and stats["samples"] == 0
@@ -355,3 +356,38 @@ def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypa
     assert st["steps"] >= 120 and st["own_clock_commands"] == st["commands"] >= st["steps"]
     assert st["future_commands"] == st["stale_commands"] == 0 and len(res["episodes"]) >= 1
     assert samples >= st["steps"]
+
+
+@pytest.mark.parametrize("camera", [True, False], ids=["camera", "no-camera"])
+def test_port_probes_are_not_taken_for_the_companion_and_a_second_client_is_refused(tmp_path, teacher_zoo, camera):
+    # Without the camera the slow probe is flown (sample 0 sent) before it hangs up: the run starts afresh.
+    sitl, info = start_sitl(tmp_path, "--seed", "3", "--seconds", "1", "--camera" if camera else "--no-camera",
+                            "--connect-timeout", "30")
+    comp = None
+    try:
+        slow = socket.create_connection(("127.0.0.1", info["port"]), timeout=2)  # taken for the companion ...
+        time.sleep(0.5)
+        slow.close()  # ... until it hangs up without a frame: the bridge takes it back and listens again
+        for port in (info["port"], info["camera_port"] if camera else info["port"], info["port"]):  # health checks
+            socket.create_connection(("127.0.0.1", port), timeout=2).close()
+            time.sleep(0.3)
+        cam = ["--camera", f"sim:tcp:127.0.0.1:{info['camera_port']}"] if camera else []
+        comp = start_companion(tmp_path, info["port"], teacher_zoo, *cam, "-v")
+        t0 = time.monotonic()
+        while "episode: layout" not in (tmp_path / "companion.log").read_text():  # it flies
+            assert comp.poll() is None and time.monotonic() - t0 < 60, (tmp_path / "companion.log").read_text()
+            time.sleep(0.05)
+        refused = False
+        while sitl.poll() is None and not refused:
+            try:  # once the companion flies, nobody else gets in (not even into the backlog)
+                socket.create_connection(("127.0.0.1", info["port"]), timeout=1).close()
+            except ConnectionRefusedError:
+                refused = True
+            except TimeoutError:  # the backlog was full before the companion's first frame: try again
+                pass
+        assert sitl.wait(60) == 0, (tmp_path / "sitl.log").read_text()
+        assert comp.wait(30) == 0, (tmp_path / "companion.log").read_text()
+    finally:
+        stop(sitl, comp)
+    res = json.loads((tmp_path / "bridge.json").read_text())
+    assert refused and res["error"] is None and res["stats"]["probes"] >= 3 and len(res["episodes"]) >= 1

@@ -248,3 +248,15 @@ def test_commands_answer_the_sample_they_follow_whatever_clock_stamps_them():
     assert b._take_commands(p.feed(enc(br.time_usec_of_step(6, 240), [0.25] * 4, 128, 1)), t5) is None
     assert b._take_commands(p.feed(enc(br.time_usec_of_step(4, 240), [0.25] * 4, 128, 1)), t5) is None
     assert b.stats.future_commands == 1 and b.stats.stale_commands == 1
+
+
+def test_out_of_range_commands_are_clamped_and_counted():
+    b = br.SitlBridge(WorldConfig(), br.BridgeConfig())
+    b._enc = mv.Encoder(1, 1)
+    b._build_packers()
+    enc = mv.Encoder(1, 191).packer("HIL_ACTUATOR_CONTROLS")
+    t1 = br.time_usec_of_step(1, 240)
+    got = b._take_commands(mv.FrameParser().feed(enc(t1, [1e30, -5.0, 0.5, 0.5], 128, 1)), t1)
+    assert got[1] and b.stats.clamped_commands == 1
+    rpm = WorldConfig().airframe.command_to_rpm(np.asarray(got[0]))
+    assert rpm[0] == WorldConfig().airframe.max_rpm and rpm[1] == 0.0
