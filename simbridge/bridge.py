@@ -111,6 +111,7 @@ class BridgeConfig(BaseModel):
     record: str | None = Field(None, description="write onboard + chase video here (H.264 .mp4, with time, gate "
                                "and rotor commands written on it; needs the record extra)")
     record_chase_px: tuple[int, int] = (320, 240)
+    gps_hz: int = Field(10, ge=0, le=240, description="HIL_GPS rate (PX4's EKF2 needs it for a position); 0: none")
     progress_file: str | None = Field(None, description="after every episode, write the sim seconds flown and the "
                                       "episodes so far here (JSON), for a progress bar in another process")
 
@@ -209,6 +210,12 @@ def sensor_sample(pos: list[float], quat_xyzw: list[float], vel: list[float], om
         "abs_pressure_hpa": float(pressure_hpa_from_altitude_m(alt)),
         "temperature_c": 15.0 - 6.5e-3 * alt,
     }
+
+
+# HIL_GPS as a u-blox receiver in the open reports it (a perfect fix: the world has no GPS error model).
+GPS_FIX_3D = 3
+GPS_DOP_X100 = 100  # eph / epv: HDOP / VDOP 1.0, times 100 as MAVLink carries them
+GPS_SATELLITES = 12
 
 
 def _i16(v: float) -> int:
@@ -377,6 +384,8 @@ class SitlBridge:
         e = self._enc
         self._pk_sensor = e.packer("HIL_SENSOR")
         self._pk_state = e.packer("HIL_STATE_QUATERNION")
+        self._pk_gps = e.packer("HIL_GPS")
+        self._gps_period = max(1, round(self.world.physics_hz / self.cfg.gps_hz)) if self.cfg.gps_hz else 0
         self._pk_priv = e.packer("SKYDODGE_PRIVILEGED")
         self._pk_event = e.packer("SKYDODGE_EVENT")
         self._pk_episode = e.packer("SKYDODGE_EPISODE")
@@ -405,10 +414,19 @@ class SitlBridge:
         state = self._pk_state(t_usec, s["q_ned_frd_wxyz"], gx, gy, gz, int(round(lat * 1e7)), int(round(lon * 1e7)),
                                int(round(s["alt_m"] * 1000.0)), _i16(100.0 * vn), _i16(100.0 * ve), _i16(100.0 * vd),
                                speed, speed, _i16(ax * mg), _i16(ay * mg), _i16(az * mg))
+        # Packed in the order sent: with signing, each frame's timestamp must exceed the one before.
+        gps = b""
+        if self._gps_period and self.stats.steps % self._gps_period == 0:
+            ground_cm_s = math.hypot(vn, ve) * 100.0
+            cog_cdeg = int(round(math.degrees(math.atan2(ve, vn)) * 100.0)) % 36000 if ground_cm_s >= 1.0 else 65535
+            gps = self._pk_gps(t_usec, GPS_FIX_3D, int(round(lat * 1e7)), int(round(lon * 1e7)),
+                               int(round(s["alt_m"] * 1000.0)), GPS_DOP_X100, GPS_DOP_X100,
+                               min(65535, int(round(ground_cm_s))), _i16(100.0 * vn), _i16(100.0 * ve),
+                               _i16(100.0 * vd), cog_cdeg, GPS_SATELLITES, 0, 0)
         mx, my, mz = s["mag_frd"]
         sensor = self._pk_sensor(t_usec, ax, ay, az, gx, gy, gz, mx, my, mz, s["abs_pressure_hpa"], 0.0, s["alt_m"],
                                  s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
-        return state + sensor
+        return state + gps + sensor
 
     def _send(self, data: bytes) -> None:
         try:

@@ -337,11 +337,14 @@ def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypa
         link = mavutil.mavlink_connection(f"tcp:127.0.0.1:{info['port']}", source_system=1, source_component=191,
                                           dialect="common")
         boot = time.monotonic()
-        samples = 0
+        samples, gps = 0, []
         while samples < 10_000:
-            m = link.recv_match(type=["HIL_SENSOR"], blocking=True, timeout=5)
+            m = link.recv_match(type=["HIL_SENSOR", "HIL_GPS"], blocking=True, timeout=5)
             if m is None:
                 break
+            if m.get_type() == "HIL_GPS":  # what PX4's EKF2 takes its position from
+                gps.append(m)
+                continue
             samples += 1
             own_clock_us = int((time.monotonic() - boot) * 1e6) + 7  # PX4's hrt time since its boot
             if own_clock_us == time_usec_of_step(step_of_time_usec(own_clock_us, 240), 240):
@@ -356,6 +359,8 @@ def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypa
     assert st["steps"] >= 120 and st["own_clock_commands"] == st["commands"] >= st["steps"]
     assert st["future_commands"] == st["stale_commands"] == 0 and len(res["episodes"]) >= 1
     assert samples >= st["steps"]
+    assert len(gps) >= st["steps"] // 24 and all(g.fix_type == 3 and g.satellites_visible > 0 for g in gps)
+    assert abs(gps[0].lat * 1e-7 - 47.397742) < 1e-3 and gps[0].alt > 480_000  # near the home point, in mm
 
 
 @pytest.mark.parametrize("camera", [True, False], ids=["camera", "no-camera"])

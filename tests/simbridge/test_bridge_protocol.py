@@ -17,7 +17,8 @@ ACT = (5000, [0.5, 0.6, 0.7, 0.8] + [0.0] * 12, 128 | 32, 1)
 PRIV = (4166, [float(i) / 7 for i in range(20)], 3)
 CASES = [("HIL_SENSOR", SENSOR), ("HIL_STATE_QUATERNION", STATE), ("HIL_ACTUATOR_CONTROLS", ACT),
          ("HEARTBEAT", (2, 0, 32, 0, 4, 3)), ("SKYDODGE_PRIVILEGED", PRIV),
-         ("SKYDODGE_EVENT", (41666, 1.5, 2, 1, 0, 1)), ("SKYDODGE_EPISODE", (0, 7, 0, 1, 240, 24, 5, 1))]
+         ("SKYDODGE_EVENT", (41666, 1.5, 2, 1, 0, 1)), ("SKYDODGE_EPISODE", (0, 7, 0, 1, 240, 24, 5, 1)),
+         ("HIL_GPS", (100000, 3, 473977420, 85455940, 489000, 100, 100, 250, 200, -150, 10, 32345, 12, 0, 0))]
 
 
 def _pymavlink(name, values, key=None, timestamp=0, seq=0):
@@ -260,3 +261,32 @@ def test_out_of_range_commands_are_clamped_and_counted():
     assert got[1] and b.stats.clamped_commands == 1
     rpm = WorldConfig().airframe.command_to_rpm(np.asarray(got[0]))
     assert rpm[0] == WorldConfig().airframe.max_rpm and rpm[1] == 0.0
+
+
+def test_hil_gps_at_ten_hertz_as_px4s_ekf2_needs_it():
+    """Fix 3D, the world position as lat/lon/alt, NED velocity in cm/s, decoded by pymavlink."""
+    world = WorldConfig(start_pos_noise_m=0.0, start_att_noise_deg=0.0, start_vel_noise_m_s=0.0)
+    b = br.SitlBridge(world, br.BridgeConfig())
+    b._enc = mv.Encoder(1, 1)
+    b._build_packers()
+    from skydodge.simbridge.world import PyBulletWorld
+
+    b._sim = PyBulletWorld(world, RewardConfig.for_phase(2))
+    try:
+        b._sim.reset(np.random.default_rng(0))
+        mav = mv.dialect().MAVLink(None, 2, 2)
+        gps = []
+        for step in range(48):
+            b.stats.steps = step
+            gps += [m for m in mav.parse_buffer(b._sample_bytes(br.time_usec_of_step(step, 240)))
+                    if m.get_type() == "HIL_GPS"]
+        assert len(gps) == 2 and gps[1].time_usec == br.time_usec_of_step(24, 240)  # every 24th step: 10 Hz
+        g, pos = gps[0], b._sim.physics.pos_m[0]
+        assert g.fix_type == 3 and g.satellites_visible >= 6 and g.eph == g.epv == 100
+        c = br.BridgeConfig()
+        assert g.lat == round((c.home_lat_deg + np.degrees(pos[1] / br.EARTH_RADIUS_M)) * 1e7)
+        assert g.alt == round((c.home_alt_m + pos[2]) * 1000)
+        assert (g.vn, g.ve, g.vd) == (0, 0, 0) and g.vel == 0 and g.cog == 65535  # at rest: no course
+    finally:
+        b._sim.close()
+    assert br.BridgeConfig(gps_hz=0).gps_hz == 0
