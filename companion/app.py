@@ -46,7 +46,7 @@ import numpy as np
 from skydodge.companion.config import CompanionConfig
 from skydodge.companion.failsafe import Failsafe
 from skydodge.companion.gcpause import GcBetweenTicks
-from skydodge.companion.link import Link, LinkClosed
+from skydodge.companion.link import Link, LinkClosed, looks_like_tlog
 from skydodge.companion.state import Episode, Sample, StateDecoder
 from skydodge.companion.telemetry import TickTimer, rss_mb
 from skydodge.skywire import mavlink as mv
@@ -386,7 +386,14 @@ def replay(path: str | Path, cfg: CompanionConfig | None = None, policy: Any | N
     compared with the recorded HIL_ACTUATOR_CONTROLS (``max_abs_command_diff``).
     """
     cfg = cfg or CompanionConfig()
-    link = Link(str(path)).open()
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"log not found: {path}")
+    if not looks_like_tlog(path):
+        raise ValueError(f"{path} is not a MAVLink telemetry log (.tlog: time-stamped MAVLink frames, as the "
+                         "companion's --tlog and MAVProxy write them)")
+    if policy is not None and getattr(policy, "needs_camera", False):
+        raise ValueError("a .tlog holds no camera frames: replay --policy can recompute only the teacher's ticks")
+    link = Link(str(path), is_log=True).open()
     comp = Companion(cfg, policy=policy, link=link)
     recorded: dict[int, list[float]] = {}
     replayed: dict[int, list[float]] = {}

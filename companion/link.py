@@ -35,11 +35,26 @@ class LinkClosed(ConnectionError):
     """The other end hung up (or a log ended)."""
 
 
+TLOG_MAGIC = (0xFD, 0xFE)  # a .tlog record: 8-byte big-endian time (us since 1970), then a MAVLink 2 / 1 frame
+
+
+def looks_like_tlog(path: str | Path) -> bool:
+    """Whether a file is a MAVLink telemetry log by its content (not its name): its first record is a
+    plausible time stamp followed by a MAVLink frame start, and the frame's length fits the file."""
+    with open(path, "rb") as f:
+        head = f.read(8 + 3)
+    if len(head) < 11 or head[8] not in TLOG_MAGIC:
+        return False
+    t_us = struct.unpack(">Q", head[:8])[0]
+    return 946_684_800 * 10**6 <= t_us <= 4_102_444_800 * 10**6  # 2000 to 2100
+
+
 class Link:
     """A MAVLink 2 connection (live or a log) with an optional .tlog of everything it sees."""
 
     def __init__(self, device: str, system_id: int = 1, component_id: int = 191, signing_key: bytes | None = None,
-                 tlog: str | Path | None = None, connect_timeout_s: float = 30.0, baud: int = 115200) -> None:
+                 tlog: str | Path | None = None, connect_timeout_s: float = 30.0, baud: int = 115200,
+                 is_log: bool | None = None) -> None:
         self.device = device
         self.system_id = system_id
         self.component_id = component_id
@@ -55,8 +70,8 @@ class Link:
         self._framer = mv.FrameParser(signing_key)
         self._tlog = None
         self._sock: socket.socket | None = None
-        self.is_log = device.lower().endswith((".tlog", ".mavlink", ".log")) and not device.startswith(
-            ("tcp:", "udp", "serial:"))
+        self.is_log = is_log if is_log is not None else device.lower().endswith(
+            (".tlog", ".mavlink", ".log")) and not device.startswith(("tcp:", "udp", "serial:"))
 
     # --- lifecycle ----------------------------------------------------------------------------------------
     def open(self) -> Link:

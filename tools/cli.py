@@ -686,7 +686,9 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
 
 @main.command("replay")
 @click.argument("log_path", metavar="LOG", type=click.Path(exists=True, dir_okay=False))
-@click.option("--policy", "policy_name", default=None, help="Recompute every tick with this policy and compare.")
+@click.option("--policy", "policy_name", type=click.Choice(["teacher"]), default=None,
+              help="Recompute every tick with this policy and compare (a .tlog holds no camera frames, so only "
+                   "the teacher can be recomputed).")
 @click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
@@ -704,12 +706,18 @@ def replay_cmd(log_path: str, policy_name: str | None, runtime: str, zoo: str | 
 
         policy = make_policy(policy_name, runtime, Path(zoo) if zoo else None)
         cfg = CompanionConfig(policy=policy_name, runtime=runtime)
-    rep = replay(log_path, cfg, policy)
+    try:
+        rep = replay(log_path, cfg, policy)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
     if as_json:
         _echo_json(rep)
     else:
         for k, v in rep.items():
             click.echo(f"{k:22s} {v}")
+    if not rep["messages"]:
+        click.echo(f"Error: no MAVLink message decoded from {log_path}", err=True)
+        sys.exit(1)
 
 
 @main.command("export")

@@ -79,3 +79,14 @@ def test_sitl_says_where_it_listens():
     res = CliRunner().invoke(main, ["sitl", "--seed", "3", "--port", "0", "--connect-timeout", "0.3"])
     assert res.exit_code == 4
     assert "listening on tcp:127.0.0.1:" in res.output and "waiting for a companion" in res.output
+
+
+@pytest.mark.multiprocess
+def test_fly_stops_at_once_when_the_companion_fails_to_start(tmp_path):
+    import time
+
+    (tmp_path / "empty").mkdir()
+    t0 = time.monotonic()
+    res = CliRunner().invoke(main, ["fly", "--zoo", str(tmp_path / "empty"), "--layouts", "1", "--seconds", "1"])
+    assert res.exit_code == 1 and "companion exited" in res.output and "model not found" in res.output
+    assert time.monotonic() - t0 < 30  # not after the bridge's 60 s connect timeout

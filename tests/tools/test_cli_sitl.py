@@ -87,6 +87,24 @@ def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
     assert rep["ticks"] > 0 and rep["max_abs_command_diff"] == 0.0
     res = CliRunner().invoke(main, ["replay", str(tlog)])
     assert res.exit_code == 0 and "ticks" in res.output
+    # A log is known by its content, not its name: the same log renamed replays; a PNG or garbage named .tlog
+    # is refused in one line; a log whose records hold no MAVLink message ends with a non-zero exit.
+    renamed = tmp_path / "run.dat"
+    renamed.write_bytes(tlog.read_bytes())
+    res = CliRunner().invoke(main, ["replay", str(renamed), "--json"])
+    assert res.exit_code == 0 and json.loads(res.output)["ticks"] == rep["ticks"]
+    for name, data in (("png.tlog", b"\x89PNG\r\n\x1a\n" + bytes(100)), ("junk.bin", b"junk" * 50), ("e.tlog", b"")):
+        (tmp_path / name).write_bytes(data)
+        res = CliRunner().invoke(main, ["replay", str(tmp_path / name)])
+        assert res.exit_code == 2 and "not a MAVLink telemetry log" in res.output
+    import struct
+
+    (tmp_path / "hollow.tlog").write_bytes(struct.pack(">Q", 1_766_000_000 * 10**6) + b"\xfd" + bytes(40))
+    res = CliRunner().invoke(main, ["replay", str(tmp_path / "hollow.tlog")])
+    assert res.exit_code == 1 and "no MAVLink message decoded" in res.output
+    for policy in ("ddmp", "scripted"):  # no camera frames in a log; no such companion policy
+        res = CliRunner().invoke(main, ["replay", str(tlog), "--policy", policy])
+        assert res.exit_code == 2 and "--policy" in res.output and "Traceback" not in res.output
 
 
 def test_export_command(tmp_path, teacher_zoo):
