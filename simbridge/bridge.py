@@ -609,40 +609,12 @@ class SitlBridge:
             sample += self._sample_bytes(t_usec)
             self._send(out + sample)
             # Commands: lockstep waits for the answer to this sample; realtime takes what has arrived.
-            if not cfg.realtime:
-                w0 = time.perf_counter()
-                deadline = time.monotonic() + cfg.companion_timeout_s
-                resend = time.monotonic() + cfg.resend_after_s
-                got = None
-                while got is None:
-                    now = time.monotonic()
-                    left = deadline - now
-                    if left <= 0:
-                        raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for sample {t_usec} us within "
-                                            f"{cfg.companion_timeout_s:g} s{self._signing_hint()}")
-                    if now >= resend:  # a corrupted frame on the way may have cost the companion this sample
-                        resend = now + cfg.resend_after_s
-                        st.resent_samples += 1
-                        self._send(sample)
-                    frames = mv.poll_then_wait(self._read, min(left, resend - now), cfg.spin_s)
-                    if frames:
-                        got = self._take_commands(frames, t_usec)
-                st.wait_s += time.perf_counter() - w0
-                if got[0] != u_list or armed != got[1]:  # held commands repeat: convert only on change
-                    u_list, armed = got
-                    u = np.asarray(u_list, dtype=np.float64)
-                    rpm = af.command_to_rpm(u)[None] if armed else zero_rpm
-                have_cmd = True
-            else:
-                got = self._take_commands(self._read(0.0), t_usec)
-                if got is not None:
-                    u_list, armed = got
-                    u = np.asarray(u_list, dtype=np.float64)
-                    rpm = af.command_to_rpm(u)[None] if armed else zero_rpm
-                    have_cmd = True
-                    self._last_rx = time.monotonic()
-                elif time.monotonic() - self._last_rx > cfg.companion_timeout_s:
-                    raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for {cfg.companion_timeout_s:g} s")
+            got = self._await_answer(sample, t_usec) if not cfg.realtime else self._poll_answer(t_usec)
+            if got is not None and (got[0] != u_list or armed != got[1]):  # held commands repeat: convert on change
+                u_list, armed = got
+                u = np.asarray(u_list, dtype=np.float64)
+                rpm = af.command_to_rpm(u)[None] if armed else zero_rpm
+            have_cmd = have_cmd or got is not None
             if not (armed and have_cmd):
                 rpm = zero_rpm
                 st.disarmed_steps += 1
@@ -661,23 +633,12 @@ class SitlBridge:
             action = af.command_to_action(u if armed else np.zeros(4))
             o, _, term, trunc, ev = sim.update_task(action[None], rng)
             obs = o[0]
-            t_ev = time_usec_of_step(st.steps, hz)
-            gp = int(sim.gates_passed[0])
-            events = []
             if ev.gate_passed[0]:
                 gate_times.append(float(sim.t_s[0]))
-                events.append((self._ev["gate_passed"], int(sim.gate_idx[0]) - 1, float(sim.t_s[0])))
-            if ev.fired[0]:
-                events.append((self._ev["projectile_fired"], 0, float(sim.fired_total[0])))
-            if ev.avoided[0]:
-                avoided += int(ev.avoided[0])
-                events.append((self._ev["projectile_avoided"], 0, float(ev.avoided[0])))
+            avoided += int(ev.avoided[0])
             cause = int(ev.crash_cause[0])
-            if cause:
-                events.append((self._ev["crash"], cause, float(sim.t_s[0])))
-            if term[0] or trunc[0]:
-                events.append((self._ev["episode_end"], cause, float(sim.t_s[0])))
-            pending = b"".join(self._pk_event(t_ev, v, episode, typ, det, gp) for typ, det, v in events)
+            gp = int(sim.gates_passed[0])
+            pending = self._task_events(ev, bool(term[0] or trunc[0]), episode)
             if term[0] or trunc[0]:
                 self._send(pending)
                 return EpisodeResult(
@@ -685,6 +646,58 @@ class SitlBridge:
                     success=bool(ev.success[0]), duration_s=float(sim.t_s[0]),
                     projectiles_fired=int(sim.fired_total[0]), projectiles_avoided=avoided, steps=steps,
                     gate_in_view_steps=in_view)
+
+    def _await_answer(self, sample: bytes, t_usec: int) -> tuple:
+        """Lockstep: wait for the companion's answer to ``sample`` (sent again if unanswered for
+        ``resend_after_s``); raises :class:`CompanionLost` after ``companion_timeout_s`` of silence."""
+        cfg, st = self.cfg, self.stats
+        w0 = time.perf_counter()
+        deadline = time.monotonic() + cfg.companion_timeout_s
+        resend = time.monotonic() + cfg.resend_after_s
+        got = None
+        while got is None:
+            now = time.monotonic()
+            left = deadline - now
+            if left <= 0:
+                raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for sample {t_usec} us within "
+                                    f"{cfg.companion_timeout_s:g} s{self._signing_hint()}")
+            if now >= resend:  # a corrupted frame on the way may have cost the companion this sample
+                resend = now + cfg.resend_after_s
+                st.resent_samples += 1
+                self._send(sample)
+            frames = mv.poll_then_wait(self._read, min(left, resend - now), cfg.spin_s)
+            if frames:
+                got = self._take_commands(frames, t_usec)
+        st.wait_s += time.perf_counter() - w0
+        return got
+
+    def _poll_answer(self, t_usec: int) -> tuple | None:
+        """Realtime: the latest command that has arrived, if any; raises after ``companion_timeout_s`` without one."""
+        got = self._take_commands(self._read(0.0), t_usec)
+        if got is not None:
+            self._last_rx = time.monotonic()
+        elif time.monotonic() - self._last_rx > self.cfg.companion_timeout_s:
+            raise CompanionLost(f"no HIL_ACTUATOR_CONTROLS for {self.cfg.companion_timeout_s:g} s")
+        return got
+
+    def _task_events(self, ev: Any, ended: bool, episode: int) -> bytes:
+        """SKYDODGE_EVENT frames for what the last control step did (sent with the next sample)."""
+        sim = self._sim
+        t_s = float(sim.t_s[0])
+        events = []
+        if ev.gate_passed[0]:
+            events.append((self._ev["gate_passed"], int(sim.gate_idx[0]) - 1, t_s))
+        if ev.fired[0]:
+            events.append((self._ev["projectile_fired"], 0, float(sim.fired_total[0])))
+        if ev.avoided[0]:
+            events.append((self._ev["projectile_avoided"], 0, float(ev.avoided[0])))
+        cause = int(ev.crash_cause[0])
+        if cause:
+            events.append((self._ev["crash"], cause, t_s))
+        if ended:
+            events.append((self._ev["episode_end"], cause, t_s))
+        t_ev, gp = time_usec_of_step(self.stats.steps, self.world.physics_hz), int(sim.gates_passed[0])
+        return b"".join(self._pk_event(t_ev, v, episode, typ, det, gp) for typ, det, v in events)
 
     def _write_progress(self, run: LayoutRun, layout_sim_s: float) -> None:
         done_s = run.index * self.cfg.seconds + min(layout_sim_s, self.cfg.seconds)
