@@ -68,6 +68,7 @@ class Link:
         self.rejected = 0
         self.messages_in = 0
         self._framer = mv.FrameParser(signing_key)
+        self._peer = mv.PeerFilter()  # a live link keeps only its peer's system id, once known
         self._tlog = None
         self._sock: socket.socket | None = None
         self.is_log = is_log if is_log is not None else device.lower().endswith(
@@ -169,7 +170,8 @@ class Link:
         st = self._framer.stats
         before = st.dropped()
         out = []
-        for fr in self._framer.feed(data):
+        frames = self._framer.feed(data)
+        for fr in frames if self.is_log else self._peer.keep(frames):
             try:
                 m = FastMessage(fr) if fr.name in FAST_TYPES else self.conn.mav.decode(bytearray(fr.raw))
             except Exception as exc:  # noqa: BLE001 - pymavlink raises MAVError (e.g. a bad signature)
@@ -193,7 +195,7 @@ class Link:
     def framing_stats(self) -> dict[str, int]:
         st = self._framer.stats
         return {"garbage_bytes": st.garbage_bytes, "crc_errors": st.crc_errors, "unknown_ids": st.unknown_ids,
-                "rejected": self.rejected}
+                "rejected": self.rejected, "foreign_system_frames": self._peer.foreign}
 
     def _next_log_message(self) -> Any | None:
         while True:

@@ -244,6 +244,7 @@ class SitlBridge:
         self._video = None
         self._confirmed = False  # the MAVLink peer has sent a valid frame: it is the companion, not a probe
         self._peer_bytes = 0  # bytes the MAVLink peer has sent (a peer that sent any is no probe)
+        self._peer = mv.PeerFilter()  # only the companion's system id, once known
 
     # --- sockets ---------------------------------------------------------------------------------------
     @staticmethod
@@ -376,6 +377,7 @@ class SitlBridge:
         self.episodes.clear()
         self.layout_of_episode.clear()
         self._parser = mv.FrameParser(self.key)
+        self._peer = mv.PeerFilter()
         return True
 
 
@@ -456,7 +458,7 @@ class SitlBridge:
         if not data:
             raise CompanionLost("companion closed the link", closed=True)
         self._peer_bytes += len(data)
-        frames = self._parser.feed(data)
+        frames = self._peer.keep(self._parser.feed(data))
         if frames and not self._confirmed:
             self._peer_confirmed()
         return frames
@@ -535,7 +537,7 @@ class SitlBridge:
                 code = EXIT_COMPANION_LOST
             finally:
                 self.stats.wall_s = time.perf_counter() - t0
-                self.stats.parser = self._parser.stats.as_dict()
+                self.stats.parser = self._parser.stats.as_dict() | {"foreign_system_frames": self._peer.foreign}
             break
         if code == EXIT_OK:
             self._linger()

@@ -434,6 +434,22 @@ class Frame:
     raw: bytes
 
 
+class PeerFilter:
+    """Keep only frames from the link's peer: the system id of the first valid frame. Frames from any
+    other system id afterwards (a spoofer on the stream) are dropped and counted in :attr:`foreign`."""
+
+    def __init__(self) -> None:
+        self.system_id: int | None = None
+        self.foreign = 0
+
+    def keep(self, frames: list[Frame]) -> list[Frame]:
+        if frames and self.system_id is None:
+            self.system_id = frames[0].system_id
+        out = [f for f in frames if f.system_id == self.system_id]
+        self.foreign += len(frames) - len(out)
+        return out
+
+
 class FrameParser:
     """Splits a byte stream into checked MAVLink 2 frames (MAVLink 1 frames count as garbage)."""
 

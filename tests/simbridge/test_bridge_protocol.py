@@ -290,3 +290,13 @@ def test_hil_gps_at_ten_hertz_as_px4s_ekf2_needs_it():
     finally:
         b._sim.close()
     assert br.BridgeConfig(gps_hz=0).gps_hz == 0
+
+
+def test_only_the_peers_system_id_is_taken_once_known():
+    act = (br.time_usec_of_step(1, 240), [0.5] * 4, 128, 1)
+    ours = mv.Encoder(1, 191).packer("HIL_ACTUATOR_CONTROLS")(*act)
+    spoof = mv.Encoder(7, 191).packer("HIL_ACTUATOR_CONTROLS")(*act[:1], [1.0] * 4, 128, 1)
+    peer = mv.PeerFilter()
+    frames = peer.keep(mv.FrameParser().feed(ours + spoof + ours))
+    assert [f.system_id for f in frames] == [1, 1] and peer.foreign == 1 and peer.system_id == 1
+    assert mv.PeerFilter().keep([]) == []
