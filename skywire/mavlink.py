@@ -486,10 +486,17 @@ class FrameParser:
                 i += 1
                 continue
             total = HEADER_LEN + plen + 2 + (SIGNATURE_LEN if iflags & IFLAG_SIGNED else 0)
-            if n - i < total:
-                break
             msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
             sp = self._by_id.get(msgid)
+            if n - i < total:
+                # Waiting for the rest of a frame that cannot be one stalls the link (a fake header claiming
+                # 255 bytes held lockstep for 0.25-0.5 s): skip it now if no message has that id or that
+                # length, or if a complete, checked frame already follows it.
+                if sp is None or plen > sp.packer.size or self._checked_frame_after(buf, i + 1, n):
+                    st.garbage_bytes += 1
+                    i += 1
+                    continue
+                break
             if sp is None:
                 st.unknown_ids += 1
                 i += 1  # cannot check its CRC: treat the marker as noise and rescan
@@ -512,6 +519,20 @@ class FrameParser:
         if i:
             del buf[:i]
         return out
+
+    def _checked_frame_after(self, buf: bytearray, start: int, n: int) -> bool:
+        """Whether a complete frame with a valid CRC starts somewhere in ``buf[start:n]``."""
+        k = buf.find(MARKER_V2, start)
+        while 0 <= k and n - k >= HEADER_LEN:
+            plen, iflags = buf[k + 1], buf[k + 2]
+            total = HEADER_LEN + plen + 2 + (SIGNATURE_LEN if iflags & IFLAG_SIGNED else 0)
+            sp = self._by_id.get(buf[k + 7] | (buf[k + 8] << 8) | (buf[k + 9] << 16))
+            if sp is not None and not iflags & ~IFLAG_SIGNED and n - k >= total:
+                end = k + HEADER_LEN + plen
+                if crc_x25(bytes(buf[k + 1:end]) + sp.crc_extra_byte) == buf[end] | (buf[end + 1] << 8):
+                    return True
+            k = buf.find(MARKER_V2, k + 1)
+        return False
 
     def _signature_ok(self, raw: bytes, signed: bool, sysid: int, compid: int) -> bool:
         st = self.stats

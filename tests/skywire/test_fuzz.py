@@ -75,3 +75,14 @@ def test_config_loader_raises_only_config_errors(tmp_path_factory, text):
             continue
         assert isinstance(out, dict)
         json.dumps(out, default=str)
+
+
+def test_a_fake_header_claiming_a_long_payload_does_not_hold_the_next_frame():
+    """Bytes that a CRC would reject are not waited for: the frame after them comes out at once."""
+    p = mv.FrameParser()
+    fake_255 = bytes([0xFD, 255, 0, 0, 0, 1, 1, 0x71, 0, 0])  # 255 bytes of an id that has 39 at most
+    assert [f.name for f in p.feed(fake_255 + VALID_MAV)] == ["HIL_ACTUATOR_CONTROLS"]
+    fake_known = VALID_MAV[:10]  # a real header whose payload never comes
+    assert [f.name for f in p.feed(fake_known + VALID_MAV)] == ["HIL_ACTUATOR_CONTROLS"]
+    # A real frame split across reads still waits for its rest.
+    assert p.feed(VALID_MAV[:20]) == [] and [f.name for f in p.feed(VALID_MAV[20:])] == ["HIL_ACTUATOR_CONTROLS"]
