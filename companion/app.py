@@ -222,6 +222,14 @@ class Companion:
         finally:
             self.timer.add(time.perf_counter() - t0 - waited + self._late_s)
 
+    def _signing_hint(self) -> str:
+        """Why the link may look silent: every frame failed the signing checks."""
+        st = self.link.signing_stats() if self.link is not None else {}
+        if st.get("rejected") and not st.get("good"):
+            return (f" (signature mismatch: {st['rejected']} frames failed the signing checks; both sides need the "
+                    "same --signing-key)")
+        return ""
+
     def _fail(self, reason: str) -> None:
         self.failsafe.trigger(reason)
         self.held = None
@@ -284,14 +292,15 @@ class Companion:
                     seen = self.samples
                     last_imu = now
                 elif now - last_imu > cfg.imu_timeout_s:
-                    self.failsafe.trigger(f"no IMU: no HIL_SENSOR for {now - last_imu:.2f} s")
+                    self.failsafe.trigger(f"no IMU: no HIL_SENSOR for {now - last_imu:.2f} s{self._signing_hint()}")
                     self.held = None
                     if now >= next_fs:  # keep commanding the safe action while starved
                         next_fs = now + cfg.failsafe_period_s
                         t = self.last_sample.time_usec if self.last_sample is not None else 0
                         out += self._actuator(t)
                     if now - last_imu > cfg.link_timeout_s:
-                        self.exit_reason = f"no HIL_SENSOR for {cfg.link_timeout_s:g} s: link lost"
+                        self.exit_reason = (f"no HIL_SENSOR for {cfg.link_timeout_s:g} s: link lost"
+                                            f"{self._signing_hint()}")
                         log.error("%s", self.exit_reason)
                         return EXIT_LINK_LOST
                 if now >= next_hb:
@@ -310,8 +319,8 @@ class Companion:
             if self.run_ended:
                 self.exit_reason = "run end"
                 return EXIT_OK
-            self.exit_reason = str(exc)
-            log.error("link lost: %s", exc)
+            self.exit_reason = f"{exc}{self._signing_hint()}"
+            log.error("link lost: %s", self.exit_reason)
             return EXIT_LINK_LOST
 
     def stats(self) -> dict[str, Any]:

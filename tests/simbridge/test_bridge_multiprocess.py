@@ -246,6 +246,7 @@ def test_signing_rejects_unsigned_peers(tmp_path, teacher_zoo, side):
     else:
         stats = json.loads((tmp_path / "companion.json").read_text())
         assert stats["signing"]["unsigned_rejected"] > 0 and stats["samples"] == 0
+        assert "signature mismatch" in stats["exit_reason"]
 
 
 def test_camera_stream_and_recording(tmp_path, teacher_zoo):
