@@ -88,35 +88,57 @@ def test_other_rates_and_airframe_travel_to_the_companion(teacher_zoo):
     assert wire["wire"]["bridge"]["ticks"] * 5 == wire["wire"]["bridge"]["steps"]
 
 
-class GarbageProxy(threading.Thread):
-    """TCP proxy that injects garbage bytes into both directions every few chunks."""
+class FaultProxy(threading.Thread):
+    """TCP proxy between bridge and companion that injects one kind of fault into both directions
+    (seeded, so a mode's outcome repeats): ``garbage`` bytes every few chunks, ``chunks`` of one byte,
+    ``delay`` (1-3 ms jitter per chunk), ``drop`` (a chunk now and then lost), ``duplicate`` (a chunk
+    now and then sent twice), ``close`` (both links closed after some chunks)."""
 
     GARBAGE = b"\x00\x13garbage\xfd\x05\x00\x00zz\xfe\x01junk"
 
-    def __init__(self, target_port: int, every: int = 40) -> None:
+    def __init__(self, target_port: int, mode: str = "garbage", every: int = 40) -> None:
         super().__init__(daemon=True)
         self.srv = socket.create_server(("127.0.0.1", 0))
         self.port = self.srv.getsockname()[1]
-        self.target_port = target_port
-        self.every = every
+        self.target_port, self.mode, self.every = target_port, mode, every
         self.injected = 0
+        self._lock = threading.Lock()
 
     def run(self) -> None:
         client, _ = self.srv.accept()
         upstream = socket.create_connection(("127.0.0.1", self.target_port))
         for s in (client, upstream):
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        threading.Thread(target=self.pump, args=(upstream, client), daemon=True).start()
-        self.pump(client, upstream)
+        threading.Thread(target=self.pump, args=(upstream, client, 1), daemon=True).start()
+        self.pump(client, upstream, 2)
 
-    def pump(self, src: socket.socket, dst: socket.socket) -> None:
-        n = 0
+    def pump(self, src: socket.socket, dst: socket.socket, seed: int) -> None:
+        import random
+
+        rng, n = random.Random(seed), 0
         try:
             while data := src.recv(65536):
                 n += 1
-                if n % self.every == 0:
+                due = n % self.every == 0
+                if self.mode == "garbage" and due:
                     dst.sendall(self.GARBAGE)
-                    self.injected += 1
+                elif self.mode == "chunks":
+                    for k in range(len(data)):
+                        dst.sendall(data[k:k + 1])
+                    continue
+                elif self.mode == "delay":
+                    time.sleep(rng.uniform(0.001, 0.003))
+                elif self.mode == "drop" and due and rng.random() < 0.5:
+                    with self._lock:
+                        self.injected += 1
+                    continue
+                elif self.mode == "duplicate" and due:
+                    dst.sendall(data)
+                elif self.mode == "close" and n > 100:
+                    break
+                if due:
+                    with self._lock:
+                        self.injected += 1
                 dst.sendall(data)
         except OSError:
             pass
@@ -128,24 +150,50 @@ class GarbageProxy(threading.Thread):
                     pass
 
 
-def test_garbage_is_skipped_and_counted_and_the_flight_goes_on(tmp_path, teacher_zoo):
-    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", "2", "--companion-timeout", "5")
-    proxy = GarbageProxy(info["port"])
+def _through_proxy(tmp_path, teacher_zoo, mode, seconds="2"):
+    sitl, info = start_sitl(tmp_path, "--layouts", "1", "--seconds", seconds, "--companion-timeout", "5")
+    proxy = FaultProxy(info["port"], mode)
     proxy.start()
     comp = start_companion(tmp_path, proxy.port, teacher_zoo)
     try:
-        assert sitl.wait(60) == 0, (tmp_path / "sitl.log").read_text()
-        comp.wait(20)
+        code = sitl.wait(90)
+        comp_code = comp.wait(20)
     finally:
         stop(sitl, comp)
-    assert proxy.injected > 2
     res = json.loads((tmp_path / "bridge.json").read_text())
     stats = json.loads((tmp_path / "companion.json").read_text())
+    return proxy, code, comp_code, res, stats
+
+
+def test_garbage_is_skipped_and_counted_and_the_flight_goes_on(tmp_path, teacher_zoo):
+    proxy, code, _, res, stats = _through_proxy(tmp_path, teacher_zoo, "garbage")
+    assert code == 0, (tmp_path / "sitl.log").read_text()
+    assert proxy.injected > 2
     assert res["error"] is None and sum(e["duration_s"] for e in res["episodes"]) >= 2.0
     p = res["stats"]["parser"]
     assert p["garbage_bytes"] + p["crc_errors"] + p["unknown_ids"] > 0  # bridge side: our parser
     assert stats["framing"]["garbage_bytes"] > 0  # companion side: framing, then pymavlink decode
     assert stats["exit_reason"] == "run end"
+
+
+@pytest.mark.parametrize("mode", ["chunks", "delay", "drop", "duplicate", "close"])
+def test_faults_on_the_wire_end_as_they_should(tmp_path, teacher_zoo, mode):
+    """What each fault does to a flight: it goes on (counted where it shows) or, closed, ends with exit 3."""
+    proxy, code, comp_code, res, stats = _through_proxy(tmp_path, teacher_zoo, mode, seconds="1")
+    st = res["stats"]
+    if mode == "close":
+        assert code == 3 and ("closed the link" in res["error"] or "link broken" in res["error"])
+        assert comp_code == 3 and stats["exit_reason"] != "run end"
+        return
+    assert code == 0 and res["error"] is None, (tmp_path / "sitl.log").read_text()
+    assert stats["exit_reason"] == "run end" and sum(e["duration_s"] for e in res["episodes"]) >= 1.0
+    if mode in ("chunks", "delay"):  # bytes as they came, only later or in pieces: nothing lost, nothing counted
+        assert st["resent_samples"] == st["stale_commands"] == 0
+        assert st["parser"]["garbage_bytes"] == st["parser"]["crc_errors"] == 0
+    elif mode == "drop":  # a lost chunk costs its frames: the unanswered sample is sent again
+        assert proxy.injected > 0 and st["resent_samples"] > 0
+    elif mode == "duplicate":  # the same frames twice: answered once, the second answer stale
+        assert proxy.injected > 0 and stats["repeated_samples"] + st["stale_commands"] > 0
 
 
 @pytest.mark.parametrize("how", ["kill", "stop"])
