@@ -23,7 +23,7 @@ from typing import Any, Protocol
 
 import numpy as np
 from skydodge.skywire.contract import FEATURE_DIM, IMAGE_HW
-from skydodge.skywire.models import RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
+from skydodge.skywire.models import POLICIES, RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
 
 log = logging.getLogger(__name__)
 
@@ -209,7 +209,6 @@ class VisionRuntime:
 _FRESH, _NOT_FRESH = np.ones((1, 1), np.float32), np.zeros((1, 1), np.float32)
 
 
-POLICIES = ("teacher",) + VISION_POLICIES  # the vision policies: camera + IMU only
 
 
 def make_policy(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1):  # noqa: ANN201

@@ -98,18 +98,21 @@ class StateDecoder:
         n2 = sum(c * c for c in q_wxyz)
         if not all(math.isfinite(c) for c in q_wxyz) or not QUAT_NORM2_RANGE[0] <= n2 <= QUAT_NORM2_RANGE[1]:
             self._bad("attitude", f"quaternion {q_wxyz}")
-        elif self.attitude is not None and 0 < self.attitude[0] - t_usec <= CLOCK_RESET_US:
-            self._bad("attitude_time", f"attitude at {t_usec} us after one at {self.attitude[0]} us")
-        else:
+        elif self._in_order("attitude", self.attitude, t_usec):
             self.attitude = (t_usec, q_wxyz)
 
     def _take_velocity(self, t_usec: int, v_ned: tuple[float, float, float]) -> None:
         if not all(math.isfinite(c) for c in v_ned):
             self._bad("velocity", f"velocity {v_ned}")
-        elif self.velocity is not None and 0 < self.velocity[0] - t_usec <= CLOCK_RESET_US:
-            self._bad("velocity_time", f"velocity at {t_usec} us after one at {self.velocity[0]} us")
-        else:
+        elif self._in_order("velocity", self.velocity, t_usec):
             self.velocity = (t_usec, v_ned)
+
+    def _in_order(self, what: str, held: tuple | None, t_usec: int) -> bool:
+        """Not older than the estimate held (a jump back by more than CLOCK_RESET_US is a restarted clock)."""
+        if held is not None and 0 < held[0] - t_usec <= CLOCK_RESET_US:
+            self._bad(f"{what}_time", f"{what} at {t_usec} us after one at {held[0]} us")
+            return False
+        return True
 
     @property
     def substeps(self) -> int:

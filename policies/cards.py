@@ -164,9 +164,8 @@ def render(record: Mapping[str, Any]) -> str:
             lines.append(f"- recipe: `{made['recipe']}`, step `{made['step']}` "
                          f"(`skydodge train --recipe {made['recipe']} --only {made['step']}`; "
                          f"`--dry-run` prints every step's command)")
-        for key, label in (("data", "data"),):
-            if record.get(key):
-                lines.append(f"- {label}: {record[key]}")
+        if record.get("data"):
+            lines.append(f"- data: {record['data']}")
         if training.get("wall_time"):
             lines.append(f"- training wall time: {training['wall_time']}")
         if training.get("machine"):

@@ -242,7 +242,6 @@ class SitlBridge:
         self._cam: socket.socket | None = None
         self._sim = None
         self._video = None
-        self._confirmed = False  # the MAVLink peer has sent a valid frame: it is the companion, not a probe
         self._peer_bytes = 0  # bytes the MAVLink peer has sent (a peer that sent any is no probe)
         self._peer = mv.PeerFilter()  # only the companion's system id, once known
 
@@ -357,7 +356,6 @@ class SitlBridge:
 
     def _peer_confirmed(self) -> None:
         """The companion has sent a valid frame: stop listening, so that a second client is refused at once."""
-        self._confirmed = True
         for s in (self._listen, self._listen_cam):
             if s is not None:
                 s.close()
@@ -366,7 +364,8 @@ class SitlBridge:
     def _take_back_probe(self, exc: CompanionLost) -> bool:
         """A MAVLink peer that hung up before one valid frame, with nothing flown yet, was a port probe or a
         health check, not the companion: drop it, start the run afresh, and listen again (True)."""
-        if not exc.closed or self._peer_bytes or self._confirmed or self.stats.steps > 0 or self._listen is None:
+        # Still listening means no valid frame yet (the first one closes the listening sockets).
+        if not exc.closed or self._peer_bytes or self.stats.steps > 0 or self._listen is None:
             return False
         log.warning("a connection closed without a MAVLink frame (a port probe?): %s; still listening", exc)
         self._sock.close()
@@ -459,7 +458,7 @@ class SitlBridge:
             raise CompanionLost("companion closed the link", closed=True)
         self._peer_bytes += len(data)
         frames = self._peer.keep(self._parser.feed(data))
-        if frames and not self._confirmed:
+        if frames and self._listen is not None:  # the companion's first frame
             self._peer_confirmed()
         return frames
 

@@ -434,6 +434,12 @@ class Frame:
     raw: bytes
 
 
+def _crc_ok(buf: bytearray, i: int, plen: int, sp: MessageSpec) -> bool:
+    """Whether the complete frame at ``buf[i]`` with a ``plen``-byte payload carries its CRC."""
+    end = i + HEADER_LEN + plen
+    return crc_x25(bytes(buf[i + 1:end]) + sp.crc_extra_byte) == buf[end] | (buf[end + 1] << 8)
+
+
 class PeerFilter:
     """Keep only frames from the link's peer: the system id of the first valid frame. Frames from any
     other system id afterwards (a spoofer on the stream) are dropped and counted in :attr:`foreign`."""
@@ -501,9 +507,7 @@ class FrameParser:
                 st.unknown_ids += 1
                 i += 1  # cannot check its CRC: treat the marker as noise and rescan
                 continue
-            end = i + HEADER_LEN + plen
-            crc = buf[end] | (buf[end + 1] << 8)
-            if crc_x25(bytes(buf[i + 1:end]) + sp.crc_extra_byte) != crc:
+            if not _crc_ok(buf, i, plen, sp):
                 st.crc_errors += 1
                 i += 1
                 continue
@@ -527,10 +531,8 @@ class FrameParser:
             plen, iflags = buf[k + 1], buf[k + 2]
             total = HEADER_LEN + plen + 2 + (SIGNATURE_LEN if iflags & IFLAG_SIGNED else 0)
             sp = self._by_id.get(buf[k + 7] | (buf[k + 8] << 8) | (buf[k + 9] << 16))
-            if sp is not None and not iflags & ~IFLAG_SIGNED and n - k >= total:
-                end = k + HEADER_LEN + plen
-                if crc_x25(bytes(buf[k + 1:end]) + sp.crc_extra_byte) == buf[end] | (buf[end + 1] << 8):
-                    return True
+            if sp is not None and not iflags & ~IFLAG_SIGNED and n - k >= total and _crc_ok(buf, k, plen, sp):
+                return True
             k = buf.find(MARKER_V2, k + 1)
         return False
 

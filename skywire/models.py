@@ -35,6 +35,7 @@ IO_NAMES: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
 # -> action (B, 4), next_past (B, k - 1, 13 + 128): the past to feed the next tick.
 PIPELINE_IO = (("image", "state", "past", "fresh"), ("action", "next_past"))
 VISION_POLICIES = ("student-tcn", "student-transformer", "ddmp")
+POLICIES = ("teacher",) + VISION_POLICIES  # what the companion flies; the vision policies: camera + IMU only
 
 
 def pipeline_of(policy: str) -> str:

@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 
 from skydodge.policies.cards import load_record, render, render_zoo, save_record
+from skydodge.tools import cli_argv
 
 log = logging.getLogger(__name__)
 
@@ -44,8 +45,7 @@ def run_json(command: str) -> dict:
     argv = shlex.split(command)
     if argv[:1] != ["skydodge"]:
         raise ValueError(f"not a skydodge command: {command}")
-    out = subprocess.run([sys.executable, "-m", "skydodge.tools.cli", *argv[1:]], check=True, capture_output=True,
-                         text=True)
+    out = subprocess.run(cli_argv(*argv[1:]), check=True, capture_output=True, text=True)
     return json.loads(out.stdout)
 
 

@@ -7,7 +7,7 @@ import logging
 import sys
 
 import click
-from skydodge.skywire.models import RUNTIMES
+from skydodge.skywire.models import POLICIES, RUNTIMES, VISION_POLICIES
 
 
 def _echo_json(data: dict) -> None:
@@ -518,12 +518,6 @@ _PIN_HELP = ("Pin the bridge and the companion to separate cores (the companion 
              "core) when at least two are allowed, as a companion computer gives its control loop a core of its own.")
 
 
-def _fly_policy_choices() -> list[str]:
-    from skydodge.companion.runtime import POLICIES
-
-    return list(POLICIES)
-
-
 @main.command("sitl")
 @click.option("--seed", type=int, default=None, help="Serve this one seeded course (= --seed-base N --layouts 1).")
 @_protocol_options
@@ -631,7 +625,7 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
 
 
 @main.command("fly")
-@click.option("--policy", "policy_name", type=click.Choice(_fly_policy_choices()), default="teacher", show_default=True,
+@click.option("--policy", "policy_name", type=click.Choice(POLICIES), default="teacher", show_default=True,
               help="Policy the companion flies (a vision policy flies on the camera stream).")
 @click.option("--runtime", type=click.Choice(RUNTIMES), default="onnx", show_default=True)
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
@@ -656,7 +650,6 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
             tlog: str | None, spin_s: float, pin: bool, as_json: bool, config_path: str | None,
             overrides: tuple[str, ...]) -> None:
     """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
-    from skydodge.companion.runtime import VISION_POLICIES
     from skydodge.policies.evaluate import EvalConfig, format_table
     from skydodge.skywire.config import build_config
     from skydodge.tools.sitl import SitlError, fly

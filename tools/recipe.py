@@ -28,7 +28,6 @@ import re
 import shlex
 import shutil
 import subprocess
-import sys
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -36,8 +35,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from skydodge.skywire.config import ConfigError, read_mapping
+from skydodge.tools import cli_argv
 
 log = logging.getLogger(__name__)
 
@@ -135,13 +135,9 @@ def _read_spec(path: Path) -> _RecipeSpec:
     if not path.is_file():
         raise RecipeError(f"recipe file not found: {path}")
     try:
-        data = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" (line {mark.line + 1})" if mark is not None else ""
-        raise RecipeError(f"{path}: not valid YAML{where}: {getattr(exc, 'problem', None) or exc}") from None
-    if not isinstance(data, dict):
-        raise RecipeError(f"{path}: expected a mapping with 'steps', got {type(data).__name__}")
+        data = read_mapping(path)
+    except ConfigError as exc:
+        raise RecipeError(str(exc)) from None
     try:
         return _RecipeSpec.model_validate(data)
     except ValidationError as exc:
@@ -221,7 +217,7 @@ def shipped(step: Step, zoo: Path) -> list[str]:
 
 def _argv(step: Step) -> list[str]:
     """The process to start: ``skydodge …`` through this interpreter (the venv the runner runs in)."""
-    return [sys.executable, "-m", "skydodge.tools.cli", *step.argv[1:]]
+    return cli_argv(*step.argv[1:])
 
 
 def _missing(step: Step, cwd: Path) -> list[str]:

@@ -14,7 +14,6 @@ import logging
 import os
 import signal
 import subprocess
-import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -29,6 +28,7 @@ from skydodge.simbridge.protocol import LayoutRun, ProtocolConfig, protocol_resu
 from skydodge.simbridge.rollout import EpisodeResult
 from skydodge.skywire.affinity import format_cpus, sitl_split
 from skydodge.skywire.models import PIPELINE_PARTS, RUNTIMES, onnx_file, pipeline_of
+from skydodge.tools import cli_argv
 
 log = logging.getLogger(__name__)
 
@@ -38,10 +38,6 @@ EPISODE_FIELDS = ("gates_passed", "gate_times_s", "crash_cause", "success", "dur
 
 class SitlError(RuntimeError):
     """A flight over the wire did not complete; the message says which side failed and why."""
-
-
-def _cli() -> list[str]:
-    return [sys.executable, "-m", "skydodge.tools.cli"]
 
 
 def _tail(path: Path, n: int = 25) -> str:
@@ -194,7 +190,7 @@ def _verbosity_flags(link: LinkOptions) -> list[str]:
 def _sitl_command(cfg: EvalConfig, link: LinkOptions, files: _Files, key_args: list[str],
                   split: tuple[tuple[int, ...], tuple[int, ...]] | None, config_path: str | None,
                   overrides: tuple[str, ...]) -> list[str]:
-    cmd = _cli() + _verbosity_flags(link) + [
+    cmd = cli_argv(*_verbosity_flags(link)) + [
         "sitl", "--port", str(link.port), "--camera-port", "0", "--layouts", str(cfg.layouts),
         "--seconds", str(cfg.seconds), "--seed-base", str(cfg.seed_base),
         "--projectiles" if cfg.projectiles else "--no-projectiles", "--results-json", str(files.results),
@@ -218,7 +214,7 @@ def _companion_command(policy: str, runtime: str, zoo: str | Path | None, world:
     """The companion's command line, once the bridge has said where it listens (``info``)."""
     # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
     sets = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={link.spin_s}", *link.companion_overrides)
-    cmd = _cli() + _verbosity_flags(link) + [
+    cmd = cli_argv(*_verbosity_flags(link)) + [
         "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
         "--runtime", runtime, "--stats-json", str(files.stats)] + key_args
     if split:
