@@ -215,10 +215,9 @@ def _write_meanings(model: Any, in_names: tuple[str, ...], path: Path) -> None:
     """Write each input's fields, units and normalisation into the graph's metadata (``input.<name>``)."""
     import onnx
 
-    for n in in_names:
-        if n in INPUT_MEANINGS:
-            onnx.helper.set_model_props(model, {**{p.key: p.value for p in model.metadata_props},
-                                                f"input.{n}": INPUT_MEANINGS[n]})
+    props = {p.key: p.value for p in model.metadata_props}
+    props |= {f"input.{n}": INPUT_MEANINGS[n] for n in in_names if n in INPUT_MEANINGS}
+    onnx.helper.set_model_props(model, props)
     onnx.save(model, str(path))
 
 
