@@ -66,7 +66,7 @@ class Companion:
         self.link = link
         self.camera = None
         self.cpus: tuple[int, ...] | None = None  # the cores open() pinned the process to
-        self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz)
+        self.decoder = StateDecoder(cfg.physics_hz, cfg.ctrl_hz, cfg.state_source)
         self.failsafe = Failsafe(cfg.failsafe, cfg.hover_command)
         self.tick_errors = 0  # ticks that raised (bad input deep in a stage): flown as the failsafe
         self.timer = TickTimer()  # compute of a tick: state decode + perception + policy
@@ -340,6 +340,7 @@ class Companion:
             "signing": link.signing_stats() if link else {},
             "camera_frames": getattr(self.camera, "frames", 0),
             "messages_by_type": dict(self.decoder.counts), "cpus": list(self.cpus) if self.cpus else None,
+            "state_from": self.decoder.reading, "state_messages_ignored": dict(self.decoder.ignored),
             "gc_between_ticks": self.gc.stats() if self.gc is not None else None,
             "warm_before_tick": {"runs": len(self.warm.durations), "late": self.warm_late,
                                  "ms": self.warm.summary_ms()} if self.cfg.warm_before_tick else None,

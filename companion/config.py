@@ -34,6 +34,12 @@ class CompanionConfig(BaseModel):
     connect_timeout_s: float = Field(30.0, gt=0.0)
     imu_timeout_s: float = Field(0.5, gt=0.0, description="no HIL_SENSOR for this long -> failsafe")
     link_timeout_s: float = Field(10.0, gt=0.0, description="no HIL_SENSOR for this long -> give up, exit non-zero")
+    state_source: Literal["auto", "truth", "estimate"] = Field("auto", description="velocity and attitude from: "
+                                                               "truth, HIL_STATE_QUATERNION (SITL's ground truth); "
+                                                               "estimate, the flight controller's "
+                                                               "ATTITUDE_QUATERNION and LOCAL_POSITION_NED only; "
+                                                               "auto, the truth until an estimate arrives, then "
+                                                               "the estimate only")
     state_max_age_s: float = Field(0.05, gt=0.0, description="sim time: attitude/velocity older than the IMU sample")
     camera_timeout_s: float = Field(1.0, gt=0.0, description="no camera frame for a vision policy's tick -> failsafe")
     camera_max_age_s: float = Field(0.1, gt=0.0, description="sim time: oldest frame a vision policy may use")

@@ -7,8 +7,9 @@ reader). On live links the link reads whatever has arrived in one ``recv``; fram
 checked by :class:`skydodge.skywire.mavlink.FrameParser`, which resynchronises byte by byte after garbage or
 a bad CRC (pymavlink's robust parser drops a whole claimed frame length at a time and, on a stream
 that repeats, can stay out of step for good) and, with a signing key, rejects unsigned, badly
-signed and replayed frames (counted). The 240 Hz messages (HIL_SENSOR, HIL_STATE_QUATERNION) are
-decoded by the same parser into light objects with pymavlink's field names and ``get_type()``
+signed and replayed frames (counted). The 240 Hz messages (HIL_SENSOR, HIL_STATE_QUATERNION, or the estimate's
+ATTITUDE_QUATERNION and LOCAL_POSITION_NED) are decoded by the same parser into light objects with pymavlink's
+field names and ``get_type()``
 (the tests check both decoders agree); every other message goes through pymavlink's own
 ``MAVLink.decode``. Outgoing frames are packed (and signed) by :class:`skydodge.skywire.mavlink.Encoder`.
 
@@ -238,7 +239,8 @@ class Link:
                 "replayed": st.replayed, "rejected": st.bad_signatures + st.unsigned_rejected + st.replayed}
 
 
-FAST_TYPES = frozenset({"HIL_SENSOR", "HIL_STATE_QUATERNION", "HIGHRES_IMU"})
+FAST_TYPES = frozenset({"HIL_SENSOR", "HIL_STATE_QUATERNION", "HIGHRES_IMU", "ATTITUDE_QUATERNION",
+                        "LOCAL_POSITION_NED"})
 
 
 class FastMessage:

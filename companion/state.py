@@ -11,11 +11,20 @@ part        SITL (this bridge)                          a real deployment
 ==========  ==========================================  ==============================================
 velocity    HIL_STATE_QUATERNION vx/vy/vz (ground       the flight controller's EKF: LOCAL_POSITION_NED
             truth, NED, **integer cm/s**: quantised     (float m/s) or ODOMETRY; used here too when a
-            to 1 cm/s)                                  link sends them instead
+            to 1 cm/s); with a state estimate (real     link sends them instead
+            profile) LOCAL_POSITION_NED
 rate        HIL_SENSOR gyro (FRD rad/s)                 HIGHRES_IMU gyro (FRD rad/s; also accepted)
 attitude    HIL_STATE_QUATERNION quaternion (NED<-FRD)  ATTITUDE_QUATERNION from the EKF
+            or, with a state estimate, ATTITUDE_QUATERNION
 previous    what the companion itself last sent         the same
 ==========  ==========================================  ==============================================
+
+Which source the state takes (``state_source``, :class:`~skydodge.companion.config.CompanionConfig`):
+``truth`` reads only HIL_STATE_QUATERNION, ``estimate`` only the flight controller's ATTITUDE_QUATERNION and
+LOCAL_POSITION_NED (HIL_STATE_QUATERNION is counted in ``ignored`` and never used), ``auto`` (the default)
+HIL_STATE_QUATERNION until a flight controller's estimate arrives and from then on the estimate only, as a
+companion on a real flight controller does. The bridge sends the estimate instead of the truth in a world
+with a state estimate (the ``real`` profile), so there the companion flies on the estimate either way.
 
 HIL_SENSOR (or HIGHRES_IMU) closes a sample (the bridge sends it last); the sample is a control tick when its
 physics-step index, ``round(time_usec · physics_hz / 1e6)`` counted from the episode's first
@@ -27,7 +36,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from skydodge.skywire.contract import PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
@@ -75,9 +84,16 @@ class Episode:
 class StateDecoder:
     """Keeps the latest estimate messages and turns HIL_SENSOR samples into ticks and states."""
 
-    def __init__(self, physics_hz: int = 240, ctrl_hz: int = 24) -> None:
+    def __init__(self, physics_hz: int = 240, ctrl_hz: int = 24,
+                 source: Literal["auto", "truth", "estimate"] = "auto") -> None:
+        if source not in ("auto", "truth", "estimate"):
+            raise ValueError(f"state source must be auto, truth or estimate, got {source!r}")
         self.physics_hz = physics_hz
         self.ctrl_hz = ctrl_hz
+        self.source = source
+        # What the state is read from: auto reads the truth until the first estimate message, then the estimate.
+        self.reading: Literal["truth", "estimate"] = "estimate" if source == "estimate" else "truth"
+        self.ignored: dict[str, int] = {}  # messages of the source not used, by type
         self.episode: Episode | None = None
         self._start_step = 0
         self.attitude: tuple[int, tuple[float, ...]] | None = None  # (time_usec, q NED<-FRD wxyz)
@@ -140,12 +156,22 @@ class StateDecoder:
             self.last_sample = s
             return s
         if t == "HIL_STATE_QUATERNION":
-            self._take_attitude(m.time_usec, tuple(m.attitude_quaternion))
-            self._take_velocity(m.time_usec, (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01))
-        elif t == "ATTITUDE_QUATERNION":  # a flight controller's EKF attitude (time_boot_ms)
-            self._take_attitude(m.time_boot_ms * 1000, (m.q1, m.q2, m.q3, m.q4))
-        elif t == "LOCAL_POSITION_NED":  # a flight controller's EKF velocity, float m/s
-            self._take_velocity(m.time_boot_ms * 1000, (m.vx, m.vy, m.vz))
+            if self.reading == "truth":
+                self._take_attitude(m.time_usec, tuple(m.attitude_quaternion))
+                self._take_velocity(m.time_usec, (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01))
+            else:
+                self.ignored[t] = self.ignored.get(t, 0) + 1
+        elif t == "ATTITUDE_QUATERNION" or t == "LOCAL_POSITION_NED":  # a flight controller's EKF (time_boot_ms)
+            if self.source == "truth":
+                self.ignored[t] = self.ignored.get(t, 0) + 1
+                return None
+            if self.reading == "truth":  # auto: the flight controller's estimate from now on, never the truth again
+                log.info("state from the flight controller's estimate (%s); HIL_STATE_QUATERNION ignored", t)
+                self.reading, self.attitude, self.velocity = "estimate", None, None
+            if t == "ATTITUDE_QUATERNION":
+                self._take_attitude(m.time_boot_ms * 1000, (m.q1, m.q2, m.q3, m.q4))
+            else:  # velocity, float m/s NED
+                self._take_velocity(m.time_boot_ms * 1000, (m.vx, m.vy, m.vz))
         elif t == "SKYDODGE_PRIVILEGED":
             self.privileged = (m.time_usec, np.asarray(m.privileged, dtype=np.float32), m.gate_index)
         elif t == "SKYDODGE_EPISODE":

@@ -12,7 +12,12 @@ SKYDODGE_EVENT             (SITL-only) what the last control step did: gate pass
 SKYDODGE_PRIVILEGED        (SITL-only) at control ticks: the teacher's 20-d privileged vector
 HIL_STATE_QUATERNION       ground truth: attitude NED<-FRD (w, x, y, z), body rates FRD, lat/lon/alt
                            from a flat-earth origin, NED velocity in **integer cm/s**, specific force
-                           FRD in mG
+                           FRD in mG. Not sent with a state estimate (``realism.estimator``, the ``real``
+                           profile): the companion then has only the flight controller's estimate
+ATTITUDE_QUATERNION        with a state estimate, instead: as PX4 sends its EKF's, ``time_boot_ms`` (this
+LOCAL_POSITION_NED         sample's time, ms, truncated), q NED<-FRD (w, x, y, z) and the HIL_SENSOR gyro
+                           as rollspeed/pitchspeed/yawspeed; NED position and velocity (float m/s). Their
+                           values are the estimate: the state of ``delay_s`` ago with its errors
 HIL_SENSOR                 the IMU sample: ``time_usec`` = sim time, specific force FRD m/s², gyro
                            FRD rad/s, mag FRD gauss, baro (ISA) hPa, pressure altitude m, temperature
                            °C, ``fields_updated`` = every field but diff_pressure (0x1BFF). It closes
@@ -63,7 +68,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, field_validator
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
-from skydodge.simbridge.realism import Imu
+from skydodge.simbridge.realism import DelayLine, Estimator, Imu
 from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.rollout import EpisodeResult
 from skydodge.simbridge.sim import CRASH_CAUSES, PRIV_SLICE
@@ -257,6 +262,10 @@ class SitlBridge:
         imu = self.world.realism.imu
         self._imu = Imu(imu, 1, self.world.physics_hz) if imu.active else None  # HIL_SENSOR's errors
         self._imu_rng = np.random.default_rng(0)
+        est = self.world.realism.estimator  # the flight controller's estimate instead of HIL_STATE_QUATERNION
+        self._est = Estimator(est, 1, self.world.physics_hz) if est.active else None
+        self._est_line = DelayLine(self._est.delay_steps, 1, 10) if self._est is not None else None
+        self._est_rng = np.random.default_rng(0)
 
     # --- sockets ---------------------------------------------------------------------------------------
     @staticmethod
@@ -398,6 +407,8 @@ class SitlBridge:
         e = self._enc
         self._pk_sensor = e.packer("HIL_SENSOR")
         self._pk_state = e.packer("HIL_STATE_QUATERNION")
+        self._pk_att = e.packer("ATTITUDE_QUATERNION")
+        self._pk_lpos = e.packer("LOCAL_POSITION_NED")
         self._pk_gps = e.packer("HIL_GPS")
         self._gps_period = max(1, round(self.world.physics_hz / self.cfg.gps_hz)) if self.cfg.gps_hz else 0
         self._pk_priv = e.packer("SKYDODGE_PRIVILEGED")
@@ -425,10 +436,19 @@ class SitlBridge:
         gx, gy, gz = s["gyro_frd"]
         speed = min(65535, int(round(100.0 * math.sqrt(vn * vn + ve * ve + vd * vd))))
         mg = 1000.0 / GRAVITY_M_S2
-        state = self._pk_state(t_usec, s["q_ned_frd_wxyz"], gx, gy, gz, int(round(lat * 1e7)), int(round(lon * 1e7)),
-                               int(round(s["alt_m"] * 1000.0)), _i16(100.0 * vn), _i16(100.0 * ve), _i16(100.0 * vd),
-                               speed, speed, _i16(ax * mg), _i16(ay * mg), _i16(az * mg))
+        mx, my, mz = s["mag_frd"]
+        igx, igy, igz, iax, iay, iaz = gx, gy, gz, ax, ay, az  # what the IMU reads (HIL_SENSOR)
+        if self._imu is not None:  # the IMU's errors are in HIL_SENSOR only (HIL_STATE_QUATERNION is the truth)
+            g, a = self._imu.measure(np.array([s["gyro_frd"]]), np.array([s["accel_frd"]]), self._imu_rng)
+            (igx, igy, igz), (iax, iay, iaz) = g[0].tolist(), a[0].tolist()
         # Packed in the order sent: with signing, each frame's timestamp must exceed the one before.
+        if self._est is not None:  # the flight controller's estimate instead of the truth
+            state = self._estimate_bytes(t_usec, (igx, igy, igz))
+        else:
+            state = self._pk_state(t_usec, s["q_ned_frd_wxyz"], gx, gy, gz, int(round(lat * 1e7)),
+                                   int(round(lon * 1e7)), int(round(s["alt_m"] * 1000.0)), _i16(100.0 * vn),
+                                   _i16(100.0 * ve), _i16(100.0 * vd), speed, speed, _i16(ax * mg), _i16(ay * mg),
+                                   _i16(az * mg))
         gps = b""
         if self._gps_period and self.stats.steps % self._gps_period == 0:
             ground_cm_s = math.hypot(vn, ve) * 100.0
@@ -437,13 +457,21 @@ class SitlBridge:
                                int(round(s["alt_m"] * 1000.0)), GPS_DOP_X100, GPS_DOP_X100,
                                min(65535, int(round(ground_cm_s))), _i16(100.0 * vn), _i16(100.0 * ve),
                                _i16(100.0 * vd), cog_cdeg, GPS_SATELLITES, 0, 0)
-        mx, my, mz = s["mag_frd"]
-        if self._imu is not None:  # the IMU's errors are in HIL_SENSOR only (HIL_STATE_QUATERNION is the truth)
-            g, a = self._imu.measure(np.array([s["gyro_frd"]]), np.array([s["accel_frd"]]), self._imu_rng)
-            (gx, gy, gz), (ax, ay, az) = g[0].tolist(), a[0].tolist()
-        sensor = self._pk_sensor(t_usec, ax, ay, az, gx, gy, gz, mx, my, mz, s["abs_pressure_hpa"], 0.0, s["alt_m"],
-                                 s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
+        sensor = self._pk_sensor(t_usec, iax, iay, iaz, igx, igy, igz, mx, my, mz, s["abs_pressure_hpa"], 0.0,
+                                 s["alt_m"], s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
         return state + gps + sensor
+
+    def _estimate_bytes(self, t_usec: int, gyro_frd: tuple[float, float, float]) -> bytes:
+        """ATTITUDE_QUATERNION and LOCAL_POSITION_NED of the estimate at this sample (the state delay_steps ago)."""
+        ph = self._sim.physics
+        old = self._est_line.push(np.concatenate([ph.pos_m, ph.vel_m_s, ph.quat_xyzw], axis=1))
+        vel, quat = self._est.corrupt(old[:, 3:6], old[:, 6:10], self._est_rng)
+        (e, n, u), (ve, vn, vu) = old[0, :3].tolist(), vel[0].tolist()
+        x, y, z, w = quat[0].tolist()
+        s = 0.7071067811865476  # q_NED<-FRD of q_ENU<-FLU, as sensor_sample
+        t_ms = t_usec // 1000
+        return (self._pk_att(t_ms, s * (w + z), s * (x + y), s * (x - y), s * (w - z), *gyro_frd, [0.0] * 4)
+                + self._pk_lpos(t_ms, n, e, -u, vn, ve, -vu))
 
     def _send(self, data: bytes) -> None:
         try:
@@ -616,9 +644,7 @@ class SitlBridge:
         def fly_episode(rng: np.random.Generator, course: Course, run: LayoutRun) -> EpisodeResult:
             ep = len(run.episodes)
             sim.reset(rng, courses=(course[0][None], course[1][None]))
-            if self._imu is not None:  # its own stream per episode: the task's draws stay those of eval
-                self._imu_rng = np.random.default_rng([run.seed, ep])
-                self._imu.reset(np.arange(1), self._imu_rng)
+            self._reset_sensors(run.seed, ep)
             res = self._fly_episode(rng, run.seed, run.index, ep)
             self.episodes.append(res)
             self.layout_of_episode.append(run.index)
@@ -631,6 +657,18 @@ class SitlBridge:
             return res
 
         fly_protocol(self.protocol, self.world, fly_episode)
+
+    def _reset_sensors(self, seed: int, episode: int) -> None:
+        """At an episode's start (the world reset): the IMU's and the estimate's errors drawn anew, each from a
+        stream of its own per episode (the task's draws stay those of eval; the IMU's, those without an estimate)."""
+        if self._imu is not None:
+            self._imu_rng = np.random.default_rng([seed, episode])
+            self._imu.reset(np.arange(1), self._imu_rng)
+        if self._est is not None:  # the delay line holds the start state: as if the drone had been there all along
+            self._est_rng = np.random.default_rng([seed, episode, 1])
+            self._est.reset(np.arange(1), self._est_rng)
+            ph = self._sim.physics
+            self._est_line.reset(np.arange(1), np.concatenate([ph.pos_m, ph.vel_m_s, ph.quat_xyzw], axis=1))
 
     def _fly_episode(self, rng: np.random.Generator, seed: int, layout: int, episode: int) -> EpisodeResult:
         cfg, world, sim, st = self.cfg, self.world, self._sim, self.stats

@@ -10,6 +10,10 @@ One implementation of each effect, used by both engines:
 - :class:`Imu` adds to a true gyro / accelerometer reading a bias drawn per flight (normal, σ), a bias
   random walk and white noise. The white noise of density ``N`` (unit/√Hz) sampled at ``f`` Hz has a
   standard deviation ``N·√f`` per sample; the walk of density ``K`` adds ``K·√dt`` per sample.
+- :class:`Estimator` is what a flight controller's estimator hands a companion: the world velocity and
+  the attitude of ``delay_s`` ago (whole physics steps, through a :class:`DelayLine`), the velocity
+  with a bias per flight and white noise per sample (normal, per world axis), the attitude turned by
+  a small rotation ``q ⊗ exp(β + ν)`` about the body axes, ``β`` per flight and ``ν`` per sample.
 
 Profiles (:data:`PROFILES`): ``ideal`` is every effect off (today's world, bit for bit: no random
 number is drawn); ``real`` holds the values of ``docs/world.md``, each with its source.
@@ -22,6 +26,7 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+from skydodge.skywire.frames import quat_from_rotvec, quat_multiply
 
 ProfileName = Literal["ideal", "real"]
 
@@ -58,9 +63,29 @@ class ImuConfig(_Frozen):
         return any(v > 0.0 for v in self.model_dump().values())
 
 
+class EstimatorConfig(_Frozen):
+    """The flight controller's state estimate of velocity and attitude (as an EKF fusing flow or VIO gives it)."""
+
+    vel_noise_m_s: float = Field(0.0, ge=0.0, le=2.0, description="white noise per estimate sample, σ per world "
+                                 "axis, m/s")
+    vel_bias_sigma_m_s: float = Field(0.0, ge=0.0, le=2.0, description="bias per flight, σ of a normal per world "
+                                      "axis, m/s")
+    att_noise_rad: float = Field(0.0, ge=0.0, le=0.5, description="white noise per sample: a small rotation, σ "
+                                 "per body axis, rad")
+    att_bias_sigma_rad: float = Field(0.0, ge=0.0, le=0.5, description="bias per flight: a small rotation, σ per "
+                                      "body axis, rad")
+    delay_s: float = Field(0.0, ge=0.0, le=0.2, description="the estimate is of the state this long ago, rounded "
+                           "to whole physics steps")
+
+    @property
+    def active(self) -> bool:
+        return any(v > 0.0 for v in self.model_dump().values())
+
+
 class RealismConfig(_Frozen):
     rotors: RotorConfig = RotorConfig()
     imu: ImuConfig = ImuConfig()
+    estimator: EstimatorConfig = EstimatorConfig()
 
 
 DEG = math.pi / 180.0
@@ -76,6 +101,11 @@ PROFILES: dict[str, RealismConfig] = {
         # offset 20 mg (typical). The walks are assumed (the datasheet gives none).
         imu=ImuConfig(gyro_noise_density=0.014 * DEG, gyro_bias_sigma=1.0 * DEG, gyro_bias_walk=1e-4,
                       accel_noise_density=175e-6 * G, accel_bias_sigma=20e-3 * G, accel_bias_walk=1e-3),
+        # State estimate: assumed, of the order an EKF fusing optical flow or VIO reaches on a small drone
+        # (docs/world.md): velocity within ~0.1 m/s, roll/pitch within ~1°; late by the link and the stream's
+        # schedule (PX4's output predictor makes up the fusion delay itself): 12.5 ms, 3 physics steps.
+        estimator=EstimatorConfig(vel_noise_m_s=0.05, vel_bias_sigma_m_s=0.05, att_noise_rad=0.5 * DEG,
+                                  att_bias_sigma_rad=1.0 * DEG, delay_s=0.0125),
     ),
 }
 
@@ -146,3 +176,51 @@ class Imu:
         self.gyro_bias = self.gyro_bias + rng.normal(0.0, c.gyro_bias_walk * root_dt, (self.n, 3))
         self.accel_bias = self.accel_bias + rng.normal(0.0, c.accel_bias_walk * root_dt, (self.n, 3))
         return g, a
+
+
+class DelayLine:
+    """Values (n, k) given back ``depth`` pushes after they went in (``depth`` 0: at once)."""
+
+    def __init__(self, depth: int, n: int, k: int) -> None:
+        self.depth = depth
+        self._queue = np.zeros((depth, n, k))  # oldest at _head
+        self._head = 0
+
+    def reset(self, idx: np.ndarray, value: np.ndarray) -> None:
+        """Envs ``idx`` hold ``value`` (m, k) in every slot: as if they had been there all along."""
+        self._queue[:, idx] = value
+
+    def push(self, value: np.ndarray) -> np.ndarray:
+        if not self.depth:
+            return value
+        out = self._queue[self._head].copy()
+        self._queue[self._head] = value
+        self._head = (self._head + 1) % self.depth
+        return out
+
+
+class Estimator:
+    """The errors of a flight controller's estimate of ``n`` drones (see the module doc); the delay is the
+    caller's (:class:`DelayLine`, :attr:`delay_steps`), as each engine samples the state differently."""
+
+    def __init__(self, cfg: EstimatorConfig, n: int, physics_hz: int) -> None:
+        self.cfg = cfg
+        self.n = n
+        self.delay_steps = int(round(cfg.delay_s * physics_hz))
+        self.vel_bias = np.zeros((n, 3))
+        self.att_bias = np.zeros((n, 3))
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        m = np.size(idx)
+        self.vel_bias[idx] = rng.normal(0.0, self.cfg.vel_bias_sigma_m_s, (m, 3))
+        self.att_bias[idx] = rng.normal(0.0, self.cfg.att_bias_sigma_rad, (m, 3))
+
+    def corrupt(self, vel_m_s: np.ndarray, quat_xyzw: np.ndarray, rng: np.random.Generator,
+                idx: np.ndarray | slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+        """One estimate sample of envs ``idx`` from their (already delayed) true world velocity (m, 3) and
+        ENU<-FLU attitude (m, 4): (velocity, attitude) with the bias and a new draw of the noise."""
+        c = self.cfg
+        m = len(vel_m_s)
+        vel = vel_m_s + self.vel_bias[idx] + rng.normal(0.0, c.vel_noise_m_s, (m, 3))
+        turn = self.att_bias[idx] + rng.normal(0.0, c.att_noise_rad, (m, 3))
+        return vel, quat_multiply(quat_xyzw, quat_from_rotvec(turn))

@@ -34,7 +34,7 @@ from skydodge.simbridge.course import course_bounds, crossing, frame_distance, g
 from skydodge.simbridge.dynamics import NumpyPhysics, Physics
 from skydodge.simbridge.flight_controller import RateController
 from skydodge.simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
-from skydodge.simbridge.realism import Imu, Rotors
+from skydodge.simbridge.realism import DelayLine, Estimator, Imu, Rotors
 from skydodge.simbridge.rewards import RewardConfig, reward_terms
 from skydodge.skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skydodge.skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
@@ -137,6 +137,17 @@ class GateDodgeSim:
         # The policy's rate observation is one gyro sample per control step (as the companion reads HIL_SENSOR).
         self.imu = Imu(real.imu, n, world.physics_hz) if real.imu.active else None
         self._last_gyro = np.zeros((n, 3))  # CTBR with IMU errors: the rate the flight controller read last
+        # The state estimate (velocity, attitude): the state of delay_steps = q·substeps + r ago is taken r physics
+        # steps before the end of each control step and seen q control steps later (state_estimate()).
+        self.estimator = Estimator(real.estimator, n, world.physics_hz) if real.estimator.active else None
+        if self.estimator is not None:
+            q, r = divmod(self.estimator.delay_steps, world.substeps)
+            self._est_at = world.substeps - r  # physics steps into a control step: the state the estimate is of
+            self._est_line = DelayLine(q, n, 7)
+            self._est_seen = np.zeros((n, 7))  # the true (velocity, attitude) the next estimate is of
+            self.est_vel_m_s = np.zeros((n, 3))
+            self.est_quat_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+        self._sub = 0  # physics steps since the last control step
         self.fc = (RateController(world.rate_control, world.airframe, n, world.physics_hz) if world.action == "ctbr"
                    else None)
 
@@ -193,7 +204,13 @@ class GateDodgeSim:
             self.imu.reset(idx, rng)
         if self.fc is not None:
             self.fc.reset(idx)
-        self.physics.set_state(idx, pos, rpy_to_quat(rpy), vel, np.zeros((m, 3)))
+        quat = rpy_to_quat(rpy)
+        self.physics.set_state(idx, pos, quat, vel, np.zeros((m, 3)))
+        if self.estimator is not None:  # as if at the start state all along; its first sample now
+            self.estimator.reset(idx, rng)
+            self._est_line.reset(idx, np.concatenate([vel, quat], axis=1))
+            self._est_seen[idx] = np.concatenate([vel, quat], axis=1)
+            self.est_vel_m_s[idx], self.est_quat_xyzw[idx] = self.estimator.corrupt(vel, quat, rng, idx)
         self.gate_idx[idx] = k
         if self.phase == 1:
             self.target_m[idx] = pos + rng.uniform(-1.0, 1.0, (m, 3)) * [1.0, 1.0, 0.5]
@@ -223,8 +240,18 @@ class GateDodgeSim:
     # --- stepping -------------------------------------------------------------------------------
     def step_physics(self, rpm: np.ndarray, substeps: int) -> None:
         """Advance the physics only (the bridge calls this once per physics tick)."""
+        est = self.estimator
+        if est is not None and self._sub < self._est_at < self._sub + substeps:  # the estimate's state falls inside
+            first = self._est_at - self._sub
+            self.step_physics(rpm, first)
+            self.step_physics(rpm, substeps - first)
+            return
         path = self.physics.step(rpm, substeps)
         self._path_chunks.append(path if not self._path_chunks else path[:, 1:])
+        self._sub += substeps
+        if est is not None and self._sub == self._est_at:
+            ph = self.physics
+            self._est_seen = self._est_line.push(np.concatenate([ph.vel_m_s, ph.quat_xyzw], axis=1))
 
     def step(self, action: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray,
                                                                           np.ndarray, StepEvents]:
@@ -256,6 +283,7 @@ class GateDodgeSim:
         w, ph = self.world, self.physics
         path = np.concatenate(self._path_chunks, axis=1) if len(self._path_chunks) > 1 else self._path_chunks[0]
         self._path_chunks = []
+        self._sub = 0
         n_sub = path.shape[1] - 1
         t_prev = self.t_s.copy()
         self.t_s = self.t_s + n_sub * w.physics_dt_s
@@ -284,6 +312,9 @@ class GateDodgeSim:
         truncated = (self.steps >= w.max_episode_steps) & ~terminated
         events = StepEvents(gate_passed=passed, crash_cause=cause, success=success, fired=fired,
                             avoided=gone.sum(axis=1), terms=terms)
+        if self.estimator is not None:  # this control step's estimate sample (of the state delay_steps ago)
+            self.est_vel_m_s, self.est_quat_xyzw = self.estimator.corrupt(self._est_seen[:, :3], self._est_seen[:, 3:],
+                                                                          rng)
         obs = self.observe(r_wb)
         if self.imu is not None and self.fc is not None:  # the gyro sample the flight controller read last
             obs[:, 3:6] = self._last_gyro
@@ -374,7 +405,8 @@ class GateDodgeSim:
 
     # --- observation --------------------------------------------------------------------------------
     def observe(self, r_wb: np.ndarray | None = None) -> np.ndarray:
-        """The privileged observation (n, 33); see the module docstring for the layout."""
+        """The privileged observation (n, 33); see the module docstring for the layout. With a state estimate
+        (``realism.estimator``) velocity and attitude are its latest sample; the privileged part is the truth."""
         ph = self.physics
         q = ph.quat_xyzw
         if r_wb is None:
@@ -383,6 +415,9 @@ class GateDodgeSim:
         obs[:, 0:3] = ph.vel_m_s
         obs[:, 3:6] = ph.omega_b_rad_s
         obs[:, 6:9] = matrix_to_rpy(r_wb)
+        if self.estimator is not None:
+            obs[:, 0:3] = self.est_vel_m_s
+            obs[:, 6:9] = matrix_to_rpy(quat_to_matrix(self.est_quat_xyzw))
         obs[:, 9:13] = self.prev_action
         obs[:, 13:16] = np.einsum("nji,nj->ni", r_wb, self._target_pos() - ph.pos_m)
         # Gate orientation in the body frame: R_wb^T Rz(yaw_gate).

@@ -213,7 +213,10 @@ def _companion_command(policy: str, runtime: str, zoo: str | Path | None, world:
                        info: dict[str, Any]) -> list[str]:
     """The companion's command line, once the bridge has said where it listens (``info``)."""
     # The companion's action -> rotor command map depends on the airframe (rates travel in SKYDODGE_EPISODE).
-    sets = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={link.spin_s}", *link.companion_overrides)
+    # A world with a state estimate (the real profile): the companion may read nothing but the estimate.
+    source = "estimate" if world.realism.estimator.active else "auto"
+    sets = (f"thrust_to_weight={world.airframe.thrust_to_weight}", f"spin_s={link.spin_s}", f"state_source={source}",
+            *link.companion_overrides)
     cmd = cli_argv(*_verbosity_flags(link)) + [
         "companion", "--connect", f"tcp:{info['host']}:{info['port']}", "--policy", policy,
         "--runtime", runtime, "--stats-json", str(files.stats)] + key_args
