@@ -5,6 +5,8 @@ Both backends integrate the same forces: rotor thrust along body +z and rotor to
 :class:`NumpyPhysics` steps ``n`` drones as arrays with semi-implicit Euler (velocities first, then
 positions with the new velocities; orientation by the exponential map of the new body rate),
 which is also how Bullet integrates, so the two agree to well under a centimetre over a second.
+A drawn airframe (:attr:`Physics.frame`, ``realism.airframe``) replaces the nominal mass, inertia and drag
+and scales the nominal wrench; without one the nominal airframe flies, as before.
 
 A landed drone (a ground start, :attr:`Physics.landed_z_m` set) is held by the ground: at or below
 that height with the rotors' vertical thrust not above its weight it stays put, still, and its
@@ -18,7 +20,7 @@ from typing import Protocol
 
 import numpy as np
 from skydodge.simbridge.airframe import Airframe
-from skydodge.simbridge.realism import Rotors
+from skydodge.simbridge.realism import AirframeDraw, Rotors
 from skydodge.skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
 
 
@@ -37,6 +39,7 @@ class Physics(Protocol):
     n: int
     landed_z_m: float | None  # ground start: the height at which the drone rests on the ground
     rotors: Rotors | None  # rotor dynamics between command and thrust (None: instant, the ideal world)
+    frame: AirframeDraw | None  # the actual airframes, drawn per episode (None: the nominal one)
     pos_m: np.ndarray
     quat_xyzw: np.ndarray
     vel_m_s: np.ndarray
@@ -67,6 +70,7 @@ class NumpyPhysics:
         self._gravity = np.array([0.0, 0.0, -GRAVITY_M_S2])
         self.landed_z_m: float | None = None
         self.rotors: Rotors | None = None
+        self.frame: AirframeDraw | None = None
 
     def set_state(self, idx: np.ndarray, pos_m: np.ndarray, quat_xyzw: np.ndarray, vel_m_s: np.ndarray,
                   omega_b_rad_s: np.ndarray) -> None:
@@ -77,11 +81,15 @@ class NumpyPhysics:
         self.accel_m_s2[idx] = 0.0
 
     def step(self, rpm: np.ndarray, substeps: int) -> np.ndarray:
-        af, dt = self.airframe, self.dt
-        ix, iy, iz = self._inertia
-        thrust_n, torque_b = af.wrench_body(rpm)
-        thrust_acc = thrust_n / af.mass_kg
-        drag = af.drag_kg_s / af.mass_kg
+        af, dt, fr = self.airframe, self.dt, self.frame
+        if fr is None:
+            mass, weight, drag = af.mass_kg, af.weight_n, af.drag_kg_s / af.mass_kg
+            ix, iy, iz = self._inertia
+        else:  # each env's actual airframe
+            mass, weight, drag = fr.mass_kg, fr.weight_n, (fr.drag_kg_s / fr.mass_kg)[:, None]
+            ix, iy, iz = fr.inertia_kg_m2.T
+        thrust_n, torque_b = self._wrench(rpm)
+        thrust_acc = thrust_n / mass
         path = np.empty((self.n, substeps + 1, 3))
         path[:, 0] = self.pos_m
         q, v, p = self.quat_xyzw, self.vel_m_s, self.pos_m
@@ -91,8 +99,8 @@ class NumpyPhysics:
         rotors = self.rotors
         for k in range(substeps):
             if rotors is not None:  # the acting rotor speeds change every physics step
-                thrust_n, torque_b = af.wrench_body(rotors.step(rpm))
-                thrust_acc = thrust_n / af.mass_kg
+                thrust_n, torque_b = self._wrench(rotors.step(rpm))
+                thrust_acc = thrust_n / mass
                 tx, ty, tz = torque_b.T
             x, y, z, w = q.T
             # Body z axis in world (third column of R): the thrust direction.
@@ -102,8 +110,7 @@ class NumpyPhysics:
             accel -= drag * v
             held = None
             if self.landed_z_m is not None:
-                held = held_by_ground(p[:, 2], thrust_n * (1.0 - 2.0 * (x * x + y * y)), af.weight_n,
-                                      self.landed_z_m)
+                held = held_by_ground(p[:, 2], thrust_n * (1.0 - 2.0 * (x * x + y * y)), weight, self.landed_z_m)
                 accel[held] = 0.0
                 v = np.where(held[:, None], 0.0, v)
             v = v + accel * dt
@@ -121,3 +128,7 @@ class NumpyPhysics:
         self.omega_b_rad_s = np.stack([wx, wy, wz], axis=1)
         self.accel_m_s2 = accel
         return path
+
+    def _wrench(self, rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        thrust_n, torque_b = self.airframe.wrench_body(rpm)
+        return (thrust_n, torque_b) if self.frame is None else self.frame.scale_wrench(thrust_n, torque_b)

@@ -10,6 +10,9 @@ One implementation of each effect, used by both engines:
 - :class:`Imu` adds to a true gyro / accelerometer reading a bias drawn per flight (normal, σ), a bias
   random walk and white noise. The white noise of density ``N`` (unit/√Hz) sampled at ``f`` Hz has a
   standard deviation ``N·√f`` per sample; the walk of density ``K`` adds ``K·√dt`` per sample.
+- :class:`AirframeDraw` is the actual airframe of each env for an episode (mass, inertia, arm, drag, thrust
+  coefficient, each a factor on the nominal one); the physics integrates it, while the software (action map,
+  rate loop) keeps the nominal airframe.
 - :class:`Estimator` is what a flight controller's estimator hands a companion: the world velocity and
   the attitude of ``delay_s`` ago (whole physics steps, through a :class:`DelayLine`), the velocity
   with a bias per flight and white noise per sample (normal, per world axis), the attitude turned by
@@ -26,7 +29,8 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
-from skydodge.skywire.frames import quat_from_rotvec, quat_multiply
+from skydodge.simbridge.airframe import Airframe
+from skydodge.skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
 
 ProfileName = Literal["ideal", "real"]
 
@@ -82,10 +86,30 @@ class EstimatorConfig(_Frozen):
         return any(v > 0.0 for v in self.model_dump().values())
 
 
+class AirframeRandomConfig(_Frozen):
+    """The actual airframe of an episode around the nominal one (``WorldConfig.airframe``, what the software
+    believes: the action map, hover thrust and the rate loop stay on it). Each factor is ``1 + U(−p, p)/100``,
+    drawn per episode and env."""
+
+    mass_pct: float = Field(0.0, ge=0.0, le=50.0, description="mass spread, ± %")
+    inertia_pct: float = Field(0.0, ge=0.0, le=50.0, description="inertia spread (all three axes together), ± %")
+    arm_pct: float = Field(0.0, ge=0.0, le=30.0, description="arm length spread (the rotors' roll/pitch lever), ± %")
+    drag_pct: float = Field(0.0, ge=0.0, le=100.0, description="linear drag spread, ± %")
+    thrust_pct: float = Field(0.0, ge=0.0, le=30.0, description="thrust and drag-torque coefficient spread (so the "
+                              "thrust-to-weight), ± %")
+    mass_offset: float = Field(0.0, ge=-0.5, le=1.0, description="the actual mass is the nominal times 1 + this, "
+                               "before the spread (a robustness sweep's factor)")
+
+    @property
+    def active(self) -> bool:
+        return any(v != 0.0 for v in self.model_dump().values())
+
+
 class RealismConfig(_Frozen):
     rotors: RotorConfig = RotorConfig()
     imu: ImuConfig = ImuConfig()
     estimator: EstimatorConfig = EstimatorConfig()
+    airframe: AirframeRandomConfig = AirframeRandomConfig()
 
 
 DEG = math.pi / 180.0
@@ -106,6 +130,8 @@ PROFILES: dict[str, RealismConfig] = {
         # schedule (PX4's output predictor makes up the fusion delay itself): 12.5 ms, 3 physics steps.
         estimator=EstimatorConfig(vel_noise_m_s=0.05, vel_bias_sigma_m_s=0.05, att_noise_rad=0.5 * DEG,
                                   att_bias_sigma_rad=1.0 * DEG, delay_s=0.0125),
+        # Airframe: assumed spreads for a Crazyflie-class build (battery and payload, a deck, prop wear).
+        airframe=AirframeRandomConfig(mass_pct=10.0, inertia_pct=15.0, arm_pct=3.0, drag_pct=30.0, thrust_pct=10.0),
     ),
 }
 
@@ -224,3 +250,40 @@ class Estimator:
         vel = vel_m_s + self.vel_bias[idx] + rng.normal(0.0, c.vel_noise_m_s, (m, 3))
         turn = self.att_bias[idx] + rng.normal(0.0, c.att_noise_rad, (m, 3))
         return vel, quat_multiply(quat_xyzw, quat_from_rotvec(turn))
+
+
+class AirframeDraw:
+    """The actual airframes (n envs) drawn per episode around a nominal one (an :class:`~skydodge.simbridge.airframe.
+    Airframe`): what the physics integrates. Arrays in SI units; the wrench is the nominal one scaled."""
+
+    def __init__(self, cfg: AirframeRandomConfig, nominal: Airframe, n: int) -> None:
+        self.cfg = cfg
+        self.nominal = nominal
+        self.n = n
+        self.mass_kg = np.full(n, nominal.mass_kg * (1.0 + cfg.mass_offset))
+        self.inertia_kg_m2 = np.tile(nominal.inertia_diag_kg_m2, (n, 1))
+        self.arm_scale = np.ones(n)
+        self.drag_kg_s = np.full(n, nominal.drag_kg_s)
+        self.thrust_scale = np.ones(n)
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        """New airframes for envs ``idx``: five uniform draws each (mass, inertia, arm, drag, thrust)."""
+        c, nom = self.cfg, self.nominal
+        pct = np.array([c.mass_pct, c.inertia_pct, c.arm_pct, c.drag_pct, c.thrust_pct]) / 100.0
+        f = 1.0 + rng.uniform(-1.0, 1.0, (np.size(idx), 5)) * pct
+        self.mass_kg[idx] = nom.mass_kg * (1.0 + c.mass_offset) * f[:, 0]
+        self.inertia_kg_m2[idx] = nom.inertia_diag_kg_m2 * f[:, 1:2]
+        self.arm_scale[idx] = f[:, 2]
+        self.drag_kg_s[idx] = nom.drag_kg_s * f[:, 3]
+        self.thrust_scale[idx] = f[:, 4]
+
+    @property
+    def weight_n(self) -> np.ndarray:
+        return self.mass_kg * GRAVITY_M_S2
+
+    def scale_wrench(self, thrust_n: np.ndarray, torque_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The nominal airframe's wrench (n,), (n, 3) of some rotor speeds, made this airframe's: thrust and the
+        drag torque scale with the coefficient, the roll/pitch torques with it and the arm."""
+        ts = self.thrust_scale
+        lever = ts * self.arm_scale
+        return thrust_n * ts, torque_b * np.stack([lever, lever, ts], axis=1)

@@ -34,7 +34,7 @@ from skydodge.simbridge.course import course_bounds, crossing, frame_distance, g
 from skydodge.simbridge.dynamics import NumpyPhysics, Physics
 from skydodge.simbridge.flight_controller import RateController
 from skydodge.simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
-from skydodge.simbridge.realism import DelayLine, Estimator, Imu, Rotors
+from skydodge.simbridge.realism import AirframeDraw, DelayLine, Estimator, Imu, Rotors
 from skydodge.simbridge.rewards import RewardConfig, reward_terms
 from skydodge.skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skydodge.skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
@@ -134,6 +134,8 @@ class GateDodgeSim:
         real = world.realism
         if real.rotors.active:
             self.physics.rotors = Rotors(real.rotors, n, world.physics_hz)
+        if real.airframe.active:  # the physics flies each episode's drawn airframe; the software, world.airframe
+            self.physics.frame = AirframeDraw(real.airframe, world.airframe, n)
         # The policy's rate observation is one gyro sample per control step (as the companion reads HIL_SENSOR).
         self.imu = Imu(real.imu, n, world.physics_hz) if real.imu.active else None
         self._last_gyro = np.zeros((n, 3))  # CTBR with IMU errors: the rate the flight controller read last
@@ -205,6 +207,8 @@ class GateDodgeSim:
         if self.fc is not None:
             self.fc.reset(idx)
         quat = rpy_to_quat(rpy)
+        if self.physics.frame is not None:
+            self.physics.frame.reset(idx, rng)
         self.physics.set_state(idx, pos, quat, vel, np.zeros((m, 3)))
         if self.estimator is not None:  # as if at the start state all along; its first sample now
             self.estimator.reset(idx, rng)

@@ -80,6 +80,7 @@ class PyBulletPhysics:
         self.accel_m_s2 = np.zeros((1, 3))
         self.landed_z_m: float | None = None
         self.rotors = None  # simbridge.realism.Rotors, set by GateDodgeSim for a world with rotor dynamics
+        self.frame = None  # simbridge.realism.AirframeDraw, set by GateDodgeSim for a world with drawn airframes
 
     def _make_gate(self) -> int:
         """A square frame of four boxes; a static multibody, placed later by :meth:`place_gates`."""
@@ -122,26 +123,29 @@ class PyBulletPhysics:
         pos, q = np.asarray(pos_m).reshape(3), np.asarray(quat_xyzw).reshape(4)
         v, w_b = np.asarray(vel_m_s).reshape(3), np.asarray(omega_b_rad_s).reshape(3)
         w_world = quat_to_matrix(q) @ w_b
+        if self.frame is not None:  # this episode's airframe (drawn before the state is set)
+            pb.changeDynamics(self.drone, -1, mass=float(self.frame.mass_kg[0]),
+                              localInertiaDiagonal=self.frame.inertia_kg_m2[0].tolist(), physicsClientId=self.client)
         pb.resetBasePositionAndOrientation(self.drone, pos.tolist(), q.tolist(), physicsClientId=self.client)
         pb.resetBaseVelocity(self.drone, v.tolist(), w_world.tolist(), physicsClientId=self.client)
         self.pos_m[0], self.quat_xyzw[0], self.vel_m_s[0], self.omega_b_rad_s[0] = pos, q, v, w_b
         self.accel_m_s2[0] = 0.0
 
     def step(self, rpm: np.ndarray, substeps: int) -> np.ndarray:
-        pb, c, af, body = self._pb, self.client, self.airframe, self.drone
-        thrust, torque_b = af.wrench_body(np.asarray(rpm).reshape(4))
+        pb, c, af, body, fr = self._pb, self.client, self.airframe, self.drone, self.frame
+        thrust, torque_b = self._wrench(np.asarray(rpm).reshape(4))
         thrust, tx, ty, tz = float(thrust), *torque_b.tolist()
-        drag = af.drag_kg_s
+        drag = af.drag_kg_s if fr is None else float(fr.drag_kg_s[0])
         path = np.empty((1, substeps + 1, 3))
         path[0, 0] = self.pos_m[0]
         pos, (x, y, z, w) = self.pos_m[0].tolist(), self.quat_xyzw[0].tolist()
         v = self.vel_m_s[0].tolist()
         v0 = v
         w_world = (quat_to_matrix(self.quat_xyzw[0]) @ self.omega_b_rad_s[0]).tolist()
-        weight = af.weight_n
+        weight = af.weight_n if fr is None else float(fr.weight_n[0])
         for k in range(substeps):
             if self.rotors is not None:  # the acting rotor speeds change every physics step
-                thrust_a, torque_a = af.wrench_body(self.rotors.step(np.asarray(rpm).reshape(1, 4))[0])
+                thrust_a, torque_a = self._wrench(self.rotors.step(np.asarray(rpm).reshape(1, 4))[0])
                 thrust, tx, ty, tz = float(thrust_a), *torque_a.tolist()
             # Rotation matrix columns from the quaternion, written out: this loop is the hot path.
             r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
@@ -169,6 +173,14 @@ class PyBulletPhysics:
         self.omega_b_rad_s[0] = r.T @ np.asarray(w_world)
         self.accel_m_s2[0] = (np.asarray(v) - np.asarray(v0)) / self.world.physics_dt_s
         return path
+
+    def _wrench(self, rpm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Thrust () and body torque (3,) of rotor speeds (4,), on this episode's airframe."""
+        thrust_n, torque_b = self.airframe.wrench_body(rpm)
+        if self.frame is None:
+            return thrust_n, torque_b
+        thrust_n, torque_b = self.frame.scale_wrench(np.reshape(thrust_n, 1), torque_b[None])
+        return thrust_n[0], torque_b[0]
 
     def render(self, cfg_world: WorldConfig, segmentation: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """RGB frame (H, W, 3) uint8 from the drone's forward camera; with ``segmentation``, also the
