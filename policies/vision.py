@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import logging
 import shutil
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -27,6 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from skydodge.policies.datasets import collect_detector_frames, collect_policy_data, concat_frames, frames_path
 from skydodge.policies.detector_train import V1_DESIGN, DetectorTrainConfig, train_detector
+from skydodge.policies.pool import die_with_parent  # noqa: F401 - re-exported (tests, callers)
 from skydodge.policies.students import (
     StudentTrainConfig,
     TorchVisionFlyer,
@@ -63,21 +63,6 @@ class VisionConfig(BaseModel):
                                                   "so another detector can re-embed it: skydodge dataset reembed")
     seed: int = 0
     world: WorldConfig = WorldConfig()
-
-
-def die_with_parent(parent_pid: int | None = None) -> None:
-    """Pool initializer: on Linux the worker is sent SIGTERM when the process that started it dies,
-    so a killed pipeline leaves no orphaned renderers behind (elsewhere a no-op). A parent that died
-    while the worker was still starting (before this ran) is caught by comparing ``parent_pid``."""
-    if sys.platform.startswith("linux"):
-        import ctypes
-        import os
-        import signal
-
-        pr_set_pdeathsig = 1
-        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM))
-        if parent_pid is not None and os.getppid() != parent_pid:
-            os._exit(1)
 
 
 def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm_path: str | None,

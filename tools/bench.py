@@ -280,9 +280,10 @@ def bench_eval(policy: str = "teacher", layouts: int = 4, seconds: float = 30.0,
     parallel = evaluate_in_workers(policy, runtime, zoo, world, cfg, 2)
     parallel_s = time.perf_counter() - t0
     eps = serial["episodes"]
+    same = serial == {k: v for k, v in parallel.items() if k != "pool"}
     return {"policy": policy, "runtime": runtime, "layouts": layouts, "seconds_per_layout": seconds,
             "episodes": eps, "serial_episodes_per_s": round(eps / serial_s, 3),
             "workers_2_episodes_per_s": round(eps / parallel_s, 3),
             "speedup_workers_2": round(serial_s / parallel_s, 3),
-            "serial_s": round(serial_s, 2), "workers_2_s": round(parallel_s, 2), "same_results": serial == parallel,
+            "serial_s": round(serial_s, 2), "workers_2_s": round(parallel_s, 2), "same_results": same,
             "cpu_cores": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2)}

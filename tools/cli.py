@@ -27,11 +27,13 @@ def _echo_result(res: dict, as_json: bool) -> None:
 
 # The optional extras, by the top-level module that needs them (pyproject.toml's optional-dependencies).
 _EXTRA_OF_MODULE = {"pybullet": "sim", "gymnasium": "sim", "matplotlib": "sim", "torch": "train",
-                    "stable_baselines3": "train", "onnx": "train", "av": "record"}
+                    "stable_baselines3": "train", "onnx": "train", "av": "record", "ray": "cluster",
+                    "ray.tune": "sweep"}
 
 
 def _missing_extra(ctx: click.Context, exc: ModuleNotFoundError) -> click.ClickException | None:
-    extra = _EXTRA_OF_MODULE.get((exc.name or "").split(".")[0])
+    name = exc.name or ""
+    extra = _EXTRA_OF_MODULE.get(name) or _EXTRA_OF_MODULE.get(name.split(".")[0])
     if extra is None:
         return None
     command = " ".join(["skydodge", *([ctx.invoked_subcommand] if ctx.invoked_subcommand else [])])
@@ -43,12 +45,15 @@ class _Group(click.Group):
     """Turns expected errors (bad config, bad input, a missing extra) into one clean line and a non-zero exit."""
 
     def invoke(self, ctx: click.Context):  # noqa: ANN201
+        from skydodge.policies.pool import TaskFailed
         from skydodge.skywire.config import ConfigError
 
         try:
             return super().invoke(ctx)
         except (ConfigError, FileNotFoundError) as exc:
             raise click.UsageError(str(exc)) from None
+        except TaskFailed as exc:  # a worker died or hung on every attempt of a task
+            raise click.ClickException(f"{exc} (failures: {exc.report.failures})") from None
         except ValueError as exc:
             from skydodge.companion.runtime import ModelFileError
 
@@ -126,6 +131,25 @@ def sim(seed: int, gui: bool, projectiles: bool, out: str, config_path: str | No
     click.echo(f"plot written to {path}")
 
 
+def _pool_options(f):  # noqa: ANN001, ANN201 - click decorator: --workers, --ray, --task-timeout -> pool
+    """Where many independent tasks run (skydodge.policies.pool): local processes or a Ray cluster."""
+    @functools.wraps(f)
+    def with_pool(*args, workers: int, ray_address: str | None, task_timeout_s: float | None, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        from skydodge.policies.pool import PoolConfig
+
+        return f(*args, pool=PoolConfig(workers=workers, ray=ray_address, task_timeout_s=task_timeout_s), **kwargs)
+
+    g = click.option("--task-timeout", "task_timeout_s", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Seconds a task may run before its worker is killed and the task retried (once); "
+                          "with --workers > 1 or --ray.")(with_pool)
+    g = click.option("--ray", "ray_address", default=None, metavar="auto|local|ADDRESS",
+                     help="Run the tasks on Ray (the cluster extra): auto (a running cluster, else a local one), "
+                          "local (a new one on this machine) or a cluster's address (docs/cluster.md).")(g)
+    return click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
+                        help="Local worker processes, one task each at a time (the same numbers as one, "
+                             "bit for bit).")(g)
+
+
 POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scripted"]
 
 
@@ -140,12 +164,11 @@ POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scri
 @click.option("--seed-base", default=0, show_default=True, help="First layout seed.")
 @click.option("--plot", "plot_dir", type=click.Path(file_okay=False), default=None,
               help="Write a trajectory plot per layout into this folder.")
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
-              help="Fly the layouts in this many local processes (the same numbers as one, bit for bit).")
+@_pool_options
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 @_world_options
 def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int, seconds: float,
-             seed_base: int, plot_dir: str | None, workers: int, as_json: bool, config_path: str | None,
+             seed_base: int, plot_dir: str | None, pool, as_json: bool, config_path: str | None,  # noqa: ANN001
              overrides: tuple[str, ...]) -> None:
     """Score a policy with the paper's protocol (layouts x seconds on the PyBullet engine)."""
     from skydodge.policies.evaluate import EvalConfig, evaluate, format_table
@@ -156,13 +179,13 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
     world = load_config(WorldConfig, config_path, overrides)
     cfg = build_config(EvalConfig, {"layouts": layouts, "seconds": seconds, "seed_base": seed_base,
                                     "projectiles": projectiles})
-    if workers > 1:
+    if pool.backend != "serial":
         if plot_dir is not None:
-            raise click.UsageError("--plot needs --workers 1 (the plots are drawn where the layouts fly)")
+            raise click.UsageError("--plot needs --workers 1 and no --ray (the plots are drawn where the layouts fly)")
         from skydodge.tools.workers import evaluate_in_workers
 
         build_policy(policy_name, runtime, zoo, world)  # a missing or corrupt model fails here, once
-        res = evaluate_in_workers(policy_name, runtime, zoo, world, cfg, workers, progress=not as_json)
+        res = evaluate_in_workers(policy_name, runtime, zoo, world, cfg, progress=not as_json, pool=pool)
     else:
         policy = build_policy(policy_name, runtime, zoo, world)
         res = evaluate(policy, world, cfg, plot_dir=plot_dir, progress=not as_json)
@@ -171,6 +194,8 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
         _echo_json({k: v for k, v in res.items() if k != "per_layout"} | {"per_layout": res["per_layout"]})
     else:
         click.echo(format_table(res, f"{policy_name} ({runtime})"))
+        if res.get("pool", {}).get("failures"):
+            click.echo(f"pool              {res['pool']['retries']} task(s) retried: {res['pool']['failures']}")
 
 
 @main.group(invoke_without_command=True)
@@ -877,19 +902,18 @@ def _factor(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) 
 @click.option("--seconds", default=30.0, show_default=True, help="Simulated seconds per layout.")
 @click.option("--seed-base", default=1000, show_default=True, help="First layout seed (not the results table's).")
 @click.option("--projectiles/--no-projectiles", default=True, show_default=True)
-@click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
-              help="Worker processes, one point each at a time.")
+@_pool_options
 @click.option("--plot", "plot_path", type=click.Path(dir_okay=False), default=None, help="Write the curves here (PNG).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench_robustness_cmd(policies: tuple[str, ...], runtime: str, zoo: str | None, around: str,
                          factors: dict[str, tuple[float, ...]], layouts: int, seconds: float, seed_base: int,
-                         projectiles: bool, workers: int, plot_path: str | None, as_json: bool) -> None:
+                         projectiles: bool, pool, plot_path: str | None, as_json: bool) -> None:  # noqa: ANN001
     """Gates passed as one factor at a time moves around a profile (latency, noise, motor lag, spread)."""
     from skydodge.tools.robustness import plot, sweep
 
     try:
         res = sweep(list(policies), runtime, zoo, around, factors or None, layouts, seconds, seed_base, projectiles,
-                    workers, progress=not as_json)
+                    progress=not as_json, pool=pool)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     if plot_path is not None:

@@ -4,19 +4,18 @@ Every point is the evaluation protocol (``policies.evaluate``) in the world of a
 factor moved. The factors are written in the ``real`` profile's units, so ×1 is that profile's value
 whatever the base: ``latency_ms`` (the rotor command delay), ``noise_scale`` (all IMU errors),
 ``motor_tau_scale`` (the rotor lag) and ``spread_scale`` (the per-rotor coefficient spread).
-Points run in worker processes (``workers``), each a (policy, factor, value) task; results are
-gathered in task order, so they do not depend on the number of workers.
+Points run on a pool (:mod:`skydodge.policies.pool`: ``workers`` local processes or Ray), each a (policy,
+factor, value) task; results are gathered in task order, so they do not depend on where they ran.
 """
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from skydodge.policies.pool import PoolConfig, PoolReport, run_tasks
 from skydodge.simbridge.realism import PROFILES
-from skydodge.tools.workers import one_thread, worker_policy
+from skydodge.tools.workers import task_zoo, worker_policy, zoo_for_pool
 
 REAL = PROFILES["real"]
 FACTORS: dict[str, tuple[float, ...]] = {
@@ -40,7 +39,7 @@ def factor_overrides(name: str, value: float) -> list[str]:
     raise ValueError(f"unknown factor {name!r}; choose from {', '.join(FACTORS)}")
 
 
-def _point(task: tuple[str, str, str | None, str, list[str], dict[str, Any]]) -> dict[str, Any]:
+def _point(task: tuple[str, str, str | None, str, list[str], dict[str, Any]], shared: Any = None) -> dict[str, Any]:
     """One point, in a worker: build the world and the policy, fly the protocol."""
     policy_name, runtime, zoo, profile, overrides, protocol = task
     from skydodge.policies.evaluate import EvalConfig, evaluate
@@ -48,15 +47,18 @@ def _point(task: tuple[str, str, str | None, str, list[str], dict[str, Any]]) ->
     from skydodge.skywire.config import build_config, load_config
 
     world = load_config(WorldConfig, None, [f"profile={profile}", *overrides])
-    res = evaluate(worker_policy(policy_name, runtime, zoo, world), world, build_config(EvalConfig, protocol))
+    policy = worker_policy(policy_name, runtime, task_zoo(zoo, shared), world)
+    res = evaluate(policy, world, build_config(EvalConfig, protocol))
     return {k: res[k] for k in ("gates_passed_mean", "success_rate", "episodes", "time_to_gate_mean_s",
                                 "crash_causes")}
 
 
 def sweep(policies: list[str], runtime: str = "onnx", zoo: str | None = None, around: str = "real",
           factors: dict[str, tuple[float, ...]] | None = None, layouts: int = 4, seconds: float = 30.0,
-          seed_base: int = 1000, projectiles: bool = True, workers: int = 1, progress: bool = False) -> dict[str, Any]:
-    """Every (policy, factor, value) point; returns the JSON-able results."""
+          seed_base: int = 1000, projectiles: bool = True, workers: int = 1, progress: bool = False,
+          pool: PoolConfig | None = None) -> dict[str, Any]:
+    """Every (policy, factor, value) point (on ``pool``, default ``workers`` local processes); returns the
+    JSON-able results, with ``pool``: the backend, retries and failures."""
     factors = factors or FACTORS
     for name in factors:
         factor_overrides(name, 1.0)  # an unknown name fails before any work
@@ -64,26 +66,12 @@ def sweep(policies: list[str], runtime: str = "onnx", zoo: str | None = None, ar
     tasks = [(p, runtime, zoo, around, factor_overrides(f, v), protocol)
              for p in policies for f, values in factors.items() for v in values]
     keys = [(p, f, v) for p in policies for f, values in factors.items() for v in values]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), desc="points", unit="point", dynamic_ncols=True)
-    results: list[dict[str, Any]] = []
-    if workers <= 1:
-        for t in tasks:
-            results.append(_point(t))
-            if bar is not None:
-                bar.update(1)
-    else:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=one_thread) as pool:
-            for r in pool.map(_point, tasks):  # in task order, whichever worker ran it
-                results.append(r)
-                if bar is not None:
-                    bar.update(1)
-    if bar is not None:
-        bar.close()
-    out: dict[str, Any] = {"around": around, "protocol": protocol, "runtime": runtime, "factors": {}}
+    pool = pool or PoolConfig(workers=workers)
+    report = PoolReport(pool.backend, pool.workers)
+    results = run_tasks(_point, tasks, pool, shared=zoo_for_pool(zoo, pool), desc="points", progress=progress,
+                        report=report)
+    out: dict[str, Any] = {"around": around, "protocol": protocol, "runtime": runtime, "factors": {},
+                           "pool": report.as_dict()}
     for (p, f, v), r in zip(keys, results):
         out["factors"].setdefault(f, {}).setdefault(p, []).append({"value": v} | r)
     return out

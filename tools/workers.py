@@ -1,30 +1,27 @@
-"""Layouts flown in local worker processes (``eval --workers N``), gathered in seed order.
+"""Layouts flown by a pool (``eval --workers N`` or ``--ray …``), gathered in seed order.
 
-A task is one layout seed of the protocol: the worker builds the policy and the world once, flies the
-layout with :func:`skydodge.policies.evaluate.fly_layouts` and returns its :class:`LayoutRun`. A
-layout's episodes depend on its seed only, so the gathered result equals the serial run's bit for bit
-(a test checks it). Workers are spawned (fresh interpreters, no forked PyBullet or onnxruntime state),
-compute on one core each, and are shut down with the pool when the run ends or is interrupted.
+A task is one layout seed of the protocol, a (policy, layout seed, config) unit: the worker builds the
+policy once per process (:func:`worker_policy`, reused for every later task it runs), flies the layout
+with :func:`skydodge.policies.evaluate.fly_layouts` and returns its :class:`LayoutRun`. A layout's episodes
+depend on its seed only, so the gathered result equals the serial run's bit for bit (a test checks it
+for local workers and for Ray). The pool (:mod:`skydodge.policies.pool`) retries a task whose worker died
+or hung and reports it under ``pool`` in the result.
+
+Weights: local workers read ``zoo`` by path (one machine). On Ray a ``zoo`` folder is put into the
+object store once (:func:`skydodge.policies.pool.pack_folder`) and written out once per worker
+process, so workers on other machines need no copy of it; the shipped zoo (no ``zoo``) is the one each
+node's skydodge install carries.
 """
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from typing import Any
 
+from skydodge.policies.pool import PoolConfig, PoolReport, one_thread, pack_folder, run_tasks, unpacked_folder
+
+__all__ = ["PoolConfig", "evaluate_in_workers", "one_thread", "worker_policy", "zoo_for_pool"]
+
 _POLICY: dict[tuple, Any] = {}  # per worker: policies built once, reused for every layout it flies
-
-
-def one_thread() -> None:
-    """Pool initializer: a worker computes on one core (the pool's size is the parallelism)."""
-    os.environ["OMP_NUM_THREADS"] = "1"
-    try:
-        import torch
-    except ImportError:  # the onnx runtime alone
-        return
-    torch.set_num_threads(1)
 
 
 def worker_policy(policy_name: str, runtime: str, zoo: str | None, world: Any):  # noqa: ANN201 - a rollout Policy
@@ -37,42 +34,39 @@ def worker_policy(policy_name: str, runtime: str, zoo: str | None, world: Any): 
     return _POLICY[key]
 
 
-def _fly_layout(task: tuple[str, str, str | None, dict[str, Any], dict[str, Any]]):  # noqa: ANN202 - a LayoutRun
+def zoo_for_pool(zoo: str | None, pool: PoolConfig) -> dict[str, Any] | None:
+    """What a pool's tasks get as ``shared``: a ``zoo`` folder packed for Ray, else nothing (read by path)."""
+    return pack_folder(zoo) if pool.ray and zoo is not None else None
+
+
+def task_zoo(zoo: str | None, shared: dict[str, Any] | None) -> str | None:
+    """In a worker: the zoo path to build from (the shipped folder written out on this machine, for Ray)."""
+    return zoo if shared is None else unpacked_folder(shared)
+
+
+def _fly_layout(task: tuple[str, str, str | None, dict[str, Any], dict[str, Any]], shared: Any = None):  # noqa: ANN202
     policy_name, runtime, zoo, world_data, protocol = task
     from skydodge.policies.evaluate import EvalConfig, fly_layouts
     from skydodge.simbridge.config import WorldConfig
 
     world = WorldConfig.model_validate(world_data)
-    return fly_layouts(worker_policy(policy_name, runtime, zoo, world), world, EvalConfig(**protocol))[0]
+    policy = worker_policy(policy_name, runtime, task_zoo(zoo, shared), world)
+    return fly_layouts(policy, world, EvalConfig(**protocol))[0]
 
 
-def evaluate_in_workers(policy_name: str, runtime: str, zoo: str | None, world: Any, cfg: Any, workers: int,
-                        progress: bool = False) -> dict[str, Any]:
-    """:func:`skydodge.policies.evaluate.evaluate`'s result, the layouts flown by ``workers`` processes."""
+def evaluate_in_workers(policy_name: str, runtime: str, zoo: str | None, world: Any, cfg: Any, workers: int = 2,
+                        progress: bool = False, pool: PoolConfig | None = None) -> dict[str, Any]:
+    """:func:`skydodge.policies.evaluate.evaluate`'s result, the layouts flown by a pool (``workers`` local
+    processes unless ``pool`` says otherwise), with ``pool``: the backend, retries and failures."""
     from skydodge.policies.evaluate import protocol_result
 
+    pool = pool or PoolConfig(workers=workers)
     world_data = world.model_dump(mode="json")
     tasks = [(policy_name, runtime, zoo, world_data, cfg.model_copy(update={"layouts": 1, "seed_base": seed})
               .model_dump()) for seed in cfg.seeds()]
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(tasks), desc="layouts", unit="layout", dynamic_ncols=True)
-    runs = []
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=one_thread) as pool:
-        try:
-            for i, run in enumerate(pool.map(_fly_layout, tasks)):  # in seed order, whichever worker flew it
-                run.index = i
-                runs.append(run)
-                if bar is not None:
-                    bar.update(1)
-        except BaseException:  # Ctrl-C or a failed layout: no worker outlives the run
-            pool.shutdown(wait=False, cancel_futures=True)
-            for proc in list(getattr(pool, "_processes", {}).values()):
-                proc.terminate()
-            raise
-        finally:
-            if bar is not None:
-                bar.close()
-    return protocol_result(runs, cfg, world.course.n_gates) | {"profile": world.profile}
+    report = PoolReport(pool.backend, pool.workers)
+    runs = run_tasks(_fly_layout, tasks, pool, shared=zoo_for_pool(zoo, pool), desc="layouts", progress=progress,
+                     report=report)
+    for i, run in enumerate(runs):  # in seed order, whichever worker flew it
+        run.index = i
+    return protocol_result(runs, cfg, world.course.n_gates) | {"profile": world.profile, "pool": report.as_dict()}

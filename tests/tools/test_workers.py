@@ -18,8 +18,35 @@ def test_two_workers_give_the_serial_numbers(teacher_zoo):
         assert serial.exit_code == 0, serial.output
         parallel = CliRunner().invoke(main, ARGS + policy + ["--workers", "2"])
         assert parallel.exit_code == 0, parallel.output
-        assert _result(parallel.output) == _result(serial.output)
+        res = _result(parallel.output)
+        assert res.pop("pool") == {"backend": "local", "workers": 2, "tasks": 3, "retries": 0, "failures": []}
+        assert res == _result(serial.output)
         assert len(_result(serial.output)["per_layout"]) == 3
+
+
+def test_a_dying_worker_loses_no_layout_and_is_reported(monkeypatch):
+    serial = _result(CliRunner().invoke(main, ARGS + ["--policy", "scripted"]).output)
+    monkeypatch.setenv("SKYDODGE_POOL_FAULT", "die:2")
+    r = CliRunner().invoke(main, ARGS + ["--policy", "scripted", "--workers", "2"])
+    assert r.exit_code == 0, r.output
+    res = _result(r.output)
+    pool = res.pop("pool")
+    assert res == serial and pool["retries"] == 1 and pool["failures"][0]["task"] == 2
+
+
+def test_ray_without_the_cluster_extra_says_which_extra(monkeypatch):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name, *args, **kwargs):
+        if name == "ray" or name.startswith("ray."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    r = CliRunner().invoke(main, ARGS + ["--policy", "scripted", "--ray", "auto"])
+    assert r.exit_code == 1 and "needs the cluster extra" in r.output and "skydodge[cluster]" in r.output
 
 
 def test_plots_need_one_worker(tmp_path):

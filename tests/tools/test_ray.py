@@ -1,0 +1,61 @@
+"""--ray: tasks on a local Ray started here (one per module) give the serial numbers bit for bit; a dead or
+hung Ray worker is retried once and reported."""
+
+import json
+import math
+
+import pytest
+from click.testing import CliRunner
+from skydodge.policies.pool import FAULT_ENV, PoolConfig, PoolReport, run_tasks
+from skydodge.tools.cli import main
+
+ray = pytest.importorskip("ray")
+pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
+TASKS = [1.0, 4.0, 9.0, 16.0]
+EVAL = ["eval", "--layouts", "2", "--seconds", "3", "--seed-base", "1000", "--json"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def _result(output: str) -> dict:
+    res = json.loads(output[output.index("{"):])
+    return res
+
+
+def test_eval_on_ray_gives_the_serial_numbers(teacher_zoo):
+    for policy in (["--policy", "scripted"], ["--policy", "teacher", "--zoo", str(teacher_zoo)]):
+        serial = CliRunner().invoke(main, EVAL + policy)
+        assert serial.exit_code == 0, serial.output
+        on_ray = CliRunner().invoke(main, EVAL + policy + ["--ray", "auto"])
+        assert on_ray.exit_code == 0, on_ray.output
+        res = _result(on_ray.output)
+        assert res.pop("pool") == {"backend": "ray", "workers": 2, "tasks": 2, "retries": 0, "failures": []}
+        assert res == _result(serial.output)
+
+
+@pytest.mark.parametrize("fault,timeout_s", [("die:1", None), ("hang:2", 8.0)])
+def test_a_dead_or_hung_ray_worker_is_retried_once_and_reported(monkeypatch, fault, timeout_s):
+    monkeypatch.setenv(FAULT_ENV, fault)
+    rep = PoolReport("ray", 2)
+    assert run_tasks(math.sqrt, TASKS, PoolConfig(ray="auto", task_timeout_s=timeout_s), report=rep) == [1, 2, 3, 4]
+    assert rep.retries == 1 and [(f["task"], f["attempt"]) for f in rep.failures] == [(int(fault[-1]), 0)]
+    assert rep.failures[0]["error"].startswith("timed out" if timeout_s else "worker died")
+
+
+def test_eval_on_ray_with_a_dying_worker_loses_no_layout(monkeypatch):
+    serial = _result(CliRunner().invoke(main, EVAL + ["--policy", "scripted"]).output)
+    monkeypatch.setenv(FAULT_ENV, "die:0")
+    r = CliRunner().invoke(main, EVAL + ["--policy", "scripted", "--ray", "auto"])
+    assert r.exit_code == 0, r.output
+    res = _result(r.output)
+    assert res.pop("pool")["retries"] == 1 and res == serial
+
+
+def test_the_tasks_own_error_comes_back_as_itself():
+    with pytest.raises(ValueError, match="math domain error"):
+        run_tasks(math.sqrt, [1.0, -1.0], PoolConfig(ray="auto"))
