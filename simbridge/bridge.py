@@ -840,7 +840,7 @@ class SitlBridge:
 
     def _camera_tick(self, t_usec: int, command: np.ndarray | None) -> None:
         sim = self._sim
-        rgb = sim.bullet.render(sim.world)  # the stream needs pixels only, not labels
+        rgb = sim.camera_rgb()  # the stream needs pixels only, not labels (with realism.camera: late, blurred, noisy)
         if self._cam is not None:
             data = encode_frame(rgb, t_usec, self.stats.camera_frames, self.cfg.camera_jpeg_quality)
             try:

@@ -13,6 +13,10 @@ One implementation of each effect, used by both engines:
 - :class:`AirframeDraw` is the actual airframe of each env for an episode (mass, inertia, arm, drag, thrust
   coefficient, each a factor on the nominal one); the physics integrates it, while the software (action map,
   rate loop) keeps the nominal airframe.
+- :class:`CameraEffects` draws per episode a gain, a contrast and a mounting error (a small rotation of the
+  camera, applied to its pose when rendering) and applies :func:`photometric` (gain, contrast, Gaussian noise,
+  rounded back to uint8) to frames; :class:`FrameStream` is one camera's stream: each rendered frame
+  blended with the one before (``blur``), delivered ``latency`` ticks late.
 - :class:`Estimator` is what a flight controller's estimator hands a companion: the world velocity and
   the attitude of ``delay_s`` ago (whole physics steps, through a :class:`DelayLine`), the velocity
   with a bias per flight and white noise per sample (normal, per world axis), the attitude turned by
@@ -25,6 +29,7 @@ number is drawn); ``real`` holds the values of ``docs/world.md``, each with its 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Literal
 
 import numpy as np
@@ -105,11 +110,38 @@ class AirframeRandomConfig(_Frozen):
         return any(v != 0.0 for v in self.model_dump().values())
 
 
+class CameraEffectsConfig(_Frozen):
+    """What a real small camera does to the frames a policy gets (uint8 RGB, values in 0..255)."""
+
+    latency_s: float = Field(0.0, ge=0.0, le=0.5, description="the frame delivered at a control tick was rendered "
+                             "this long before, rounded to whole control ticks (the camera's rate)")
+    gain_pct: float = Field(0.0, ge=0.0, le=80.0, description="exposure / gain: brightness × (1 + U(−p, p)/100), "
+                            "per episode")
+    contrast_pct: float = Field(0.0, ge=0.0, le=80.0, description="contrast about mid-grey × (1 + U(−p, p)/100), "
+                                "per episode")
+    noise_sigma: float = Field(0.0, ge=0.0, le=50.0, description="sensor noise: Gaussian per pixel and channel, σ "
+                               "in 0..255 units")
+    blur: float = Field(0.0, ge=0.0, le=0.9, description="motion blur, cheaply: the weight of the previous rendered "
+                        "frame in the delivered one ((1 − b)·now + b·before)")
+    mount_pitch_sigma_deg: float = Field(0.0, ge=0.0, le=10.0, description="mounting error about the camera's x "
+                                         "(tilt), σ of a normal per episode, degrees")
+    mount_yaw_sigma_deg: float = Field(0.0, ge=0.0, le=10.0, description="mounting error about the camera's y "
+                                       "(pan), σ of a normal per episode, degrees")
+
+    @property
+    def active(self) -> bool:
+        return any(v > 0.0 for v in self.model_dump().values())
+
+    def latency_ticks(self, ctrl_hz: int) -> int:
+        return int(round(self.latency_s * ctrl_hz))
+
+
 class RealismConfig(_Frozen):
     rotors: RotorConfig = RotorConfig()
     imu: ImuConfig = ImuConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     airframe: AirframeRandomConfig = AirframeRandomConfig()
+    camera: CameraEffectsConfig = CameraEffectsConfig()
 
 
 DEG = math.pi / 180.0
@@ -132,6 +164,10 @@ PROFILES: dict[str, RealismConfig] = {
                                   att_bias_sigma_rad=1.0 * DEG, delay_s=0.0125),
         # Airframe: assumed spreads for a Crazyflie-class build (battery and payload, a deck, prop wear).
         airframe=AirframeRandomConfig(mass_pct=10.0, inertia_pct=15.0, arm_pct=3.0, drag_pct=30.0, thrust_pct=10.0),
+        # Camera: assumed for a small CMOS module with auto-exposure over a wireless/USB link: a frame one tick
+        # (42 ms at 24 Hz) late, ±20 % gain, ±10 % contrast, σ 3 of 255 noise, a light blur, ±1° mounting.
+        camera=CameraEffectsConfig(latency_s=1 / 24, gain_pct=20.0, contrast_pct=10.0, noise_sigma=3.0, blur=0.2,
+                                   mount_pitch_sigma_deg=1.0, mount_yaw_sigma_deg=1.0),
     ),
 }
 
@@ -287,3 +323,84 @@ class AirframeDraw:
         ts = self.thrust_scale
         lever = ts * self.arm_scale
         return thrust_n * ts, torque_b * np.stack([lever, lever, ts], axis=1)
+
+
+def photometric(rgb: np.ndarray, gain: np.ndarray | float, contrast: np.ndarray | float, noise_sigma: float,
+                rng: np.random.Generator | None) -> np.ndarray:
+    """Frames (..., H, W, 3) uint8 through a gain and a contrast (per frame: arrays of the leading shape) and
+    Gaussian noise of σ ``noise_sigma``: ``gain · (128 + contrast · (x − 128)) + noise``, rounded, clipped."""
+    lead = np.shape(rgb)[:-3]
+    g = np.reshape(np.asarray(gain, np.float32), lead + (1, 1, 1))
+    c = np.reshape(np.asarray(contrast, np.float32), lead + (1, 1, 1))
+    x = g * (np.float32(128.0) + c * (rgb.astype(np.float32) - np.float32(128.0)))
+    if noise_sigma > 0.0:
+        x += rng.normal(0.0, noise_sigma, np.shape(rgb)).astype(np.float32)
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
+def camera_turn(pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Rotation (3, 3) of a camera frame (x right, y down, z forward) by a mounting error: tilt about x, then pan
+    about y; ``r_wc @ camera_turn(...)`` is the actual camera's world-from-camera rotation."""
+    cp, sp, cy, sy = math.cos(pitch_rad), math.sin(pitch_rad), math.cos(yaw_rad), math.sin(yaw_rad)
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cp, -sp], [0.0, sp, cp]])
+    ry = np.array([[cy, 0.0, sy], [0.0, 1.0, 0.0], [-sy, 0.0, cy]])
+    return rx @ ry
+
+
+class CameraEffects:
+    """Per-episode camera errors of ``n`` envs (see the module doc); per-frame noise from each env's own stream,
+    seeded at its reset (so the task's draws do not depend on how many frames are rendered)."""
+
+    def __init__(self, cfg: CameraEffectsConfig, n: int) -> None:
+        self.cfg = cfg
+        self.gain = np.ones(n)
+        self.contrast = np.ones(n)
+        self.mount_rad = np.zeros((n, 2))  # pitch (tilt), yaw (pan)
+        self.rngs = [np.random.default_rng(0) for _ in range(n)]
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        c, idx = self.cfg, np.atleast_1d(idx)
+        m = idx.size
+        u = rng.uniform(-1.0, 1.0, (m, 2)) * np.array([c.gain_pct, c.contrast_pct]) / 100.0
+        mount = rng.normal(0.0, 1.0, (m, 2)) * np.radians([c.mount_pitch_sigma_deg, c.mount_yaw_sigma_deg])
+        seeds = rng.integers(0, 2**63 - 1, m)
+        self.gain[idx], self.contrast[idx], self.mount_rad[idx] = 1.0 + u[:, 0], 1.0 + u[:, 1], mount
+        for i, s in zip(idx.tolist(), seeds.tolist()):
+            self.rngs[i] = np.random.default_rng(s)
+
+    def turn(self, i: int) -> np.ndarray | None:
+        """Env ``i``'s mounting error as a camera-frame rotation (None without one)."""
+        if not (self.cfg.mount_pitch_sigma_deg or self.cfg.mount_yaw_sigma_deg):
+            return None
+        return camera_turn(*self.mount_rad[i].tolist())
+
+    def apply(self, rgb: np.ndarray, i: int) -> np.ndarray:
+        """Env ``i``'s frame (H, W, 3) with its gain, contrast and a new draw of the noise."""
+        c = self.cfg
+        if not (c.gain_pct or c.contrast_pct or c.noise_sigma):
+            return rgb
+        return photometric(rgb, self.gain[i], self.contrast[i], c.noise_sigma, self.rngs[i])
+
+
+class FrameStream:
+    """One camera's stream: rendered frames blended with the one before (``blur``) and delivered ``latency_ticks``
+    pushes late (at an episode's start, the first frame until there is an older one)."""
+
+    def __init__(self, latency_ticks: int, blur: float) -> None:
+        self.blur = blur
+        self._queue: deque[np.ndarray] = deque(maxlen=latency_ticks + 1)
+        self._prev: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._queue.clear()
+        self._prev = None
+
+    def push(self, rgb: np.ndarray) -> np.ndarray:
+        """The frame rendered now in; the one to deliver now out."""
+        frame = rgb
+        if self.blur > 0.0 and self._prev is not None:
+            b = np.float32(self.blur)
+            frame = np.rint((1 - b) * rgb.astype(np.float32) + b * self._prev.astype(np.float32)).astype(np.uint8)
+        self._prev = rgb
+        self._queue.append(frame)
+        return self._queue[0]

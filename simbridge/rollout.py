@@ -73,7 +73,7 @@ def run_episode(sim: GateDodgeSim, policy: Policy, rng: np.random.Generator,
     tracks: dict[tuple[int, float], list[np.ndarray]] = {}  # keyed by projectile: (slot, launch time)
     finished: list[np.ndarray] = []
     avoided = 0
-    render = getattr(sim, "render_frame", None)
+    render = getattr(sim, "camera_frame", None)  # the PyBullet world's camera, as a policy gets it
     steps = in_view = 0
     while True:
         steps += 1

@@ -34,7 +34,7 @@ from skydodge.simbridge.course import course_bounds, crossing, frame_distance, g
 from skydodge.simbridge.dynamics import NumpyPhysics, Physics
 from skydodge.simbridge.flight_controller import RateController
 from skydodge.simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
-from skydodge.simbridge.realism import AirframeDraw, DelayLine, Estimator, Imu, Rotors
+from skydodge.simbridge.realism import AirframeDraw, CameraEffects, DelayLine, Estimator, Imu, Rotors
 from skydodge.simbridge.rewards import RewardConfig, reward_terms
 from skydodge.skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skydodge.skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
@@ -150,6 +150,8 @@ class GateDodgeSim:
             self.est_vel_m_s = np.zeros((n, 3))
             self.est_quat_xyzw = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
         self._sub = 0  # physics steps since the last control step
+        # Camera errors per episode, drawn in both engines (one random stream); the PyBullet world renders with them.
+        self.camera_fx = CameraEffects(real.camera, n) if real.camera.active else None
         self.fc = (RateController(world.rate_control, world.airframe, n, world.physics_hz) if world.action == "ctbr"
                    else None)
 
@@ -210,6 +212,8 @@ class GateDodgeSim:
         if self.physics.frame is not None:
             self.physics.frame.reset(idx, rng)
         self.physics.set_state(idx, pos, quat, vel, np.zeros((m, 3)))
+        if self.camera_fx is not None:
+            self.camera_fx.reset(idx, rng)
         if self.estimator is not None:  # as if at the start state all along; its first sample now
             self.estimator.reset(idx, rng)
             self._est_line.reset(idx, np.concatenate([vel, quat], axis=1))

@@ -19,8 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from skydodge.simbridge.airframe import Airframe
 from skydodge.simbridge.camera import CLASS_NAMES, camera_pose_world, sphere_box
-from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.config import CameraConfig, WorldConfig
 from skydodge.simbridge.dynamics import held_by_ground
+from skydodge.simbridge.realism import FrameStream
 from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.sim import GateDodgeSim
 from skydodge.skywire.frames import quat_to_matrix
@@ -81,6 +82,7 @@ class PyBulletPhysics:
         self.landed_z_m: float | None = None
         self.rotors = None  # simbridge.realism.Rotors, set by GateDodgeSim for a world with rotor dynamics
         self.frame = None  # simbridge.realism.AirframeDraw, set by GateDodgeSim for a world with drawn airframes
+        self.camera_turn: np.ndarray | None = None  # the camera's mounting error (realism.camera), per episode
 
     def _make_gate(self) -> int:
         """A square frame of four boxes; a static multibody, placed later by :meth:`place_gates`."""
@@ -182,11 +184,16 @@ class PyBulletPhysics:
         thrust_n, torque_b = self.frame.scale_wrench(np.reshape(thrust_n, 1), torque_b[None])
         return thrust_n[0], torque_b[0]
 
+    def camera_pose(self, cam: CameraConfig) -> tuple[np.ndarray, np.ndarray]:
+        """The camera's centre (3,) and world-from-camera rotation (3, 3), with the mounting error if any."""
+        eye, r_wc = camera_pose_world(self.pos_m[0], self.quat_xyzw[0], cam)
+        return (eye, r_wc) if self.camera_turn is None else (eye, r_wc @ self.camera_turn)
+
     def render(self, cfg_world: WorldConfig, segmentation: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
         """RGB frame (H, W, 3) uint8 from the drone's forward camera; with ``segmentation``, also the
         (H, W) body id seen at each pixel (-1: background)."""
         pb, cam = self._pb, cfg_world.camera
-        eye, r_wc = camera_pose_world(self.pos_m[0], self.quat_xyzw[0], cam)
+        eye, r_wc = self.camera_pose(cam)
         target = eye + r_wc[:, 2]
         up = -r_wc[:, 1]
         view = pb.computeViewMatrix(eye.tolist(), target.tolist(), up.tolist(), physicsClientId=self.client)
@@ -213,14 +220,36 @@ class PyBulletWorld(GateDodgeSim):
     def __init__(self, world: WorldConfig, reward: RewardConfig | None = None, gui: bool = False) -> None:
         self.bullet = PyBulletPhysics(world, gui=gui)
         super().__init__(world, 1, reward, physics=self.bullet)
+        cam = world.realism.camera
+        self.stream = FrameStream(cam.latency_ticks(world.ctrl_hz), cam.blur) if self.camera_fx is not None else None
 
     def reset(self, rng: np.random.Generator, idx: np.ndarray | None = None, **kwargs) -> None:  # type: ignore[override]
         super().reset(rng, idx, **kwargs)
         self.bullet.place_gates(self.gate_centres[0], self.gate_yaws[0])
         self.bullet.place_projectiles(self.projectile_positions()[0], self.proj.active[0])
+        if self.camera_fx is not None:  # this episode's camera: its mounting error, an empty stream
+            self.bullet.camera_turn = self.camera_fx.turn(0)
+            self.stream.reset()
 
-    def render_frame(self) -> Frame:
-        """Render the camera and label it from ground truth.
+    def camera_rgb(self) -> np.ndarray:
+        """The frame (H, W, 3) uint8 the onboard camera delivers at this control tick (call once per tick): the
+        render, blurred, ``latency`` ticks late, through the gain, contrast and noise (``realism.camera``)."""
+        rgb = self.bullet.render(self.world)
+        return rgb if self.camera_fx is None else self.camera_fx.apply(self.stream.push(rgb), 0)
+
+    def camera_frame(self) -> Frame:
+        """:meth:`render_frame` as a policy gets it at this control tick (call once per tick): the pixels of
+        :meth:`camera_rgb`; the labels are those of the current render."""
+        if self.camera_fx is None:
+            return self.render_frame()
+        f = self.render_frame(photometric=False)
+        f.rgb = self.camera_fx.apply(self.stream.push(f.rgb), 0)
+        return f
+
+    def render_frame(self, photometric: bool = True) -> Frame:
+        """Render the camera and label it from ground truth (with ``realism.camera``: its mounting error and,
+        unless ``photometric`` is False, its gain, contrast and noise; never late or blurred: see
+        :meth:`camera_frame`).
 
         Gates (current, next, others) get the box of the pixels the renderer's segmentation gives
         them, i.e. of what is visible: a gate cut by the image border or seen edge-on is boxed where
@@ -230,7 +259,7 @@ class PyBulletWorld(GateDodgeSim):
         w = self.world
         self.bullet.place_projectiles(self.projectile_positions()[0], self.proj.active[0])
         rgb, seg = self.bullet.render(w, segmentation=True)
-        eye, r_wc = camera_pose_world(self.physics.pos_m[0], self.physics.quat_xyzw[0], w.camera)
+        eye, r_wc = self.bullet.camera_pose(w.camera)
         boxes, classes = [], []
         gi = int(self.gate_idx[0])
         min_px = w.camera.min_box_px
@@ -246,6 +275,8 @@ class PyBulletWorld(GateDodgeSim):
                 if b is not None:
                     boxes.append(b)
                     classes.append(CLASS_NAMES.index("projectile"))
+        if photometric and self.camera_fx is not None:
+            rgb = self.camera_fx.apply(rgb, 0)
         return Frame(rgb=rgb, boxes=np.asarray(boxes, np.float32).reshape(-1, 4),
                      classes=np.asarray(classes, np.int64), time_s=float(self.t_s[0]))
 
