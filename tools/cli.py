@@ -150,6 +150,23 @@ def _pool_options(f):  # noqa: ANN001, ANN201 - click decorator: --workers, --ra
                              "bit for bit).")(g)
 
 
+def _ray_options(f):  # noqa: ANN001, ANN201 - click decorator: --ray, --task-timeout (the workers: the config's)
+    """Data collection's shares on Ray (the config's ``workers`` shares); the callee gets ``ray``/``task_timeout_s``."""
+    f = click.option("--task-timeout", "task_timeout_s", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Seconds a share may render before its worker is killed and the share retried (once).")(f)
+    return click.option("--ray", "ray_address", default=None, metavar="auto|local|ADDRESS",
+                        help="Render the data's shares on Ray (the cluster extra; docs/cluster.md): the same data "
+                             "as local workers.")(f)
+
+
+def _collect_pool(workers: int, ray_address: str | None, task_timeout_s: float | None):  # noqa: ANN202
+    from skydodge.policies.pool import PoolConfig
+
+    if ray_address is None and task_timeout_s is None:
+        return None
+    return PoolConfig(workers=workers, ray=ray_address, task_timeout_s=task_timeout_s)
+
+
 POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scripted"]
 
 
@@ -490,14 +507,16 @@ def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
               help="VisionConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a VisionConfig field.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_ray_options
 def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | None, overrides: tuple[str, ...],
-                     progress: bool) -> None:
+                     progress: bool, ray_address: str | None, task_timeout_s: float | None) -> None:
     """The whole vision pipeline: frames -> detector -> teacher data -> DDM/students -> DAgger (resumable)."""
     from skydodge.policies.vision import VisionConfig, train_vision
     from skydodge.skywire.config import load_config
 
     cfg = load_config(VisionConfig, config_path, overrides)
-    _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress))
+    _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress,
+                            pool=_collect_pool(cfg.workers, ray_address, task_timeout_s)))
 
 
 @train.command("dagger")
@@ -518,9 +537,11 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a DaggerConfig field, e.g. --set rounds=4 --set lr=5e-4.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_ray_options
 def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple[str, ...], out_dir: str,
                      teacher_path: str | None, detector_path: str | None, config_path: str | None,
-                     overrides: tuple[str, ...], progress: bool) -> None:
+                     overrides: tuple[str, ...], progress: bool, ray_address: str | None,
+                     task_timeout_s: float | None) -> None:
     """More DAgger rounds from a DDM (or a student): it flies, the teacher labels, fine-tune on all data (resumable)."""
     from skydodge.policies.vision import DaggerConfig, dagger
     from skydodge.skywire.config import load_config
@@ -531,7 +552,8 @@ def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple
     cfg = load_config(DaggerConfig, config_path, overrides)
     try:
         report = dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
-                        ddm_path or student_path, list(data), out_dir, progress=progress)
+                        ddm_path or student_path, list(data), out_dir, progress=progress,
+                        pool=_collect_pool(cfg.workers, ray_address, task_timeout_s))
     except ValueError as exc:  # e.g. a model, data and detector of different embeddings
         raise click.UsageError(str(exc)) from None
     _echo_json(report)
@@ -613,7 +635,20 @@ _PIN_HELP = ("Pin the bridge and the companion to separate cores (the companion 
 @click.option("--seed", type=int, default=None, help="Serve this one seeded course (= --seed-base N --layouts 1).")
 @_protocol_options
 @click.option("--host", default="127.0.0.1", show_default=True, help="Listen address (loopback by default).")
-@click.option("--port", default=4560, show_default=True, help="MAVLink TCP port (0: a free one).")
+@click.option("--port", type=int, default=None,
+              help="MAVLink port (0: a free one) [default: TCP 4560; with --fc px4, UDP 14580].")
+@click.option("--fc", type=click.Choice(["px4"]), default=None,
+              help="Serve a flight controller instead of PX4's simulator protocol: px4 is a PX4-like autopilot "
+                   "over MAVLink/UDP in real time (offboard API on --port, sending to --offboard-port; a ground "
+                   "station on --gcs-port), the world with action ctbr and a ground start (docs/flight-controller.md).")
+@click.option("--offboard-port", default=14540, show_default=True, help="--fc px4: where the offboard-API link "
+              "sends (MAVSDK: udpin://0.0.0.0:14540).")
+@click.option("--gcs-port", default=14550, show_default=True, help="--fc px4: where the ground-station link sends "
+              "(0: no ground-station link).")
+@click.option("--gcs-local-port", default=18570, show_default=True, help="--fc px4: the ground-station link's own "
+              "UDP port (0: a free one).")
+@click.option("--duration", "duration_s", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="--fc px4: stop after this many simulated seconds [default: run until SIGINT/SIGTERM].")
 @click.option("--camera/--no-camera", default=False, show_default=True, help="Serve the camera stream.")
 @click.option("--camera-port", default=5600, show_default=True, help="Camera stream TCP port (0: a free one).")
 @click.option("--jpeg-quality", type=click.IntRange(1, 100), default=None, help="JPEG camera frames (default raw).")
@@ -642,18 +677,31 @@ _PIN_HELP = ("Pin the bridge and the companion to separate cores (the companion 
               help="Write the protocol's progress here (JSON) after every episode.")
 @click.option("--json", "as_json", is_flag=True, help="Print the results as one JSON object.")
 @_world_options
-def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int, host: str, port: int,
+@click.pass_context
+def sitl_cmd(ctx: click.Context, seed: int | None, projectiles: bool, layouts: int, seconds: float, seed_base: int,
+             host: str, port: int | None, fc: str | None, offboard_port: int, gcs_port: int, gcs_local_port: int,
+             duration_s: float | None,
              camera: bool, camera_port: int, jpeg_quality: int | None, realtime: bool, companion_timeout: float,
              spin_s: float, connect_timeout: float, start: str | None, freewheel: bool | None, reconnect: bool,
              cpus: tuple[int, ...] | None, signing_key: str | None,
              record: str | None, results_json: str | None, ready_file: str | None, progress_file: str | None,
              as_json: bool,
              config_path: str | None, overrides: tuple[str, ...]) -> None:
-    """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion."""
+    """Lockstep SITL bridge: serve seeded courses over MAVLink 2 (PX4 simulator protocol) to a companion.
+
+    With --fc px4: a PX4-like autopilot endpoint (offboard API over UDP) for MAVSDK, MAVROS or a ground station."""
     from skydodge.simbridge.bridge import BridgeConfig, serve
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import build_config, load_config
 
+    if fc == "px4":
+        _sitl_px4(ctx, seed=seed, projectiles=projectiles, host=host, port=14580 if port is None else port,
+                  offboard_port=offboard_port, gcs_port=gcs_port, gcs_local_port=gcs_local_port,
+                  duration_s=duration_s, camera=camera, camera_port=camera_port, jpeg_quality=jpeg_quality,
+                  start=start, results_json=results_json, ready_file=ready_file, as_json=as_json,
+                  config_path=config_path, overrides=overrides)
+        return
+    port = 4560 if port is None else port
     if seed is not None:
         seed_base, layouts = seed, 1
     world = load_config(WorldConfig, config_path, overrides + ((f"start={start}",) if start else ()))
@@ -687,6 +735,64 @@ def sitl_cmd(seed: int | None, projectiles: bool, layouts: int, seconds: float, 
         click.echo(f"wire              {len(res['episodes'])} episodes, {st['sim_s']:.1f} sim s in "
                    f"{st['wall_s']:.1f} s ({st['realtime_factor']:.1f}x real time)"
                    + (f"; error: {res['error']}" if res["error"] else ""))
+    sys.exit(code)
+
+
+_NOT_PX4 = ("layouts", "seconds", "seed_base", "realtime", "companion_timeout", "spin_s", "connect_timeout",
+            "freewheel", "reconnect", "cpus", "signing_key", "record", "progress_file")
+
+
+def _sitl_px4(ctx: click.Context, *, seed: int | None, projectiles: bool, host: str, port: int, offboard_port: int,
+              gcs_port: int, gcs_local_port: int, duration_s: float | None, camera: bool, camera_port: int,
+              jpeg_quality: int | None, start: str | None, results_json: str | None, ready_file: str | None,
+              as_json: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """``sitl --fc px4``: the autopilot endpoint (skydodge.simbridge.px4_endpoint), until stopped."""
+    import signal
+    import threading
+
+    from skydodge.simbridge.autopilot import AutopilotConfig
+    from skydodge.simbridge.config import WorldConfig
+    from skydodge.simbridge.px4_endpoint import serve_autopilot
+    from skydodge.skywire.config import build_config, load_config
+
+    given = [p.opts[0] for p in ctx.command.params if p.name in _NOT_PX4
+             and ctx.get_parameter_source(p.name) == click.core.ParameterSource.COMMANDLINE]
+    if given:
+        raise click.UsageError(f"{', '.join(given)} do(es) not apply to --fc px4 (a real-time autopilot endpoint)")
+    if start == "air":
+        raise click.UsageError("--fc px4 boots landed and disarmed: --start air does not apply")
+    world = load_config(WorldConfig, config_path, ("action=ctbr", "start=ground") + tuple(overrides))
+    cfg = build_config(AutopilotConfig, {
+        "host": host, "port": port, "offboard_port": offboard_port, "gcs_port": gcs_port,
+        "gcs_local_port": gcs_local_port, "seed": seed or 0, "projectiles": projectiles, "camera": camera,
+        "camera_port": camera_port, "camera_jpeg_quality": jpeg_quality, "duration_s": duration_s})
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    def listening(ports: dict) -> None:
+        if not as_json:
+            gcs = f", ground station udp:{ports['host']}:{ports['gcs_local_port']} -> :{ports['gcs_port']}" \
+                if ports["gcs_port"] else ""
+            cam = f", camera stream on {ports['host']}:{ports['camera_port']}" if camera else ""
+            click.echo(f"PX4-like autopilot: offboard API udp:{ports['host']}:{ports['port']} -> "
+                       f"{cfg.offboard_host}:{ports['offboard_port']}{gcs}{cam}; landed, disarmed, Hold "
+                       f"(Ctrl-C stops)", err=True)
+
+    try:
+        code, res = serve_autopilot(world, cfg, results_json=results_json, ready_file=ready_file, on_ready=listening,
+                                    stop=stop)
+    except (OSError, ValueError) as exc:  # a port in use, a world it cannot fly
+        raise click.UsageError(str(exc)) from None
+    if as_json:
+        _echo_json(res)
+    else:
+        st, ap = res["stats"], res["autopilot"]
+        click.echo(f"autopilot         {st['sim_s']:.1f} sim s in {st['wall_s']:.1f} s ({st['realtime_factor']:.2f}x "
+                   f"real time, {st['overruns']} overruns); mode {res['mode']}, "
+                   f"{'armed' if res['armed'] else 'disarmed'}, {ap['setpoints']} setpoints, "
+                   f"{sum(ap['setpoints_rejected'].values())} rejected, "
+                   f"{len(ap['mode_changes'])} mode changes")
     sys.exit(code)
 
 
