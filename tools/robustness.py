@@ -3,7 +3,8 @@
 Every point is the evaluation protocol (``policies.evaluate``) in the world of a base profile with one
 factor moved. The factors are written in the ``real`` profile's units, so ×1 is that profile's value
 whatever the base: ``latency_ms`` (the rotor command delay), ``noise_scale`` (all IMU errors),
-``motor_tau_scale`` (the rotor lag) and ``spread_scale`` (the per-rotor coefficient spread).
+``motor_tau_scale`` (the rotor lag), ``spread_scale`` (the per-rotor coefficient spread), ``mass_offset_pct``
+(the actual mass against the nominal one the software believes) and ``camera_latency_ms`` (whole control ticks).
 Points run on a pool (:mod:`skydodge.policies.pool`: ``workers`` local processes or Ray), each a (policy,
 factor, value) task; results are gathered in task order, so they do not depend on where they ran.
 """
@@ -23,6 +24,8 @@ FACTORS: dict[str, tuple[float, ...]] = {
     "noise_scale": (0.0, 1.0, 2.0, 4.0),
     "motor_tau_scale": (0.0, 0.5, 1.0, 2.0, 3.0),
     "spread_scale": (0.0, 1.0, 2.0, 4.0),
+    "mass_offset_pct": (-20.0, 0.0, 20.0, 40.0),
+    "camera_latency_ms": (0.0, 42.0, 83.0, 167.0),
 }
 
 
@@ -36,6 +39,10 @@ def factor_overrides(name: str, value: float) -> list[str]:
         return [f"realism.rotors.coeff_spread={REAL.rotors.coeff_spread * value}"]
     if name == "noise_scale":
         return [f"realism.imu.{k}={v * value}" for k, v in REAL.imu.model_dump().items()]
+    if name == "mass_offset_pct":  # the actual airframe only: the software keeps the nominal mass
+        return [f"realism.airframe.mass_offset={value / 100.0}"]
+    if name == "camera_latency_ms":  # whole control ticks (24 Hz: 42 ms a tick)
+        return [f"realism.camera.latency_s={value / 1000.0}"]
     raise ValueError(f"unknown factor {name!r}; choose from {', '.join(FACTORS)}")
 
 

@@ -14,6 +14,8 @@ def test_factors_set_the_real_profiles_fields():
     assert factor_overrides("latency_ms", 20.0) == ["realism.rotors.delay_s=0.02"]
     assert factor_overrides("motor_tau_scale", 2.0) == ["realism.rotors.tau_s=0.06"]
     assert all(o.endswith("=0.0") for o in factor_overrides("noise_scale", 0.0))
+    assert factor_overrides("mass_offset_pct", -20.0) == ["realism.airframe.mass_offset=-0.2"]
+    assert factor_overrides("camera_latency_ms", 83.0) == ["realism.camera.latency_s=0.083"]
 
 
 def test_bench_robustness_sweeps_and_plots_alike_on_one_or_two_workers(tmp_path):
