@@ -16,6 +16,7 @@ import time
 import pytest
 from click.testing import CliRunner
 from skydodge.skywire import mavlink as mv
+from skydodge.skywire.camera_stream import FrameReader
 from skydodge.tools.cli import main
 
 pytestmark = pytest.mark.multiprocess
@@ -198,7 +199,7 @@ def test_pymavlink_ground_station_and_bad_input(tmp_path):
     bad setpoints are rejected and reported, never flown."""
     api_port, gcs_port = _free_udp_port(), _free_udp_port()
     gcs, api = Gcs(gcs_port), Gcs(api_port)  # api: a client on the offboard-API port, as MAVSDK would be
-    proc, _ = _start(tmp_path, api_port, gcs_port)
+    proc, ports = _start(tmp_path, api_port, gcs_port, "--camera", "--camera-port", "0")
     d = mv.dialect()
     try:
         hb = gcs.wait("HEARTBEAT")
@@ -243,6 +244,14 @@ def test_pymavlink_ground_station_and_bad_input(tmp_path):
         got = api.drain()
         assert "ATTITUDE" not in got and "ATTITUDE_QUATERNION" in got  # that stream stopped, on that link only
         assert gcs.wait("ATTITUDE", 2.0)
+        with socket.create_connection(("127.0.0.1", ports["camera_port"]), timeout=5.0) as cam:  # the camera
+            cam.setblocking(False)
+            reader, frames, deadline = FrameReader(cam), [], time.monotonic() + 10.0
+            while len(frames) < 3 and time.monotonic() < deadline:
+                frames += reader.poll()
+                time.sleep(0.02)
+        assert len(frames) >= 3 and frames[0][1].shape == (120, 160, 3) and frames[0][1].std() > 0
+        assert frames[1][0].time_usec > frames[0][0].time_usec
     finally:
         gcs.close()
         api.close()
