@@ -393,16 +393,24 @@ _UNPACKED: dict[str, str] = {}  # per process: content hash -> the folder it was
 WEIGHT_SUFFIXES = (".onnx", ".pt", ".json")
 
 
-def pack_folder(path: str | os.PathLike, suffixes: tuple[str, ...] = WEIGHT_SUFFIXES) -> dict[str, Any]:
-    """The files of ``path`` (not its subfolders) with these suffixes, as one picklable object with a hash."""
+def pack_files(named: dict[str, str | os.PathLike]) -> dict[str, Any]:
+    """Files by the names they get on the other side (``{"teacher.pt": path}``), as one picklable object with
+    a hash of their contents (:func:`unpacked_folder` writes them out)."""
     import hashlib
     from pathlib import Path
 
-    files = {p.name: p.read_bytes() for p in sorted(Path(path).iterdir()) if p.is_file() and p.suffix in suffixes}
+    files = {name: Path(path).read_bytes() for name, path in sorted(named.items())}
     digest = hashlib.sha256()
     for name, data in files.items():
         digest.update(name.encode() + b"\0" + hashlib.sha256(data).digest())
-    return {"sha256": digest.hexdigest(), "files": files, "source": str(path)}
+    return {"sha256": digest.hexdigest(), "files": files}
+
+
+def pack_folder(path: str | os.PathLike, suffixes: tuple[str, ...] = WEIGHT_SUFFIXES) -> dict[str, Any]:
+    """The files of ``path`` (not its subfolders) with these suffixes, packed (:func:`pack_files`)."""
+    from pathlib import Path
+
+    return pack_files({p.name: p for p in Path(path).iterdir() if p.is_file() and p.suffix in suffixes})
 
 
 def unpacked_folder(packed: dict[str, Any]) -> str:

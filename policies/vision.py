@@ -26,7 +26,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from skydodge.policies.datasets import collect_detector_frames, collect_policy_data, concat_frames, frames_path
 from skydodge.policies.detector_train import V1_DESIGN, DetectorTrainConfig, train_detector
-from skydodge.policies.pool import die_with_parent  # noqa: F401 - re-exported (tests, callers)
+from skydodge.policies.pool import PoolConfig, die_with_parent  # noqa: F401 - die_with_parent: re-exported
 from skydodge.policies.students import (
     StudentTrainConfig,
     TorchVisionFlyer,
@@ -86,32 +86,57 @@ def _collect_worker(world_json: dict, teacher_path: str, detector_path: str, ddm
                                seed=seed, flyer=flyer, beta=beta, progress=progress, store_frames=store_frames)
 
 
+def _collect_share(task: tuple, shared: dict | None = None) -> tuple[dict, bytes, bytes | None]:
+    """One share of a policy dataset, in a pool's worker: its info and the bytes of its part files (so the
+    share may be rendered on another machine; ``shared``: the checkpoints shipped to it, by file name)."""
+    import tempfile
+
+    world_json, teacher_path, detector_path, ddm_path, n_steps, seed, beta, progress, store_frames = task
+    if shared is not None:  # on Ray: the checkpoints came through the object store, written out once here
+        from skydodge.policies.pool import unpacked_folder
+
+        folder = Path(unpacked_folder(shared))
+        teacher_path, detector_path = str(folder / "teacher.pt"), str(folder / "detector.pt")
+        ddm_path = None if ddm_path is None else str(folder / "flyer.pt")
+    with tempfile.TemporaryDirectory(prefix="skydodge-share-") as tmp:
+        part = Path(tmp) / "part.npz"
+        info = _collect_worker(world_json, teacher_path, detector_path, ddm_path, n_steps, str(part), seed, beta,
+                               progress, store_frames)
+        return info, part.read_bytes(), frames_path(part).read_bytes() if store_frames else None
+
+
 def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path, detector_path: Path, n_steps: int,
                      out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
-                     progress: bool = True, store_frames: bool = False) -> dict:
-    """Render a policy dataset with ``workers`` processes (one seed each); merge into ``out_path``
+                     progress: bool = True, store_frames: bool = False, pool: PoolConfig | None = None) -> dict:
+    """Render a policy dataset in ``workers`` shares (share i seeded ``seed * 1000 + i``); merge into ``out_path``
     (and, with ``store_frames``, the camera frames into :func:`skydodge.policies.datasets.frames_path`).
 
+    The shares run on ``pool`` (:mod:`skydodge.policies.pool`; default: ``workers`` local processes), so the
+    data depends on ``workers`` only, not on where the shares ran (local processes or Ray: the same arrays).
+    On Ray the checkpoints go through the object store and each share's data comes back as bytes.
     Rendering is single-threaded in PyBullet, so N processes give close to N× on N cores.
     """
-    import multiprocessing as mp
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-
+    from skydodge.policies.pool import pack_files, run_tasks
     from skydodge.policies.students import load_policy_data
 
     n = min(workers, n_steps)
     shares = [n_steps // n + (i < n_steps % n) for i in range(n)]
     parts = [out_path.with_name(f"{out_path.stem}.part{i}.npz") for i in range(n)]
-    args = [(world.model_dump(mode="json"), str(teacher_path), str(detector_path),
-             None if ddm_path is None else str(ddm_path), shares[i], str(parts[i]), seed * 1000 + i, beta,
-             progress and i == 0, store_frames) for i in range(n)]
-    if n == 1:
-        infos = [_collect_worker(*args[0])]
-    else:
-        with ProcessPoolExecutor(n, mp_context=mp.get_context("spawn"), initializer=die_with_parent,
-                                 initargs=(os.getpid(),)) as pool:
-            infos = list(pool.map(_collect_worker, *zip(*args)))
+    tasks = [(world.model_dump(mode="json"), str(teacher_path), str(detector_path),
+              None if ddm_path is None else str(ddm_path), shares[i], seed * 1000 + i, beta,
+              progress and i == 0 and not (pool and pool.ray), store_frames) for i in range(n)]
+    pool = pool or PoolConfig(workers=n)
+    shared = None
+    if pool.ray:
+        named = {"teacher.pt": teacher_path, "detector.pt": detector_path}
+        shared = pack_files(named | ({"flyer.pt": ddm_path} if ddm_path is not None else {}))
+    results = run_tasks(_collect_share, tasks, pool, shared=shared, desc="shares", progress=progress and bool(pool.ray))
+    infos = []
+    for part, (info, data, frames) in zip(parts, results):
+        part.write_bytes(data)
+        if frames is not None:
+            frames_path(part).write_bytes(frames)
+        infos.append(info)
     np.savez_compressed(out_path, **load_policy_data(parts))
     if store_frames:  # in the order load_policy_data concatenates the parts
         concat_frames([frames_path(p) for p in parts], frames_path(out_path))
@@ -137,7 +162,7 @@ def _step(path: Path, what: str) -> bool:
 
 
 def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Path,
-                 progress: bool = True) -> dict[str, Any]:
+                 progress: bool = True, pool: PoolConfig | None = None) -> dict[str, Any]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     (out / "vision_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
@@ -158,7 +183,7 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
     data = [out / "policy_round0.npz"]
     if _step(data[0], "policy data round 0 (teacher flies)"):
         collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.round0_steps, data[0], seed=cfg.seed + 100,
-                         progress=progress, store_frames=cfg.store_frames)
+                         progress=progress, store_frames=cfg.store_frames, pool=pool)
 
     def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
         arch = "tcn" if kind == "student-tcn" else "transformer"
@@ -174,7 +199,7 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
             beta = cfg.dagger_beta[min(r - 1, len(cfg.dagger_beta) - 1)]
             collect_parallel(cfg.world, cfg.workers, teacher_path, det_path, cfg.dagger_steps, d,
                              seed=cfg.seed + 100 + r, ddm_path=ddm_path, beta=beta, progress=progress,
-                             store_frames=cfg.store_frames)
+                             store_frames=cfg.store_frames, pool=pool)
         data.append(d)
         nxt = out / f"ddm_round{r}.pt"
         if _step(nxt, f"DDM round {r}"):
@@ -214,7 +239,8 @@ class DaggerConfig(BaseModel):
 
 
 def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Path, ddm_path: str | Path,
-           data: list[str | Path], out_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+           data: list[str | Path], out_dir: str | Path, progress: bool = True,
+           pool: PoolConfig | None = None) -> dict[str, Any]:
     """Rounds ``1..cfg.rounds`` into ``out_dir`` (``policy_r.npz``, ``ddm_r.pt``; resumable); ``ddm.pt`` = the last.
 
     Each round the current DDMP flies ``cfg.steps`` steps, the teacher labels them, and the DDM is
@@ -246,7 +272,8 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
         d = out / f"policy_{r}.npz"
         if _step(d, f"DAgger round {r} data (DDMP flies)"):
             collect_parallel(cfg.world, cfg.workers, teacher_path, Path(detector_path), cfg.steps, d, seed=cfg.seed + r,
-                             ddm_path=current, beta=cfg.beta, progress=progress, store_frames=cfg.store_frames)
+                             ddm_path=current, beta=cfg.beta, progress=progress, store_frames=cfg.store_frames,
+                             pool=pool)
         all_data.append(d)
         gates = json.loads(d.with_suffix(".json").read_text())["gates_mean"]
         if not cfg.epochs:

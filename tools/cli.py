@@ -150,6 +150,23 @@ def _pool_options(f):  # noqa: ANN001, ANN201 - click decorator: --workers, --ra
                              "bit for bit).")(g)
 
 
+def _ray_options(f):  # noqa: ANN001, ANN201 - click decorator: --ray, --task-timeout (the workers: the config's)
+    """Data collection's shares on Ray (the config's ``workers`` shares); the callee gets ``ray``/``task_timeout_s``."""
+    f = click.option("--task-timeout", "task_timeout_s", type=click.FloatRange(min=0, min_open=True), default=None,
+                     help="Seconds a share may render before its worker is killed and the share retried (once).")(f)
+    return click.option("--ray", "ray_address", default=None, metavar="auto|local|ADDRESS",
+                        help="Render the data's shares on Ray (the cluster extra; docs/cluster.md): the same data "
+                             "as local workers.")(f)
+
+
+def _collect_pool(workers: int, ray_address: str | None, task_timeout_s: float | None):  # noqa: ANN202
+    from skydodge.policies.pool import PoolConfig
+
+    if ray_address is None and task_timeout_s is None:
+        return None
+    return PoolConfig(workers=workers, ray=ray_address, task_timeout_s=task_timeout_s)
+
+
 POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scripted"]
 
 
@@ -490,14 +507,16 @@ def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
               help="VisionConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a VisionConfig field.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_ray_options
 def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | None, overrides: tuple[str, ...],
-                     progress: bool) -> None:
+                     progress: bool, ray_address: str | None, task_timeout_s: float | None) -> None:
     """The whole vision pipeline: frames -> detector -> teacher data -> DDM/students -> DAgger (resumable)."""
     from skydodge.policies.vision import VisionConfig, train_vision
     from skydodge.skywire.config import load_config
 
     cfg = load_config(VisionConfig, config_path, overrides)
-    _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress))
+    _echo_json(train_vision(cfg, teacher_path or _zoo_file("teacher.pt"), out_dir, progress=progress,
+                            pool=_collect_pool(cfg.workers, ray_address, task_timeout_s)))
 
 
 @train.command("dagger")
@@ -518,9 +537,11 @@ def train_vision_cmd(out_dir: str, teacher_path: str | None, config_path: str | 
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE",
               help="Override a DaggerConfig field, e.g. --set rounds=4 --set lr=5e-4.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_ray_options
 def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple[str, ...], out_dir: str,
                      teacher_path: str | None, detector_path: str | None, config_path: str | None,
-                     overrides: tuple[str, ...], progress: bool) -> None:
+                     overrides: tuple[str, ...], progress: bool, ray_address: str | None,
+                     task_timeout_s: float | None) -> None:
     """More DAgger rounds from a DDM (or a student): it flies, the teacher labels, fine-tune on all data (resumable)."""
     from skydodge.policies.vision import DaggerConfig, dagger
     from skydodge.skywire.config import load_config
@@ -531,7 +552,8 @@ def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple
     cfg = load_config(DaggerConfig, config_path, overrides)
     try:
         report = dagger(cfg, teacher_path or _zoo_file("teacher.pt"), detector_path or _zoo_file("detector.pt"),
-                        ddm_path or student_path, list(data), out_dir, progress=progress)
+                        ddm_path or student_path, list(data), out_dir, progress=progress,
+                        pool=_collect_pool(cfg.workers, ray_address, task_timeout_s))
     except ValueError as exc:  # e.g. a model, data and detector of different embeddings
         raise click.UsageError(str(exc)) from None
     _echo_json(report)

@@ -59,3 +59,11 @@ def test_eval_on_ray_with_a_dying_worker_loses_no_layout(monkeypatch):
 def test_the_tasks_own_error_comes_back_as_itself():
     with pytest.raises(ValueError, match="math domain error"):
         run_tasks(math.sqrt, [1.0, -1.0], PoolConfig(ray="auto"))
+
+
+def test_policy_data_shares_on_ray_are_the_in_process_data(tmp_path, teacher_zoo):
+    from tests.policies.test_collect_pool import _collect, _same, make_detector
+
+    detector = make_detector(tmp_path / "detector.pt")
+    _same(_collect(tmp_path, "ray", teacher_zoo, detector, PoolConfig(ray="auto")),
+          _collect(tmp_path, "serial", teacher_zoo, detector, PoolConfig()))
