@@ -8,8 +8,8 @@ physics step. The rate loop and mixer under it are :mod:`skydodge.simbridge.flig
 
 What it models, after PX4 (Commander, the failsafe state machine, ``mc_pos_control``/``mc_att_control``):
 
-- **Modes** are PX4's custom modes (``px4_custom_mode.h``): HEARTBEAT's ``custom_mode`` carries the
-  main mode in bits 16-23 and the sub mode in bits 24-31. It boots in Hold (AUTO.LOITER, PX4's
+- **Modes** are PX4's custom modes (:mod:`skydodge.skywire.px4`: main mode in bits 16-23 of
+  ``custom_mode``, sub mode in bits 24-31). It boots in Hold (AUTO.LOITER, PX4's
   ``COM_FLTMODE_BOOT`` default). Hold, Land (AUTO.LAND) and Offboard fly; Manual, Altitude, Position,
   Acro and Stabilized need sticks, and this vehicle has no RC or joystick, so switching to them is
   rejected (``MAV_RESULT_TEMPORARILY_REJECTED``, as PX4 rejects a mode that cannot run); Takeoff,
@@ -46,60 +46,41 @@ from pydantic import BaseModel, ConfigDict, Field
 from skydodge.simbridge.airframe import Airframe
 from skydodge.simbridge.flight_controller import Mixer, RateControlConfig
 from skydodge.skywire.frames import GRAVITY_M_S2
+from skydodge.skywire.px4 import (
+    ARM_FORCE_MAGIC,
+    HOLD,
+    LAND,
+    MAIN_AUTO,
+    MAIN_MODES,
+    MAIN_OFFBOARD,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    OFFBOARD,
+    RATES_AND_THRUST_MASK,
+    SUB_LAND,
+    SUB_LOITER,
+    USED_MASK_BITS,
+    custom_mode,
+    mode_name,
+)
 
 log = logging.getLogger(__name__)
 
-# PX4's custom main modes and AUTO sub modes (px4_custom_mode.h).
-MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD", 7: "STABILIZED"}
-AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND"}
-MAIN_AUTO, MAIN_OFFBOARD = 4, 6
-SUB_LOITER, SUB_LAND = 3, 6
 NEEDS_STICKS = {1, 2, 3, 5, 7}  # manual, altitude, position, acro, stabilized
-
-# The modes this vehicle flies, as (main, sub).
-HOLD = (MAIN_AUTO, SUB_LOITER)
-LAND = (MAIN_AUTO, SUB_LAND)
-OFFBOARD = (MAIN_OFFBOARD, 0)
 
 # MAVLink values used here (common.xml), written out so this module needs no generated dialect.
 MAV_RESULT_ACCEPTED, MAV_RESULT_TEMPORARILY_REJECTED, MAV_RESULT_DENIED = 0, 1, 2
 MAV_RESULT_UNSUPPORTED, MAV_RESULT_FAILED = 3, 4
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_AUTO_GUIDED_STABILIZE = 4 | 8 | 16  # PX4 sets these in Hold, Land and Offboard
 MAV_LANDED_STATE_ON_GROUND, MAV_LANDED_STATE_IN_AIR, MAV_LANDED_STATE_LANDING = 1, 2, 4
 SEVERITY_CRITICAL, SEVERITY_WARNING, SEVERITY_NOTICE, SEVERITY_INFO = 2, 4, 5, 6
 
-# SET_ATTITUDE_TARGET type_mask bits (ATTITUDE_TARGET_TYPEMASK).
-BODY_ROLL_RATE_IGNORE, BODY_PITCH_RATE_IGNORE, BODY_YAW_RATE_IGNORE = 1, 2, 4
-THRUST_BODY_SET, THROTTLE_IGNORE, ATTITUDE_IGNORE = 32, 64, 128
-RATES_AND_THRUST_MASK = ATTITUDE_IGNORE  # the one setpoint type taken: rates + thrust, attitude ignored
-USED_MASK_BITS = (BODY_ROLL_RATE_IGNORE | BODY_PITCH_RATE_IGNORE | BODY_YAW_RATE_IGNORE | THRUST_BODY_SET
-                  | THROTTLE_IGNORE | ATTITUDE_IGNORE)  # bits 3 and 4 are unassigned
-
-FORCE_MAGIC = 21196  # PX4: MAV_CMD_COMPONENT_ARM_DISARM param2 that forces (dis)arming
 STREAM_RATE_MIN_HZ = 2.0  # PX4: setpoints must stream at 2 Hz or more to enter Offboard
 GROUND_SLOP_M = 0.01  # within this of the resting height, and slow, counts as landed
 LANDED_SPEED_M_S = 0.25
 
 OBL_ACTIONS = {0: "Position (no RC: Hold)", 1: "Altitude (no RC: Hold)", 2: "Stabilized (no RC: Hold)",
                3: "Return (not modelled: Land)", 4: "Land", 5: "Hold", 6: "Terminate", 7: "Disarm"}
-
-
-def custom_mode(main: int, sub: int = 0) -> int:
-    """HEARTBEAT / SET_MODE ``custom_mode`` of a PX4 main and sub mode."""
-    return (main & 0xFF) << 16 | (sub & 0xFF) << 24
-
-
-def decode_custom_mode(value: int) -> tuple[int, int]:
-    """(main, sub) of a PX4 ``custom_mode``."""
-    return (int(value) >> 16) & 0xFF, (int(value) >> 24) & 0xFF
-
-
-def mode_name(mode: tuple[int, int]) -> str:
-    main, sub = mode
-    name = MAIN_MODES.get(main, f"main {main}")
-    return f"{name}.{AUTO_SUB_MODES.get(sub, sub)}" if main == MAIN_AUTO else name
 
 
 class AutopilotConfig(BaseModel):
@@ -281,7 +262,7 @@ class Px4Model:
     def arm_disarm(self, param1: float, param2: float, t_s: float) -> int:
         """MAV_CMD_COMPONENT_ARM_DISARM as PX4's Commander answers it."""
         action = int(round(param1)) if math.isfinite(param1) else -1
-        forced = math.isfinite(param2) and int(round(param2)) == FORCE_MAGIC
+        forced = math.isfinite(param2) and int(round(param2)) == ARM_FORCE_MAGIC
         if action == 1:
             if self.armed:
                 return MAV_RESULT_ACCEPTED

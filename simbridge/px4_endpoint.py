@@ -59,8 +59,6 @@ from skydodge.simbridge.autopilot import (
     AutopilotConfig,
     Px4Model,
     VehicleState,
-    decode_custom_mode,
-    mode_name,
 )
 from skydodge.simbridge.bridge import EARTH_RADIUS_M, sensor_sample
 from skydodge.simbridge.config import WorldConfig
@@ -69,6 +67,7 @@ from skydodge.simbridge.sim import CRASH_CAUSES
 from skydodge.skywire import mavlink as mv
 from skydodge.skywire.camera_stream import encode_frame
 from skydodge.skywire.frames import quat_to_matrix
+from skydodge.skywire.px4 import decode_custom_mode, mode_name
 
 log = logging.getLogger(__name__)
 

@@ -811,16 +811,42 @@ def _sitl_px4(ctx: click.Context, *, seed: int | None, projectiles: bool, host: 
 @click.option("--config", "config_path", type=click.Path(exists=True, dir_okay=False), default=None,
               help="CompanionConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a CompanionConfig field.")
+@click.option("--fc", type=click.Choice(["px4"]), default=None,
+              help="Fly a flight controller instead of the simulator protocol: px4 streams collective thrust + body "
+                   "rates (SET_ATTITUDE_TARGET) in Offboard mode to a PX4 or `skydodge sitl --fc px4` "
+                   "[--connect default: udpin:0.0.0.0:14540; --set takes OffboardConfig fields; policy: hover].")
 def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | None, zoo: str | None,
                   camera: str | None, failsafe: str | None, cpus: tuple[int, ...] | None, signing_key: str | None,
                   tlog: str | None, stats_json: str | None, as_json: bool, config_path: str | None,
-                  overrides: tuple[str, ...]) -> None:
-    """Onboard companion: decode the link, run the policy at the control rate, command the rotors."""
+                  overrides: tuple[str, ...], fc: str | None) -> None:
+    """Onboard companion: decode the link, run the policy at the control rate, command the rotors.
+
+    With --fc px4: a companion of a real flight controller, flying CTBR setpoints in Offboard mode."""
     from skydodge.companion.app import run_companion
     from skydodge.companion.config import CompanionConfig
     from skydodge.skywire.config import build_config, read_mapping
 
     data = read_mapping(config_path) if config_path else {}
+    if fc == "px4":
+        from skydodge.companion.offboard import OffboardConfig, run_offboard
+        from skydodge.skywire.config import apply_overrides
+
+        unused = [n for n, v in (("--runtime", runtime), ("--zoo", zoo), ("--camera", camera), ("--failsafe", failsafe),
+                                 ("--cpus", cpus), ("--signing-key", signing_key), ("--tlog", tlog)) if v is not None]
+        if unused:
+            raise click.UsageError(f"{', '.join(unused)} do(es) not apply to --fc px4")
+        if policy_name not in (None, "hover"):
+            raise click.UsageError(f"--fc px4 flies CTBR policies; none is trained yet, only the scripted 'hover' "
+                                   f"(got --policy {policy_name})")
+        given = {"connect": connect, "stats_json": stats_json}
+        data.update({k: v for k, v in given.items() if v is not None})
+        code, stats = run_offboard(build_config(OffboardConfig, apply_overrides(data, overrides)))
+        if as_json:
+            _echo_json(stats)
+        else:
+            click.echo(f"companion --fc px4: {stats['exit_reason']} ({stats['setpoints_sent']} setpoints, "
+                       f"{stats['flight_s']:.1f} s of flight, up to {stats['max_height_m']:.2f} m)", err=True)
+        sys.exit(code)
     given = {"connect": connect, "policy": policy_name, "runtime": runtime, "zoo": zoo, "camera": camera,
              "failsafe": failsafe, "cpus": cpus, "signing_key": signing_key, "tlog": tlog, "stats_json": stats_json}
     data.update({k: v for k, v in given.items() if v is not None})

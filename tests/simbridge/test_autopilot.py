@@ -17,10 +17,9 @@ from skydodge.simbridge.autopilot import (
     AutopilotConfig,
     Px4Model,
     VehicleState,
-    custom_mode,
-    decode_custom_mode,
 )
 from skydodge.simbridge.config import WorldConfig
+from skydodge.skywire.px4 import custom_mode, decode_custom_mode
 
 RATES_THRUST = 0x80  # SET_ATTITUDE_TARGET: attitude ignored, body rates + thrust used
 CUSTOM = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
