@@ -55,19 +55,23 @@ def teacher_act(teacher: TeacherPolicy, obs: np.ndarray) -> tuple[np.ndarray, np
 
 class _BatchedFrames:
     """Frames of the batched renderer (:mod:`skydodge.simbridge.render`): scenes recorded while flying,
-    rendered and labelled together when the shard is written."""
+    rendered and labelled together when the shard is written.
+
+    With ``realism.camera``, each frame gets what :meth:`~skydodge.simbridge.world.PyBulletWorld.render_frame`
+    gives a PyBullet one: the episode's mounting error on the camera's pose (so on the image and the labels
+    alike) and its gain, contrast and noise, taken when the scene is recorded (never late or blurred)."""
 
     def __init__(self, world: WorldConfig) -> None:
         self.world = world
         self.rows: list[tuple] = []
 
     def record(self, sim) -> None:  # noqa: ANN001 - a PyBulletWorld
-        from skydodge.simbridge.camera import camera_pose_world
-
-        eye, r_wc = camera_pose_world(sim.physics.pos_m[0], sim.physics.quat_xyzw[0], self.world.camera)
+        eye, r_wc = sim.bullet.camera_pose(self.world.camera)  # with the episode's mounting error, if any
+        cam = self.world.camera
+        fx = None if sim.camera_fx is None else sim.camera_fx.later(0, (cam.height_px, cam.width_px, 3))
         self.rows.append((eye, r_wc, sim.gate_centres[0].copy(), sim.gate_yaws[0].copy(),
                           sim.projectile_positions()[0].copy(), sim.proj.active[0].copy(), int(sim.gate_idx[0]),
-                          sim.phase))
+                          sim.phase, fx))
 
     def render(self) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
         from skydodge.simbridge.render import Scenes, frame_labels, render_batch, seg_ids
@@ -79,10 +83,10 @@ class _BatchedFrames:
         out = render_batch(scenes, self.world)
         gate_ids, ball_ids = seg_ids(scenes.gate_yaws.shape[1], scenes.balls.shape[1])
         frames = []
-        for i, (gi, phase) in enumerate(zip(cols[6], cols[7])):
+        for i, (gi, phase, fx) in enumerate(zip(cols[6], cols[7], cols[8])):
             b, c = frame_labels(out.seg[i], gate_ids, gi, phase, scenes.balls[i], scenes.balls_active[i], ball_ids,
                                 scenes.eye[i], scenes.r_wc[i], self.world)
-            frames.append((out.rgb[i], b, c))
+            frames.append((out.rgb[i] if fx is None else fx(out.rgb[i]), b, c))
         self.rows = []
         return frames
 

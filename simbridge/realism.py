@@ -15,7 +15,8 @@ One implementation of each effect, used by both engines:
   rate loop) keeps the nominal airframe.
 - :class:`CameraEffects` draws per episode a gain, a contrast and a mounting error (a small rotation of the
   camera, applied to its pose when rendering) and applies :func:`photometric` (gain, contrast, Gaussian noise,
-  rounded back to uint8) to frames; :class:`FrameStream` is one camera's stream: each rendered frame
+  rounded back to uint8) to frames (:meth:`CameraEffects.later`: to a frame rendered later, with the same draws);
+  :class:`FrameStream` is one camera's stream: each rendered frame
   blended with the one before (``blur``), delivered ``latency`` ticks late.
 - :class:`Estimator` is what a flight controller's estimator hands a companion: the world velocity and
   the attitude of ``delay_s`` ago (whole physics steps, through a :class:`DelayLine`), the velocity
@@ -28,8 +29,11 @@ number is drawn); ``real`` holds the values of ``docs/world.md``, each with its 
 
 from __future__ import annotations
 
+import copy
+import functools
 import math
 from collections import deque
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -380,6 +384,20 @@ class CameraEffects:
         if not (c.gain_pct or c.contrast_pct or c.noise_sigma):
             return rgb
         return photometric(rgb, self.gain[i], self.contrast[i], c.noise_sigma, self.rngs[i])
+
+    def later(self, i: int, shape: tuple[int, ...]) -> Callable[[np.ndarray], np.ndarray] | None:
+        """Env ``i``'s :meth:`apply` for a frame of ``shape`` (H, W, 3) rendered later (the batched renderer
+        renders a shard's frames together): this frame's gain, contrast and noise draw are taken now, and env
+        ``i``'s noise stream moves on as :meth:`apply` moves it, so the frames after get the same draws in
+        either renderer. None without photometric effects."""
+        c = self.cfg
+        if not (c.gain_pct or c.contrast_pct or c.noise_sigma):
+            return None
+        rng = copy.deepcopy(self.rngs[i])
+        if c.noise_sigma > 0.0:
+            self.rngs[i].normal(0.0, c.noise_sigma, shape)  # the draw apply makes, for the stream's next frame
+        return functools.partial(photometric, gain=float(self.gain[i]), contrast=float(self.contrast[i]),
+                                 noise_sigma=c.noise_sigma, rng=rng)
 
 
 class FrameStream:

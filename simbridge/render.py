@@ -5,6 +5,8 @@ background. :func:`render_batch` rasterizes ``N`` camera views of such scenes at
 RGB, a segmentation mask and (with :func:`frame_labels`) the detector's ground-truth boxes, as
 :meth:`skydodge.simbridge.world.PyBulletWorld.render_frame` makes them from TinyRenderer. PyBullet stays
 the reference renderer (the companion, ``eval``, the SITL bridge); this one is for data collection.
+It draws the ideal camera of the pose it is given: the datasets that use it add ``realism.camera``'s mounting
+error to that pose and its photometric effects to the frames (:class:`skydodge.simbridge.realism.CameraEffects`).
 
 What it reproduces of TinyRenderer (Bullet 3.2's ``TinyRenderer.cpp``, ``our_gl.cpp``):
 
