@@ -559,6 +559,27 @@ def train_dagger_cmd(ddm_path: str | None, student_path: str | None, data: tuple
     _echo_json(report)
 
 
+@main.command("sweep")
+@click.argument("file", type=click.Path(exists=True, dir_okay=False))
+@click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True,
+              help="Folder for sweep.json and Tune's trial folders.")
+@click.option("--ray", "ray_address", default="auto", show_default=True, metavar="auto|local|ADDRESS",
+              help="Where the trials run (docs/cluster.md): auto (a running cluster, else a local one), local, "
+                   "or a cluster's address.")
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a SweepConfig field.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
+def sweep_cmd(file: str, out_dir: str, ray_address: str, overrides: tuple[str, ...], as_json: bool) -> None:
+    """A grid or random search over the teacher's training settings on Ray Tune, each trial scored by eval."""
+    from skydodge.skywire.config import load_config
+    from skydodge.tools.sweep import SweepConfig, format_sweep, run_sweep
+
+    res = run_sweep(load_config(SweepConfig, file, overrides), out_dir, ray_address)
+    if as_json:
+        click.echo(json.dumps(res, default=str))
+    else:
+        click.echo(format_sweep(res))
+
+
 @main.group()
 def bench() -> None:
     """Benchmarks (each prints one JSON object with --json)."""
