@@ -1050,7 +1050,9 @@ def _factor(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) 
               help="The profile every point starts from; the factors move one at a time.")
 @click.option("--factor", "factors", multiple=True, callback=_factor, metavar="NAME=V1,V2,…",
               help="Sweep only these factors at these values (latency_ms, noise_scale, motor_tau_scale, "
-                   "spread_scale; scales are ×the real profile's value) [default: the issue's grid of all].")
+                   "spread_scale, mass_offset_pct, camera_latency_ms; scales are ×the real profile's value; "
+                   "noise_scale scales the IMU's noise, bias and bias walk and the state estimate's velocity and "
+                   "attitude noise and bias, not its delay or the camera) [default: the issue's grid of all].")
 @click.option("--layouts", default=4, show_default=True, help="Layouts per point.")
 @click.option("--seconds", default=30.0, show_default=True, help="Simulated seconds per layout.")
 @click.option("--seed-base", default=1000, show_default=True, help="First layout seed (not the results table's).")
@@ -1061,7 +1063,8 @@ def _factor(ctx: click.Context, param: click.Parameter, value: tuple[str, ...]) 
 def bench_robustness_cmd(policies: tuple[str, ...], runtime: str, zoo: str | None, around: str,
                          factors: dict[str, tuple[float, ...]], layouts: int, seconds: float, seed_base: int,
                          projectiles: bool, pool, plot_path: str | None, as_json: bool) -> None:  # noqa: ANN001
-    """Gates passed as one factor at a time moves around a profile (latency, noise, motor lag, spread)."""
+    """Gates passed as one factor at a time moves around a profile (latency, noise, motor lag, spread, mass,
+    camera latency)."""
     from skydodge.tools.robustness import plot, sweep
 
     try:

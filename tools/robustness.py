@@ -2,9 +2,11 @@
 
 Every point is the evaluation protocol (``policies.evaluate``) in the world of a base profile with one
 factor moved. The factors are written in the ``real`` profile's units, so ×1 is that profile's value
-whatever the base: ``latency_ms`` (the rotor command delay), ``noise_scale`` (all IMU errors),
-``motor_tau_scale`` (the rotor lag), ``spread_scale`` (the per-rotor coefficient spread), ``mass_offset_pct``
-(the actual mass against the nominal one the software believes) and ``camera_latency_ms`` (whole control ticks).
+whatever the base: ``latency_ms`` (the rotor command delay), ``noise_scale`` (:data:`NOISE_FIELDS`: every
+IMU error, noise densities, biases and bias walks, and the state estimate's velocity and attitude noise and
+bias; not its delay, nor the camera's pixel noise), ``motor_tau_scale`` (the rotor lag), ``spread_scale``
+(the per-rotor coefficient spread), ``mass_offset_pct`` (the actual mass against the nominal one the
+software believes) and ``camera_latency_ms`` (whole control ticks).
 Points run on a pool (:mod:`skydodge.policies.pool`: ``workers`` local processes or Ray), each a (policy,
 factor, value) task; results are gathered in task order, so they do not depend on where they ran.
 """
@@ -27,6 +29,11 @@ FACTORS: dict[str, tuple[float, ...]] = {
     "mass_offset_pct": (-20.0, 0.0, 20.0, 40.0),
     "camera_latency_ms": (0.0, 42.0, 83.0, 167.0),
 }
+# What noise_scale multiplies: the real profile's sensor noise and bias, of the IMU and of the state estimate.
+NOISE_FIELDS: dict[str, tuple[str, ...]] = {
+    "imu": tuple(REAL.imu.model_dump()),
+    "estimator": ("vel_noise_m_s", "vel_bias_sigma_m_s", "att_noise_rad", "att_bias_sigma_rad"),
+}
 
 
 def factor_overrides(name: str, value: float) -> list[str]:
@@ -38,7 +45,8 @@ def factor_overrides(name: str, value: float) -> list[str]:
     if name == "spread_scale":
         return [f"realism.rotors.coeff_spread={REAL.rotors.coeff_spread * value}"]
     if name == "noise_scale":
-        return [f"realism.imu.{k}={v * value}" for k, v in REAL.imu.model_dump().items()]
+        return [f"realism.{part}.{k}={getattr(getattr(REAL, part), k) * value}"
+                for part, keys in NOISE_FIELDS.items() for k in keys]
     if name == "mass_offset_pct":  # the actual airframe only: the software keeps the nominal mass
         return [f"realism.airframe.mass_offset={value / 100.0}"]
     if name == "camera_latency_ms":  # whole control ticks (24 Hz: 42 ms a tick)
