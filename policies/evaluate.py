@@ -22,6 +22,7 @@ from skydodge.simbridge.protocol import (  # noqa: F401 - the protocol's names, 
     format_table,
     layout_course,
     outcome,
+    profile_fields,
     protocol_result,
     summarize,
 )
@@ -37,7 +38,7 @@ def evaluate(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str 
              progress: bool = False) -> dict[str, Any]:
     """Fly ``policy`` through the protocol on the PyBullet engine; returns the metrics dict."""
     runs = fly_layouts(policy, world, cfg, plot_dir, progress)
-    return protocol_result(runs, cfg, world.course.n_gates) | {"profile": world.profile}
+    return protocol_result(runs, cfg, world.course.n_gates) | profile_fields(world)
 
 
 def fly_layouts(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str | Path | None = None,

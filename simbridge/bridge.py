@@ -67,7 +67,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, field_validator
 from skydodge.simbridge.config import WorldConfig
-from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol
+from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol, profile_fields
 from skydodge.simbridge.realism import DelayLine, Estimator, Imu
 from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.rollout import EpisodeResult
@@ -873,8 +873,8 @@ class SitlBridge:
                          | {"layout": lay, "seed": self.cfg.seed_base + lay}
                          for ep, lay in zip(self.episodes, self.layout_of_episode)],
             "layouts": self.cfg.layouts, "seconds_per_layout": self.cfg.seconds, "seed_base": self.cfg.seed_base,
-            "projectiles": self.cfg.projectiles, "n_gates": self.world.course.n_gates, "profile": self.world.profile,
-            "error": self.error,
+            "projectiles": self.cfg.projectiles, "n_gates": self.world.course.n_gates,
+            "error": self.error, **profile_fields(self.world),
             "stats": asdict(st) | {"realtime_factor": round(st.realtime_factor, 3), "spin_s": self.cfg.spin_s,
                                    "cpus": list(self.cpus) if self.cpus else None},
         }

@@ -24,6 +24,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.course import generate_courses
+from skydodge.simbridge.realism import profile_overrides
 from skydodge.simbridge.rollout import EpisodeResult
 from skydodge.simbridge.sim import CRASH_CAUSES
 
@@ -121,6 +122,18 @@ def protocol_result(runs: list[LayoutRun], cfg: ProtocolConfig, n_gates: int) ->
     return result
 
 
+def profile_fields(world: WorldConfig) -> dict[str, Any]:
+    """What a result names of its world: ``profile`` and ``realism_overrides``, the realism values set off that
+    profile's (dotted field -> value; empty for the profile as it is)."""
+    return {"profile": world.profile, "realism_overrides": profile_overrides(world.profile, world.realism)}
+
+
+def _world_line(result: dict[str, Any]) -> str:
+    over = result.get("realism_overrides") or {}
+    return result.get("profile", "ideal") + ("" if not over else " with " + ", ".join(
+        f"realism.{k}={v:g}" for k, v in over.items()))
+
+
 def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{100 * v:.1f} %"
 
@@ -131,7 +144,7 @@ def format_table(result: dict[str, Any], name: str = "") -> str:
     lines = [
         f"policy            {name}",
         f"projectiles       {'on' if result.get('projectiles') else 'off'}",
-        f"world profile     {result.get('profile', 'ideal')}",
+        f"world profile     {_world_line(result)}",
         f"layouts x seconds {result.get('layouts')} x {result.get('seconds_per_layout')} "
         "(episodes flown back to back on each layout)",
         f"episodes          {result['episodes']}",

@@ -176,6 +176,14 @@ PROFILES: dict[str, RealismConfig] = {
 }
 
 
+def profile_overrides(name: str, realism: RealismConfig) -> dict[str, float]:
+    """The values of ``realism`` that differ from profile ``name``'s, by dotted field (``"rotors.tau_s"``): what
+    ``--set realism.…`` moved (empty for the profile as it is)."""
+    base = PROFILES[name].model_dump()
+    return {f"{part}.{k}": v for part, values in realism.model_dump().items() for k, v in values.items()
+            if base[part][k] != v}
+
+
 def profile_values(name: str) -> dict:
     """The plain values of a profile (for a config's base before its own overrides)."""
     if name not in PROFILES:

@@ -96,7 +96,8 @@ def main(verbose: int) -> None:
 
 
 _PROFILE_HELP = ("ideal: no sensor or actuator errors (the task's world); real: rotor lag, delay and spread, "
-                 "IMU noise and bias (docs/world.md); --set realism.… overrides its values [default: ideal].")
+                 "IMU noise and bias, a late and noisy state estimate, drawn airframes, camera effects "
+                 "(docs/world.md); --set realism.… overrides its values (results name them) [default: ideal].")
 
 
 def _world_options(f):  # noqa: ANN001, ANN201 - click decorator

@@ -89,7 +89,8 @@ def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
     runs = [LayoutRun(i, seed, course=(np.zeros((0, 3)), np.zeros(0))) for i, seed in enumerate(cfg.seeds())]
     for ep, raw in zip(episodes_from_bridge(res), res["episodes"]):
         runs[raw["layout"]].episodes.append(ep)
-    return protocol_result(runs, cfg, res["n_gates"]) | {"profile": res.get("profile", "ideal")}
+    return protocol_result(runs, cfg, res["n_gates"]) | {"profile": res.get("profile", "ideal"),
+                                                         "realism_overrides": res.get("realism_overrides", {})}
 
 
 @dataclass(frozen=True)

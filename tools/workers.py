@@ -58,7 +58,7 @@ def evaluate_in_workers(policy_name: str, runtime: str, zoo: str | None, world: 
                         progress: bool = False, pool: PoolConfig | None = None) -> dict[str, Any]:
     """:func:`skydodge.policies.evaluate.evaluate`'s result, the layouts flown by a pool (``workers`` local
     processes unless ``pool`` says otherwise), with ``pool``: the backend, retries and failures."""
-    from skydodge.policies.evaluate import protocol_result
+    from skydodge.policies.evaluate import profile_fields, protocol_result
 
     pool = pool or PoolConfig(workers=workers)
     world_data = world.model_dump(mode="json")
@@ -69,4 +69,4 @@ def evaluate_in_workers(policy_name: str, runtime: str, zoo: str | None, world: 
                      report=report)
     for i, run in enumerate(runs):  # in seed order, whichever worker flew it
         run.index = i
-    return protocol_result(runs, cfg, world.course.n_gates) | {"profile": world.profile, "pool": report.as_dict()}
+    return protocol_result(runs, cfg, world.course.n_gates) | profile_fields(world) | {"pool": report.as_dict()}

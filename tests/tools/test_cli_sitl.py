@@ -71,6 +71,7 @@ def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
     for key in ("gates_passed_mean", "time_to_gate_mean_s", "projectiles_encountered_mean", "per_layout", "wire"):
         assert key in data
     assert data["projectiles"] is False and data["per_layout"][0]["seed"] == 4
+    assert data["profile"] == "ideal" and data["realism_overrides"] == {}
     assert data["wire"]["bridge"]["cpus"] is None and data["wire"]["companion"]["cpus"] is None  # not pinned
     res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2", "--pin",
                                     "--json"])
@@ -79,8 +80,10 @@ def test_fly_json_and_table_then_replay(tmp_path, teacher_zoo):
     wire = json.loads(res.output)["wire"]
     assert wire["bridge"]["cpus"] == (list(split[0]) if split else None)
     assert wire["companion"]["cpus"] == (list(split[1]) if split else None)
-    res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2"])
+    res = CliRunner().invoke(main, ["fly", "--zoo", str(teacher_zoo), "--layouts", "1", "--seconds", "0.2",
+                                    "--profile", "real", "--set", "realism.rotors.tau_s=0.01"])
     assert res.exit_code == 0 and "gates passed" in res.output and "over MAVLink" in res.output
+    assert "world profile     real with realism.rotors.tau_s=0.01" in res.output
     res = CliRunner().invoke(main, ["replay", str(tlog), "--policy", "teacher", "--zoo", str(teacher_zoo), "--json"])
     assert res.exit_code == 0, res.output
     rep = json.loads(res.output)

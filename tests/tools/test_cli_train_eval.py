@@ -49,6 +49,23 @@ def test_eval_scripted_json():
     assert data["episodes"] >= 2 and data["gates_passed_mean"] >= 4.0
 
 
+def test_eval_json_and_table_name_the_profile_and_what_set_moved_off_it():
+    base = ["eval", "--policy", "scripted", "--layouts", "1", "--seconds", "0.2", "--no-projectiles"]
+    for args, profile, over in ((["--profile", "real"], "real", {}), ([], "ideal", {}),
+                                (["--set", "realism.rotors.tau_s=0.01"], "ideal", {"rotors.tau_s": 0.01}),
+                                (["--profile", "real", "--set", "realism.camera.noise_sigma=0"], "real",
+                                 {"camera.noise_sigma": 0.0})):
+        res = CliRunner().invoke(main, [*base, *args, "--json"])
+        assert res.exit_code == 0, res.output
+        data = json.loads(res.output)
+        assert (data["profile"], data["realism_overrides"]) == (profile, over), args
+        if not over:
+            continue
+        table = CliRunner().invoke(main, [*base, *args])
+        line = next(ln for ln in table.output.splitlines() if ln.startswith("world profile"))
+        assert line.split(None, 2)[2] == profile + "".join(f" with realism.{k}={v:g}" for k, v in over.items())
+
+
 def test_eval_plot_dir(tmp_path):
     res = CliRunner().invoke(main, ["eval", "--policy", "scripted", "--layouts", "1", "--seconds", "1",
                                     "--plot", str(tmp_path)])
