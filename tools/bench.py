@@ -258,19 +258,41 @@ def bench_render(n: int = 200, seed: int = 0, repeats: int = 5, threads: int = 1
             "load_avg_1min": round(os.getloadavg()[0], 2) if hasattr(os, "getloadavg") else None}
 
 
-def bench_eval(policy: str = "teacher", layouts: int = 4, seconds: float = 30.0, seed_base: int = 1000,
-               runtime: str = "onnx", zoo: str | None = None) -> dict:
-    """Episodes/s of ``eval`` serially and with 2 local workers, on the same layouts in one run.
+def _noop_task(task: object) -> None:
+    """A task that does nothing with its arguments: what the pool alone costs per task (bench eval)."""
+    return None
 
-    Each side is timed end to end as a user waits for it (the workers' start-up included); the
-    results of both must be equal (``same_results``).
+
+# Cluster shapes bench eval projects its throughput onto: (nodes, cores per node).
+CLUSTERS = ((1, 2), (1, 16), (4, 16), (16, 64))
+
+
+def bench_eval(policy: str = "teacher", layouts: int = 4, seconds: float = 30.0, seed_base: int = 1000,
+               runtime: str = "onnx", zoo: str | None = None, ray: bool = True, noop_tasks: int = 200) -> dict:
+    """Episodes/s of ``eval`` serially, with 2 local workers and (``ray``) on a local Ray with 2 CPUs, on the
+    same layouts in one run; Ray's cost per task and a projection onto clusters.
+
+    Serial and ``--workers 2`` are timed end to end as a user waits for them (the workers' start-up
+    included); ``workers_2_start_s`` is that start-up alone (2 workers spawned, a no-op task each, timed
+    apart) and ``workers_2_warm_speedup`` the speedup without it. Ray: the local instance is started first
+    (``ray_start_s``, what ``--ray local`` adds; a cluster started with ``ray start`` has paid it), then the
+    layouts are timed as on a running cluster (its worker processes' start-up included). Ray's cost per task
+    (``ray_task_overhead_s``): ``noop_tasks`` no-op tasks with the layouts' own arguments on the warm workers,
+    wall time × 2 CPUs / tasks, as a fraction of one serial episode's time and of one task's (a layout).
+    ``projection``: episodes/s on K nodes × C cores, each core flying a layout in this machine's time per
+    layout plus the per-task cost, capped by the driver's measured dispatch rate (``ray_driver_tasks_per_s``,
+    a floor: 2 workers may not have saturated it). Every side's results must equal the serial run's.
     """
     import os
 
     from skydodge.policies.evaluate import EvalConfig, evaluate
+    from skydodge.policies.pool import PoolConfig, ray_init, run_tasks
     from skydodge.simbridge.config import WorldConfig
     from skydodge.tools.policies import build_policy
     from skydodge.tools.workers import evaluate_in_workers
+
+    def without_pool(res: dict) -> dict:
+        return {k: v for k, v in res.items() if k != "pool"}
 
     world, cfg = WorldConfig(), EvalConfig(layouts=layouts, seconds=seconds, seed_base=seed_base)
     t0 = time.perf_counter()
@@ -279,11 +301,55 @@ def bench_eval(policy: str = "teacher", layouts: int = 4, seconds: float = 30.0,
     t0 = time.perf_counter()
     parallel = evaluate_in_workers(policy, runtime, zoo, world, cfg, 2)
     parallel_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    run_tasks(_noop_task, [None, None], PoolConfig(workers=2))
+    start_s = time.perf_counter() - t0
     eps = serial["episodes"]
-    same = serial == {k: v for k, v in parallel.items() if k != "pool"}
-    return {"policy": policy, "runtime": runtime, "layouts": layouts, "seconds_per_layout": seconds,
-            "episodes": eps, "serial_episodes_per_s": round(eps / serial_s, 3),
-            "workers_2_episodes_per_s": round(eps / parallel_s, 3),
-            "speedup_workers_2": round(serial_s / parallel_s, 3),
-            "serial_s": round(serial_s, 2), "workers_2_s": round(parallel_s, 2), "same_results": same,
-            "cpu_cores": os.cpu_count(), "load_avg_1min": round(os.getloadavg()[0], 2)}
+    episode_s, layout_s = serial_s / eps, serial_s / layouts
+    out = {"policy": policy, "runtime": runtime, "layouts": layouts, "seconds_per_layout": seconds,
+           "episodes": eps, "serial_episodes_per_s": round(eps / serial_s, 3),
+           "workers_2_episodes_per_s": round(eps / parallel_s, 3),
+           "speedup_workers_2": round(serial_s / parallel_s, 3),
+           "workers_2_start_s": round(start_s, 2),
+           "workers_2_warm_speedup": round(serial_s / max(1e-9, parallel_s - start_s), 3),
+           "serial_s": round(serial_s, 2), "workers_2_s": round(parallel_s, 2),
+           "same_results": serial == without_pool(parallel)}
+    if ray:
+        try:
+            import ray as ray_module
+        except ModuleNotFoundError:
+            ray_module = None
+            out["ray"] = "not installed (pip install 'skydodge[cluster]')"
+        if ray_module is not None:
+            t0 = time.perf_counter()
+            started = ray_init("local", num_cpus=2)
+            ray_start_s = time.perf_counter() - t0
+            try:
+                on_ray_pool = PoolConfig(ray="auto")
+                t0 = time.perf_counter()
+                on_ray = evaluate_in_workers(policy, runtime, zoo, world, cfg, pool=on_ray_pool)
+                ray_s = time.perf_counter() - t0
+                cpus = int(ray_module.cluster_resources().get("CPU", 2))
+                args = [("noop", runtime, zoo, world.model_dump(mode="json"),
+                         cfg.model_copy(update={"layouts": 1, "seed_base": s}).model_dump()) for s in cfg.seeds()]
+                noop = [args[i % len(args)] for i in range(noop_tasks)]
+                t0 = time.perf_counter()
+                run_tasks(_noop_task, noop, on_ray_pool)
+                noop_s = time.perf_counter() - t0
+            finally:
+                if started:
+                    ray_module.shutdown()
+            overhead_s = noop_s * cpus / noop_tasks
+            driver_rate = noop_tasks / noop_s
+            per_layout = eps / layouts
+            out |= {"ray_episodes_per_s": round(eps / ray_s, 3), "speedup_ray": round(serial_s / ray_s, 3),
+                    "ray_s": round(ray_s, 2), "ray_start_s": round(ray_start_s, 2), "ray_cpus": cpus,
+                    "same_results_ray": serial == without_pool(on_ray),
+                    "ray_task_overhead_s": round(overhead_s, 5),
+                    "ray_overhead_fraction_of_episode": round(overhead_s / episode_s, 4),
+                    "ray_overhead_fraction_of_task": round(overhead_s / layout_s, 4),
+                    "ray_driver_tasks_per_s": round(driver_rate, 1),
+                    "projection": [{"nodes": k, "cores_per_node": c, "episodes_per_s": round(
+                        min(k * c / (layout_s + overhead_s), driver_rate) * per_layout, 1)} for k, c in CLUSTERS]}
+    return out | {"episode_s": round(episode_s, 4), "cpu_cores": os.cpu_count(),
+                  "load_avg_1min": round(os.getloadavg()[0], 2)}

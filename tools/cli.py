@@ -603,13 +603,15 @@ def bench_env_cmd(seconds: float, as_json: bool) -> None:
 @click.option("--seconds", default=30.0, show_default=True, help="Simulated seconds per layout.")
 @click.option("--seed-base", default=1000, show_default=True, help="First layout seed.")
 @click.option("--zoo", type=click.Path(file_okay=False), default=None, help="Weights folder (default: shipped zoo).")
+@click.option("--ray/--no-ray", "with_ray", default=True, show_default=True,
+              help="Also on a local Ray with 2 CPUs (the cluster extra): episodes/s, cost per task, a projection.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 def bench_eval_cmd(policy_name: str, layouts: int, seconds: float, seed_base: int, zoo: str | None,
-                   as_json: bool) -> None:
-    """eval's episodes/s serially and with --workers 2, on the same layouts in one run."""
+                   with_ray: bool, as_json: bool) -> None:
+    """eval's episodes/s serially, with --workers 2 and on a local Ray, on the same layouts in one run."""
     from skydodge.tools.bench import bench_eval
 
-    _echo_result(bench_eval(policy_name, layouts, seconds, seed_base, zoo=zoo), as_json)
+    _echo_result(bench_eval(policy_name, layouts, seconds, seed_base, zoo=zoo, ray=with_ray), as_json)
 
 
 @bench.command("train")

@@ -67,3 +67,17 @@ def test_policy_data_shares_on_ray_are_the_in_process_data(tmp_path, teacher_zoo
     detector = make_detector(tmp_path / "detector.pt")
     _same(_collect(tmp_path, "ray", teacher_zoo, detector, PoolConfig(ray="auto")),
           _collect(tmp_path, "serial", teacher_zoo, detector, PoolConfig()))
+
+
+def test_bench_eval_reports_ray_its_cost_per_task_and_a_projection():
+    r = CliRunner().invoke(main, ["bench", "eval", "--policy", "scripted", "--layouts", "2", "--seconds", "2",
+                                  "--json"])
+    assert r.exit_code == 0, r.output
+    res = _result(r.output)
+    assert res["same_results"] is True and res["same_results_ray"] is True and res["ray_cpus"] == 2
+    assert res["ray_episodes_per_s"] > 0 and 0 < res["ray_task_overhead_s"] < res["episode_s"]
+    assert res["ray_overhead_fraction_of_episode"] == pytest.approx(res["ray_task_overhead_s"] / res["episode_s"],
+                                                                    abs=1e-3)
+    shapes = [(p["nodes"], p["cores_per_node"]) for p in res["projection"]]
+    rates = [p["episodes_per_s"] for p in res["projection"]]
+    assert shapes[0] == (1, 2) and rates == sorted(rates) and rates[-1] > rates[0]

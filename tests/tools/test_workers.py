@@ -56,8 +56,9 @@ def test_plots_need_one_worker(tmp_path):
 
 def test_bench_eval_reports_both_rates_and_equal_results():
     r = CliRunner().invoke(main, ["bench", "eval", "--policy", "scripted", "--layouts", "2", "--seconds", "2",
-                                  "--json"])
+                                  "--no-ray", "--json"])
     assert r.exit_code == 0, r.output
     res = _result(r.output)
     assert res["same_results"] is True and res["episodes"] >= 2
     assert res["serial_episodes_per_s"] > 0 and res["workers_2_episodes_per_s"] > 0 and res["speedup_workers_2"] > 0
+    assert 0 < res["workers_2_start_s"] < res["workers_2_s"] and "ray_episodes_per_s" not in res
