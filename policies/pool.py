@@ -174,6 +174,7 @@ def _local_worker(conn, parent_pid: int, fn: Callable, shared: Any) -> None:  # 
     die_with_parent(parent_pid)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle: it stops the workers
     one_thread()
+    conn.send(None)  # ready: a task's clock starts when a ready worker is handed it
     while True:
         msg = conn.recv()
         if msg is None:
@@ -204,6 +205,7 @@ class _Worker:
         child.close()
         self.task: int | None = None
         self.started = 0.0
+        self.ready = False
 
     def stop(self, kill: bool = False) -> None:
         if kill:
@@ -230,20 +232,42 @@ def _run_local(fn: Callable, tasks: list, cfg: PoolConfig, shared: Any, rep: Poo
     attempts = [0] * len(tasks)
     pending = deque(range(len(tasks)))
     workers = [_Worker(ctx, fn, shared) for _ in range(rep.workers)]
-    n_done = 0
+    n_done = start_failures = 0
     try:
         while n_done < len(tasks):
-            for w in workers:
-                if w.task is None and pending:
-                    w.task = pending.popleft()
-                    w.started = time.monotonic()
-                    w.conn.send((w.task, attempts[w.task], tasks[w.task], fault))
-            busy = [w for w in workers if w.task is not None]
-            timeout = None
-            if cfg.task_timeout_s is not None:
-                timeout = max(0.0, min(w.started + cfg.task_timeout_s for w in busy) - time.monotonic())
-            ready = set(connection.wait([w.conn for w in busy] + [w.proc.sentinel for w in busy], timeout))
             for i, w in enumerate(workers):
+                if w.ready and w.task is None and pending:
+                    index = pending.popleft()
+                    try:
+                        w.conn.send((index, attempts[index], tasks[index], fault))
+                    except OSError:  # the idle worker died: a fresh one, the task not started (no attempt)
+                        pending.appendleft(index)
+                        w.stop(kill=True)
+                        workers[i] = _Worker(ctx, fn, shared)
+                        continue
+                    w.task, w.started = index, time.monotonic()
+            busy = [w for w in workers if w.task is not None]
+            starting = [w for w in workers if not w.ready]
+            timeout = None
+            if cfg.task_timeout_s is not None and busy:
+                timeout = max(0.0, min(w.started + cfg.task_timeout_s for w in busy) - time.monotonic())
+            watched = busy + starting
+            ready = set(connection.wait([w.conn for w in watched] + [w.proc.sentinel for w in watched], timeout))
+            for i, w in enumerate(workers):
+                if not w.ready and (w.conn in ready or w.proc.sentinel in ready):
+                    try:
+                        w.conn.recv()
+                        w.ready = True
+                    except (EOFError, OSError):  # died while starting: no task was lost, start another
+                        code = _exit_code(w.proc)
+                        w.stop(kill=True)
+                        start_failures += 1
+                        if start_failures > 2 * len(workers):
+                            raise RuntimeError(f"local workers keep dying while starting (exit code {code})") \
+                                from None
+                        log.warning("a worker died while starting (exit code %s); starting another", code)
+                        workers[i] = _Worker(ctx, fn, shared)
+                    continue
                 if w.task is None:
                     continue
                 error = None

@@ -30,7 +30,7 @@ def test_results_come_back_in_task_order_on_any_backend():
 
 
 @pytest.mark.parametrize("fault,timeout_s,error", [("die:1", None, "worker died (exit code 3)"),
-                                                   ("hang:2", 1.0, "timed out after 1 s (worker killed)")])
+                                                   ("hang:2", 3.0, "timed out after 3 s (worker killed)")])
 def test_a_dead_or_hung_worker_is_retried_once_and_reported(monkeypatch, fault, timeout_s, error):
     monkeypatch.setenv(FAULT_ENV, fault)
     rep = PoolReport("local", 2)
