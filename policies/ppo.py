@@ -34,12 +34,12 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
-from pydantic import Field
-from skydodge.policies.networks import TeacherPolicy
+from pydantic import Field, field_validator
+from skydodge.policies.networks import PRIV_DIM, PRIV_SCALE, STATE_DIM, STATE_SCALE, Scale, TeacherPolicy
 from skydodge.policies.teacher import LOG_FIELDS, TrainConfig, _TeacherExtractor, drop_log_rows_from_phase, plot_curves
 from skydodge.simbridge.envs import world_for
 from skydodge.simbridge.rewards import TERM_NAMES
@@ -55,21 +55,51 @@ class PPOConfig(TrainConfig):
     """The batched learner's defaults; every other field (rewards, γ per phase, gSDE, world) is TrainConfig's.
 
     Per update: ``n_envs × n_steps`` env steps, ``n_epochs`` passes over them in minibatches of
-    ``batch_size``. SB3's defaults make 5 passes over every step in minibatches of 8192; on two cores those
-    passes cost most (about 3 times a simulator step each). Here one pass in minibatches of 2048 makes more
-    gradient steps per env step for a fifth of the compute, and 4096 envs make a simulator step cheaper.
+    ``batch_size``. On two cores the gradient passes cost most, so: one pass in small minibatches (more
+    gradient steps per sample for a fifth of SB3's compute) while hovering and navigating, three passes
+    at a lower step size in phase 3 (the projectiles and the larger crash penalty move the value function
+    most, and one pass did not follow: 1.0 gates after 2 M steps against 2.4 after 1 M with three);
+    rewards divided by the running std of the return, so the value loss does not take over the shared
+    gradient-norm clip; a (128, 128) tanh critic, 3.5x cheaper than SB3's (256, 256) GELU one (the critic
+    is training-only: the actor, which ships, is the teacher's network unchanged).
     """
 
-    phase_steps: tuple[int, int, int] = Field((3_000_000, 7_000_000, 4_000_000),
+    phase_steps: tuple[int, int, int] = Field((2_000_000, 6_000_000, 3_000_000),
                                               description="environment steps per curriculum phase")
-    n_envs: int = Field(4096, ge=1, le=65536)
+    n_envs: int = Field(2048, ge=1, le=65536)
     n_steps: int = Field(16, ge=2, description="rollout length per env per update")
-    batch_size: int = Field(2048, ge=32)
-    n_epochs: int = Field(1, ge=1)
-    learning_rate: float = Field(5e-4, gt=0.0)
+    batch_size: int = Field(1024, ge=32)
+    n_epochs: int | tuple[int, int, int] = Field((1, 1, 3), description="passes over each rollout, one for "
+                                                  "every phase or one per phase")
+    learning_rate: float | tuple[float, float, float] = Field(
+        (1e-3, 1e-3, 3e-4), description="Adam's step size, one for every phase or one per phase")
+    lr_schedule: Literal["constant", "adaptive"] = Field(
+        "constant", description="adaptive: after each minibatch, lr ÷ 1.5 when approx_kl > 2·desired_kl, "
+        "× 1.5 when < desired_kl / 2, within [lr_min, lr_max] (rsl_rl's schedule for massively parallel PPO)")
+    desired_kl: float = Field(0.01, gt=0.0)
+    lr_min: float = Field(1e-5, gt=0.0)
+    lr_max: float = Field(1e-2, gt=0.0)
+    scale_rewards: bool = Field(True, description="divide rewards by the running std of the discounted return "
+                                "(per phase; SB3's VecNormalize(norm_reward=True)), so value targets are O(1)")
+    critic_hidden: tuple[int, ...] = Field((128, 128), min_length=1, description="the critic MLP's widths "
+                                           "(training only: the shipped actor does not include it)")
+    critic_activation: Literal["gelu", "tanh"] = "tanh"
     # One torch thread: the engine's numpy runs in the same thread, so a second one only helps the update,
     # and on a busy 2-core machine two OpenMP threads wait on each other (measured: the update 7x slower).
     torch_threads: int = Field(1, ge=1)
+
+
+    @field_validator("learning_rate", "n_epochs")
+    @classmethod
+    def _positive(cls, v: float | tuple[float, ...]) -> float | tuple[float, ...]:
+        if any(x <= 0 for x in (v if isinstance(v, tuple) else (v,))):
+            raise ValueError("must be > 0 (each phase's)")
+        return v
+
+
+def per_phase(value: float | Sequence[float], phase: int) -> float:
+    """A setting given once for every phase, or as one value per phase (1-based)."""
+    return value[phase - 1] if isinstance(value, Sequence) else value
 
 
 # --- 2. the networks ---------------------------------------------------------------------------------
@@ -81,6 +111,17 @@ def _init(module: nn.Module, gain: float) -> None:
         module.bias.data.fill_(0.0)
 
 
+def _critic(hidden: Sequence[int], activation: str) -> nn.Sequential:
+    """The critic MLP on the scaled observation; the last layer's activation is kept (SB3's layout)."""
+    act = {"gelu": nn.GELU, "tanh": nn.Tanh}[activation]
+    layers: list[nn.Module] = [Scale(STATE_SCALE + PRIV_SCALE)]
+    width = STATE_DIM + PRIV_DIM
+    for h in hidden:
+        layers += [nn.Linear(width, h), act()]
+        width = h
+    return nn.Sequential(*layers)
+
+
 class ActorCritic(nn.Module):
     """SB3's ``TeacherActorCriticPolicy`` without SB3; its state dict uses the same names (an SB3 zip loads).
 
@@ -88,12 +129,15 @@ class ActorCritic(nn.Module):
     and ``value_net``. ``log_std`` is (16, 4) with gSDE (SB3's ``full_std``), (4,) without.
     """
 
-    def __init__(self, log_std_init: float = -2.0, use_sde: bool = True) -> None:
+    def __init__(self, log_std_init: float = -2.0, use_sde: bool = True,
+                 critic_hidden: Sequence[int] = (256, 256), critic_activation: str = "gelu") -> None:
         super().__init__()
         self.use_sde = use_sde
         self.mlp_extractor = _TeacherExtractor()
+        if tuple(critic_hidden) != (256, 256) or critic_activation != "gelu":  # SB3's critic is (256, 256) GELU
+            self.mlp_extractor.critic = _critic(critic_hidden, critic_activation)
         self.action_net = nn.Linear(self.mlp_extractor.latent_dim_pi, 4)
-        self.value_net = nn.Linear(self.mlp_extractor.latent_dim_vf, 1)
+        self.value_net = nn.Linear(critic_hidden[-1], 1)
         shape = (self.mlp_extractor.latent_dim_pi, 4) if use_sde else (4,)
         self.log_std = nn.Parameter(torch.full(shape, float(log_std_init)))
         # SB3's ortho_init gains: sqrt(2) for the extractor, 0.01 for the action layer, 1 for the value layer.
@@ -132,6 +176,12 @@ class ActorCritic(nn.Module):
         if matrices is None:
             return torch.randn(latent.shape[0], 4, generator=gen) * self.log_std.detach().exp()
         return torch.bmm(torch.tanh(latent).unsqueeze(1), matrices).squeeze(1)
+
+
+def model_for(cfg: TrainConfig) -> ActorCritic:
+    """The actor-critic a config asks for (the critic's shape is a PPOConfig field; TrainConfig's is SB3's)."""
+    return ActorCritic(cfg.log_std_init, cfg.use_sde, getattr(cfg, "critic_hidden", (256, 256)),
+                       getattr(cfg, "critic_activation", "gelu"))
 
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -229,8 +279,26 @@ class Rollout:
     episodes: list[dict[str, np.ndarray]]  # the ``finished`` dicts of the rollout's steps
 
 
+class RewardScaler:
+    """Running variance of each env's discounted return (Welford over batches); rewards ÷ its std."""
+
+    def __init__(self, n: int, gamma: float) -> None:
+        self.gamma, self.ret = gamma, np.zeros(n)
+        self.count, self.mean, self.var = 1e-4, 0.0, 1.0
+
+    def __call__(self, reward: np.ndarray, done: np.ndarray) -> np.ndarray:
+        self.ret = self.ret * self.gamma + reward
+        m, v, k = self.ret.mean(), self.ret.var(), self.ret.size
+        delta, total = m - self.mean, self.count + k
+        self.var = (self.var * self.count + v * k + delta ** 2 * self.count * k / total) / total
+        self.mean, self.count = self.mean + delta * k / total, total
+        self.ret[done] = 0.0
+        return (reward / math.sqrt(self.var + 1e-8)).astype(np.float32)
+
+
 def collect(model: ActorCritic, envs: Envs, obs: np.ndarray, n_steps: int, gamma: float, lam: float,
-            sde_sample_freq: int, gen: torch.Generator) -> tuple[Rollout, np.ndarray]:
+            sde_sample_freq: int, gen: torch.Generator,
+            scaler: RewardScaler | None = None) -> tuple[Rollout, np.ndarray]:
     """One rollout of ``n_steps`` steps of every env; returns it and the observations to continue from."""
     n = envs.n
     b_obs = torch.zeros((n_steps, n, obs.shape[1]))
@@ -248,7 +316,7 @@ def collect(model: ActorCritic, envs: Envs, obs: np.ndarray, n_steps: int, gamma
             b_obs[t], b_act[t], b_val[t] = o, action, value
             b_logp[t] = log_prob(action, mean, model.std(latent))
             obs, reward, done, trunc, finished = envs.step(action.clamp(-1.0, 1.0).numpy())
-            rew = torch.from_numpy(reward)
+            rew = torch.from_numpy(scaler(reward, done) if scaler is not None else reward)
             if finished is not None:
                 episodes.append(finished)
                 timeout = trunc[finished["idx"]]
@@ -261,14 +329,23 @@ def collect(model: ActorCritic, envs: Envs, obs: np.ndarray, n_steps: int, gamma
     return Rollout(b_obs, b_act, b_logp, b_val, adv, ret, episodes), obs
 
 
+def adapt_lr(opt: torch.optim.Optimizer, kl: float, cfg: PPOConfig) -> None:
+    """rsl_rl's KL-adaptive step size: shrink it when a minibatch moved the policy too far, grow it when too little."""
+    for group in opt.param_groups:
+        if kl > 2.0 * cfg.desired_kl:
+            group["lr"] = max(cfg.lr_min, group["lr"] / 1.5)
+        elif kl < 0.5 * cfg.desired_kl:
+            group["lr"] = min(cfg.lr_max, group["lr"] * 1.5)
+
+
 def update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: TrainConfig,
-           gen: torch.Generator) -> dict[str, float]:
+           gen: torch.Generator, n_epochs: int | None = None) -> dict[str, float]:
     """``n_epochs`` passes over the rollout in shuffled minibatches (SB3's PPO loss); returns the last epoch's means."""
     obs, act = ro.obs.reshape(-1, ro.obs.shape[-1]), ro.actions.reshape(-1, 4)
     logp_old, adv_all, ret_all = ro.log_probs.reshape(-1), ro.advantages.reshape(-1), ro.returns.reshape(-1)
     total = obs.shape[0]
     stats: dict[str, list[float]] = {}
-    for _ in range(cfg.n_epochs):
+    for _ in range(n_epochs if n_epochs is not None else int(per_phase(cfg.n_epochs, 1))):
         stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_fraction": []}
         perm = torch.randperm(total, generator=gen)
         for start in range(0, total, cfg.batch_size):
@@ -296,9 +373,11 @@ def update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Tra
             stats["policy_loss"].append(policy_loss.item())
             stats["value_loss"].append(value_loss.item())
             stats["entropy"].append(ent.item())
+            if getattr(cfg, "lr_schedule", "constant") == "adaptive":
+                adapt_lr(opt, kl, cfg)
             if cfg.target_kl is not None and kl > 1.5 * cfg.target_kl:
                 return {k: float(np.mean(v)) for k, v in stats.items()}
-    return {k: float(np.mean(v)) for k, v in stats.items()}
+    return {k: float(np.mean(v)) for k, v in stats.items()} | {"lr": opt.param_groups[0]["lr"]}
 
 
 # --- 5. logging, checkpoints, the curriculum -----------------------------------------------------------
@@ -340,7 +419,8 @@ def load_checkpoint(path: str | Path, model: ActorCritic, opt: torch.optim.Optim
     if path.suffix == ".zip":  # SB3: policy.pth is the policy's state dict, under the names ActorCritic uses
         with zipfile.ZipFile(path) as z:
             state = torch.load(io.BytesIO(z.read("policy.pth")), map_location="cpu", weights_only=True)
-        model.load_state_dict({k: v for k, v in state.items() if k in model.state_dict()})
+        ours = model.state_dict()  # a critic of another shape than SB3's starts fresh
+        model.load_state_dict({k: v for k, v in state.items() if k in ours and ours[k].shape == v.shape}, strict=False)
         return
     blob = torch.load(path, map_location="cpu", weights_only=True)
     if blob.get("kind") != "ppo":
@@ -413,9 +493,13 @@ def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: TrainConfig
     obs = envs.reset()
     done_steps = 0
     gamma = cfg.gamma[phase - 1]
+    scaler = RewardScaler(envs.n, gamma) if getattr(cfg, "scale_rewards", False) else None
+    n_epochs = int(per_phase(cfg.n_epochs, phase))
+    for group in opt.param_groups:  # the config's step size for this phase wins over a checkpoint's
+        group["lr"] = per_phase(cfg.learning_rate, phase)
     while done_steps < budget:
-        ro, obs = collect(model, envs, obs, cfg.n_steps, gamma, cfg.gae_lambda, cfg.sde_sample_freq, gen)
-        stats = update(model, opt, ro, cfg, gen)
+        ro, obs = collect(model, envs, obs, cfg.n_steps, gamma, cfg.gae_lambda, cfg.sde_sample_freq, gen, scaler)
+        stats = update(model, opt, ro, cfg, gen, n_epochs)
         done_steps += cfg.n_steps * envs.n
         if on_update is not None:
             on_update(done_steps, ro.episodes, stats)
@@ -435,15 +519,13 @@ def train(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] = (1, 2, 
     (out / "train_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
     t0 = time.time()
     torch.manual_seed(cfg.seed)
-    model = ActorCritic(cfg.log_std_init, cfg.use_sde)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5)
+    model = model_for(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=per_phase(cfg.learning_rate, phases[0]), eps=1e-5)
     if init is None and phases[0] > 1 and (out / f"phase{phases[0] - 1}.pt").exists():
         init = out / f"phase{phases[0] - 1}.pt"
     if init is not None:
         log.info("phase %d starts from %s", phases[0], init)
         load_checkpoint(init, model, opt)
-        for group in opt.param_groups:  # the config's learning rate wins over the checkpoint's
-            group["lr"] = cfg.learning_rate
     summary: dict[str, Any] = {"learner": "batched", "phases": {}}
     for phase in phases:
         budget = steps if steps is not None else cfg.phase_steps[phase - 1]

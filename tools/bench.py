@@ -161,14 +161,14 @@ def bench_train(steps: int = 262_144, phase: int = 3, overrides: dict | None = N
     up to whole rollouts; ``*_steps`` says how many ran), timed from the first rollout to the last update,
     networks built before the clock starts. Each runs the hyper-parameters of its own `train teacher`
     (TrainConfig's for SB3, PPOConfig's for the batched learner): ``ratio``. The batched learner also runs
-    SB3's hyper-parameters (``batched_sb3_hparams_steps_per_s``, ``ratio_same_hparams``): what the
+    SB3's hyper-parameters and critic (``batched_sb3_hparams_steps_per_s``, ``ratio_same_hparams``): what the
     implementation alone gains. ``overrides`` (TrainConfig fields) apply to every run; every run uses the
     same torch threads (PPOConfig's ``torch_threads`` unless overridden).
     """
     import os
 
     import torch
-    from skydodge.policies.ppo import ActorCritic, PPOConfig, torch_threads, train_phase
+    from skydodge.policies.ppo import PPOConfig, model_for, torch_threads, train_phase
     from skydodge.policies.teacher import TrainConfig, make_ppo, phase_env
 
     overrides = dict(overrides or {})
@@ -177,8 +177,8 @@ def bench_train(steps: int = 262_144, phase: int = 3, overrides: dict | None = N
     torch.set_num_threads(threads)
 
     def batched(cfg: TrainConfig) -> tuple[float, int]:
-        model = ActorCritic(cfg.log_std_init, cfg.use_sde)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate, eps=1e-5)
+        model = model_for(cfg)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3, eps=1e-5)  # train_phase sets the phase's
         t0 = time.perf_counter()
         done = train_phase(model, opt, cfg, phase, steps)
         return done / (time.perf_counter() - t0), done
@@ -190,8 +190,9 @@ def bench_train(steps: int = 262_144, phase: int = 3, overrides: dict | None = N
     fast, fast_steps = batched(PPOConfig(**overrides))
     same, same_steps = batched(PPOConfig(**({k: getattr(sb3_cfg, k) for k in
                                              ("n_envs", "n_steps", "batch_size", "n_epochs", "learning_rate")}
-                                            | overrides)))
-    hp = ("n_envs", "n_steps", "batch_size", "n_epochs")
+                                            | {"critic_hidden": (256, 256), "critic_activation": "gelu",
+                                               "scale_rewards": False, "lr_schedule": "constant"} | overrides)))
+    hp = ("n_envs", "n_steps", "batch_size", "n_epochs", "critic_hidden", "critic_activation")
     return {
         "sb3_steps_per_s": round(sb3, 1),
         "batched_steps_per_s": round(fast, 1),
@@ -200,7 +201,8 @@ def bench_train(steps: int = 262_144, phase: int = 3, overrides: dict | None = N
         "ratio_same_hparams": round(same / sb3, 2),
         "phase": phase,
         "sb3_steps": int(model.num_timesteps), "batched_steps": fast_steps, "batched_sb3_hparams_steps": same_steps,
-        "sb3_hparams": {k: getattr(sb3_cfg, k) for k in hp},
+        "sb3_hparams": {k: getattr(sb3_cfg, k) for k in hp[:4]} | {"critic_hidden": (256, 256),
+                                                                      "critic_activation": "gelu"},
         "batched_hparams": {k: getattr(PPOConfig(**overrides), k) for k in hp},
         "torch_threads": torch.get_num_threads(), "cpu_cores": os.cpu_count(),
         "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),

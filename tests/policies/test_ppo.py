@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
-from skydodge.policies.ppo import ActorCritic, PPOConfig, gae, load_checkpoint, log_prob, train
+from skydodge.policies.ppo import ActorCritic, PPOConfig, gae, load_checkpoint, log_prob, model_for, train
 from skydodge.policies.teacher import LOG_FIELDS, TrainConfig, load_teacher, make_ppo, phase_env
 from skydodge.tools.cli import main
 
@@ -67,8 +67,11 @@ def test_the_actor_critic_is_sb3s_policy_with_its_distribution(tmp_path):
 
 
 def test_a_tiny_run_writes_what_the_pipeline_reads(tmp_path):
-    cfg = PPOConfig(n_envs=8, n_steps=16, batch_size=64, n_epochs=2, seed=5)
+    cfg = PPOConfig(n_envs=8, n_steps=16, batch_size=64, n_epochs=2, seed=5, learning_rate=(1e-3, 5e-4, 3e-4))
     summary = train(cfg, tmp_path, phases=(1, 2), steps=256, progress=False)
+    for phase, lr in ((1, 1e-3), (2, 5e-4)):  # each phase ran at its own step size
+        blob = torch.load(tmp_path / f"phase{phase}.pt", weights_only=True)
+        assert blob["optimizer"]["param_groups"][0]["lr"] == pytest.approx(lr)
     assert summary["phases"][2]["steps"] == 256 and summary["learner"] == "batched"
     assert json.loads((tmp_path / "summary.json").read_text())["phases"]["1"]["steps"] == 256
     assert (tmp_path / "curves.png").stat().st_size > 1000
@@ -79,14 +82,14 @@ def test_a_tiny_run_writes_what_the_pipeline_reads(tmp_path):
     assert [(r["phase"], r["timesteps"]) for r in rows] == [("1", "128"), ("1", "256"), ("2", "128"), ("2", "256")]
     net, blob = load_teacher(tmp_path / "teacher.pt")
     assert blob["train_config"]["n_epochs"] == 2 and blob["meta"]["learner"] == "batched"
-    trained = ActorCritic()
+    trained = model_for(cfg)
     load_checkpoint(tmp_path / "phase2.pt", trained)
     obs = torch.as_tensor(phase_env(cfg, 2, seed=9).reset())
     with torch.no_grad():
         _, mean, _ = trained(obs)
         np.testing.assert_allclose(net(obs[:, :13], obs[:, 13:]).numpy(), mean.numpy(), atol=1e-6)
         torch.manual_seed(cfg.seed)
-        untrained = ActorCritic()  # the same initial weights: training moved them
+        untrained = model_for(cfg)  # the same initial weights: training moved them
         assert not torch.allclose(untrained(obs)[1], mean)
 
 
@@ -102,8 +105,8 @@ def test_train_teacher_learner_batched_resumes_from_its_phase_file(tmp_path):
     assert json.loads((out / "summary.json").read_text())["learner"] == "batched"
     # phase 2 started from phase 1's weights: its critic's first layer is phase 1's, moved by one update only
     p1, p2 = (torch.load(out / f"phase{k}.pt", weights_only=True)["model"] for k in (1, 2))
-    key = "mlp_extractor.critic.1.0.weight"
-    fresh = ActorCritic().state_dict()[key]
+    key = "mlp_extractor.critic.1.weight"  # the critic's first layer (PPOConfig's critic)
+    fresh = model_for(PPOConfig()).state_dict()[key]
     assert (p2[key] - p1[key]).abs().max() < (p2[key] - fresh).abs().max()
     bad = CliRunner().invoke(main, ["train", "teacher", "--learner", "batched", "--out", str(tmp_path / "b"), "--init",
                                     str(out / "teacher.pt"), "--steps", "128", *TINY])
@@ -132,3 +135,55 @@ def test_bench_train_smoke():
     assert data["sb3_steps"] == data["batched_steps"] == 64
     bad = CliRunner().invoke(main, ["bench", "train", "--set", "n_envs=0"])
     assert bad.exit_code == 2 and "n_envs" in bad.output
+
+
+def test_reward_scaler_divides_by_the_std_of_the_discounted_return():
+    from skydodge.policies.ppo import RewardScaler
+
+    # A constant reward of 1 in episodes of 10 steps: the discounted return runs 1, 1 + g, ... and back to 0.
+    gamma, n = 0.9, 64
+    scaler = RewardScaler(n, gamma)
+    done = np.zeros(n, dtype=bool)
+    out = None
+    returns = []
+    ret = 0.0
+    for t in range(400):
+        done[:] = (t % 10) == 9
+        out = scaler(np.ones(n), done)
+        ret = ret * gamma + 1.0
+        returns.append(ret)
+        if done[0]:
+            ret = 0.0
+    expected = 1.0 / np.sqrt(np.var(returns))
+    assert out.dtype == np.float32 and out.shape == (n,)
+    assert out[0] == pytest.approx(expected, rel=0.02)
+
+
+def test_adaptive_lr_moves_toward_the_desired_kl():
+    from skydodge.policies.ppo import adapt_lr
+
+    cfg = PPOConfig(lr_schedule="adaptive", desired_kl=0.01, lr_min=1e-4, lr_max=1e-3, learning_rate=5e-4)
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=cfg.learning_rate)
+    adapt_lr(opt, 0.05, cfg)  # too far: shrink
+    assert opt.param_groups[0]["lr"] == pytest.approx(5e-4 / 1.5)
+    adapt_lr(opt, 0.01, cfg)  # within [desired / 2, 2 desired]: keep
+    assert opt.param_groups[0]["lr"] == pytest.approx(5e-4 / 1.5)
+    for _ in range(10):
+        adapt_lr(opt, 0.001, cfg)  # too little: grow, up to lr_max
+    assert opt.param_groups[0]["lr"] == pytest.approx(1e-3)
+
+
+def test_the_critic_shape_is_a_config_field_and_an_sb3_zip_still_loads_the_actor(tmp_path):
+    small = model_for(PPOConfig(critic_hidden=(64, 32), critic_activation="tanh"))
+    assert isinstance(small.mlp_extractor.critic[-1], torch.nn.Tanh)
+    obs = torch.as_tensor(phase_env(TrainConfig(n_envs=4), 2, seed=1).reset())
+    assert small(obs)[2].shape == (4,)
+    n_critic = sum(p.numel() for p in small.mlp_extractor.critic.parameters())
+    assert n_critic == (33 * 64 + 64) + (64 * 32 + 32)
+    cfg = TrainConfig(n_envs=4, n_steps=8, batch_size=32)
+    sb3 = make_ppo(cfg, phase_env(cfg, 2, seed=0))
+    sb3.save(tmp_path / "p.zip")
+    load_checkpoint(tmp_path / "p.zip", small)  # the actor from SB3, the critic of another shape stays fresh
+    with torch.no_grad():
+        np.testing.assert_allclose(small(obs)[1].numpy(), sb3.policy.get_distribution(obs).distribution.mean.numpy(),
+                                   atol=1e-6)
