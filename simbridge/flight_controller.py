@@ -27,6 +27,7 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from skydodge.simbridge.airframe import ROTOR_SPIN_SIGN, Airframe
+from skydodge.skywire.frames import GRAVITY_M_S2
 
 I_FACTOR_RATE = math.radians(400.0)  # PX4: the I gain fades out with rate errors towards 400 °/s
 
@@ -127,10 +128,17 @@ class RateController:
         self.prev_rate[idx] = 0.0 if rate_b_rad_s is None else rate_b_rad_s
         self.cut[idx] = False
 
+    @property
+    def hover_thrust_n(self) -> float:
+        """The normalised collective that holds the (nominal) airframe's weight: m·g / (4·F_max) = 1 / (T/W)."""
+        return self.mixer.airframe.mass_kg * GRAVITY_M_S2 / (4.0 * self.mixer.f_max_n)
+
     def action_to_setpoint(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """A CTBR action (n, 4) in [-1, 1]: collective ``(a0 + 1) / 2`` ∈ [0, 1], rates ``a1:4 × MC_ACRO_*_MAX``."""
+        """A CTBR action (n, 4) in [-1, 1]: collective ``T_h + a0 (1 − T_h)`` clipped to [0, 1] (a0 = 0 hovers,
+        as the rotor actions' 0 is the hover speed), rates ``a1:4 × MC_ACRO_*_MAX``."""
         a = np.clip(action, -1.0, 1.0)
-        return (a[:, 0] + 1.0) / 2.0, a[:, 1:4] * self.g["max_rate"]
+        hover = self.hover_thrust_n
+        return np.clip(hover + a[:, 0] * (1.0 - hover), 0.0, 1.0), a[:, 1:4] * self.g["max_rate"]
 
     def step(self, thrust_n: np.ndarray, rate_sp: np.ndarray, rate: np.ndarray) -> np.ndarray:
         """One physics step: setpoints (n,), (n, 3) rad/s FLU and the measured rate (n, 3) → rotor speeds (n, 4)."""

@@ -97,7 +97,7 @@ def _fly_ctbr(sim, actions):
 
 def test_ctbr_hovers_and_both_engines_track_it_alike():
     world = WorldConfig(action="ctbr").with_projectiles(False)
-    hover = np.array([2 * HOVER_THRUST - 1.0, 0.0, 0.0, 0.0])
+    hover = np.zeros(4)  # a0 = 0 is the hover collective, as a rotor action of 0 is the hover speed
     roll = hover + np.array([0.03, 0.02, 0.0, 0.01])
     actions = [hover] * 12 + [roll] * 3 + [hover] * 9  # 1 s: hold, a short rate pulse, hold
     numpy_path = _fly_ctbr(GateDodgeSim(world, 1), actions)
@@ -127,3 +127,13 @@ def test_with_imu_errors_the_flight_controller_reads_the_gyro_and_the_policy_see
     err = obs[:, 3:6] - sim.physics.omega_b_rad_s
     assert 0 < np.abs(err).max() < 0.2  # bias (σ 1 °/s) and white noise, not the truth
 
+
+
+def test_ctbr_action_zero_is_the_hover_collective():
+    world = WorldConfig(action="ctbr")
+    fc = RateController(world.rate_control, world.airframe, 3, world.physics_hz)
+    thrust, rates = fc.action_to_setpoint(np.array([[0.0, 0.0, 0.0, 0.0], [1.0, 1.0, -1.0, 0.5], [-1.0, 0, 0, 0]]))
+    assert HOVER_THRUST == pytest.approx(1.0 / world.airframe.thrust_to_weight)
+    np.testing.assert_allclose(thrust, [HOVER_THRUST, 1.0, 0.0])  # -1 asks 2 T_h - 1 < 0: no thrust
+    np.testing.assert_allclose(rates[1], np.radians([720.0, -720.0, 270.0]))
+    assert fc.hover_thrust_n == pytest.approx(HOVER_THRUST)
