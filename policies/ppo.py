@@ -84,6 +84,10 @@ class PPOConfig(TrainConfig):
     critic_hidden: tuple[int, ...] = Field((128, 128), min_length=1, description="the critic MLP's widths "
                                            "(training only: the shipped actor does not include it)")
     critic_activation: Literal["gelu", "tanh"] = "tanh"
+    phase_log_std: tuple[float | None, float | None, float | None] = Field(
+        (None, -1.5, None), description="per phase: the gSDE log-std the phase starts from (None: carry the "
+        "previous phase's). Phase 2 re-opens exploration: from a phase-1 policy that hovers well, its noise "
+        "(std about e^-2.6) kept it hovering in front of the first gate, paid by the perception term")
     # One torch thread: the engine's numpy runs in the same thread, so a second one only helps the update,
     # and on a busy 2-core machine two OpenMP threads wait on each other (measured: the update 7x slower).
     torch_threads: int = Field(1, ge=1)
@@ -495,6 +499,10 @@ def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: TrainConfig
     gamma = cfg.gamma[phase - 1]
     scaler = RewardScaler(envs.n, gamma) if getattr(cfg, "scale_rewards", False) else None
     n_epochs = int(per_phase(cfg.n_epochs, phase))
+    start_log_std = getattr(cfg, "phase_log_std", (None, None, None))[phase - 1]
+    if start_log_std is not None:
+        with torch.no_grad():
+            model.log_std.fill_(start_log_std)
     for group in opt.param_groups:  # the config's step size for this phase wins over a checkpoint's
         group["lr"] = per_phase(cfg.learning_rate, phase)
     while done_steps < budget:

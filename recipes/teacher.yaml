@@ -17,9 +17,9 @@ budgets:
 
 steps:
   - name: curriculum
-    about: all three phases with TrainConfig's defaults. Its teacher.pt is the vision recipe's teacher
+    about: all three phases with SB3's PPO and TrainConfig's defaults (the shipped teacher predates the batched learner). Its teacher.pt is the vision recipe's teacher
       (the DDMP flies its head); phase3.zip is where the fine-tune starts.
-    run: [skydodge, train, teacher, --out, "{runs}/teacher", --seed, "0"]
+    run: [skydodge, train, teacher, --learner, sb3, --out, "{runs}/teacher", --seed, "0"]
     makes: ["{runs}/teacher/teacher.pt", "{runs}/teacher/phase3.zip", "{runs}/teacher/summary.json",
             "{runs}/teacher/curves.png"]
     ships: {teacher.curves.png: "{runs}/teacher/curves.png"}
@@ -27,7 +27,7 @@ steps:
 
   - name: speed
     about: phase 3 again from the curriculum's weights with a shorter horizon (gamma 0.98 -> 0.95), 6 M steps.
-    run: [skydodge, train, teacher, --phase, "3", --init, "{runs}/teacher/phase3.zip",
+    run: [skydodge, train, teacher, --learner, sb3, --phase, "3", --init, "{runs}/teacher/phase3.zip",
           --set, "gamma=[0.99,0.99,0.95]", --steps, "6000000", --out, "{runs}/teacher_fast95"]
     makes: ["{runs}/teacher_fast95/teacher.pt", "{runs}/teacher_fast95/summary.json",
             "{runs}/teacher_fast95/curves.png"]

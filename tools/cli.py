@@ -253,7 +253,7 @@ def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step:
 @train.command("teacher")
 @click.option("--out", "out_dir", type=click.Path(file_okay=False), required=True, help="Output folder.")
 @click.option("--phase", type=click.IntRange(1, 3), default=None,
-              help="Train only this phase (from OUT/phase{N-1}.zip when present; .pt with --learner batched). "
+              help="Train only this phase (from OUT/phase{N-1}.pt when present; .zip with --learner sb3). "
                    "Default: all three.")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Env steps per phase (overrides config).")
 @click.option("--seed", type=int, default=None, help="Training seed.")
@@ -261,16 +261,21 @@ def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step:
               help="TrainConfig YAML/JSON file.")
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help="Override a TrainConfig field.")
 @click.option("--init", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="Start from this checkpoint instead, e.g. to fine-tune a finished phase: an SB3 .zip; with "
-                   "--learner batched a phaseN.pt of that learner (or an SB3 .zip's weights).")
-@click.option("--learner", type=click.Choice(["sb3", "batched"]), default="sb3", show_default=True,
-              help="sb3: Stable-Baselines3's PPO (TrainConfig's defaults), which made the shipped teacher; "
-                   "batched: the experimental batched learner (policies/ppo.py, PPOConfig's defaults), faster "
-                   "per step but its curriculum does not reach the teacher's targets yet (docs/training.md).")
+              help="Start from this checkpoint instead, e.g. to fine-tune a finished phase: a phaseN.pt of the "
+                   "batched learner (or an SB3 .zip's weights); with --learner sb3 an SB3 .zip.")
+@click.option("--learner", type=click.Choice(["batched", "sb3"]), default="batched", show_default=True,
+              help="batched: the batched PPO learner (policies/ppo.py, PPOConfig's defaults: the curriculum in "
+                   "about 11 min on 2 cores); sb3: Stable-Baselines3's PPO (TrainConfig's defaults, about 31 min), "
+                   "the reference, which made the shipped teacher (docs/training.md).")
+@click.option("--profile", type=click.Choice(["ideal", "real"]), default=None,
+              help="The training world's profile (world.profile), randomized per episode: " + _PROFILE_HELP)
+@click.option("--action", type=click.Choice(["rotors", "ctbr"]), default=None,
+              help="What the policy commands (world.action): rotors, or collective thrust + body rates through "
+                   "the flight-controller model [default: rotors].")
 @click.option("--progress/--no-progress", default=True, show_default=True)
 def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: int | None,
                       config_path: str | None, overrides: tuple[str, ...], init: str | None, learner: str,
-                      progress: bool) -> None:
+                      profile: str | None, action: str | None, progress: bool) -> None:
     """PPO teacher with the 3-phase curriculum (hover, navigate, evade + navigate)."""
     from skydodge.skywire.config import load_config
 
@@ -280,8 +285,9 @@ def train_teacher_cmd(out_dir: str, phase: int | None, steps: int | None, seed: 
         from skydodge.policies.ppo import PPOConfig as TrainConfig
         from skydodge.policies.ppo import train as train_teacher
 
+    world = tuple(f"world.{k}={v}" for k, v in (("profile", profile), ("action", action)) if v)
     extra = (f"seed={seed}",) if seed is not None else ()
-    cfg = load_config(TrainConfig, config_path, overrides + extra)
+    cfg = load_config(TrainConfig, config_path, world + overrides + extra)  # a --set world.… wins over --profile
     phases = (phase,) if phase else (1, 2, 3)
     summary = train_teacher(cfg, out_dir, phases=phases, steps=steps, init=init, progress=progress)
     click.echo(json.dumps(summary, indent=2))

@@ -113,9 +113,14 @@ def test_train_teacher_learner_batched_resumes_from_its_phase_file(tmp_path):
     assert bad.exit_code != 0 and "not a batched-PPO checkpoint" in str(bad.exception)
 
 
-def test_train_teacher_default_is_sb3(tmp_path):
+def test_train_teacher_default_is_batched_and_sb3_stays_available(tmp_path):
+    res = CliRunner().invoke(main, ["train", "teacher", "--out", str(tmp_path / "b"), "--phase", "1", "--steps", "128",
+                                    *TINY])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["learner"] == "batched" and (tmp_path / "b" / "phase1.pt").is_file()
     out = tmp_path / "s"
-    res = CliRunner().invoke(main, ["train", "teacher", "--out", str(out), "--phase", "1", "--steps", "128", *TINY])
+    res = CliRunner().invoke(main, ["train", "teacher", "--learner", "sb3", "--out", str(out), "--phase", "1",
+                                    "--steps", "128", *TINY])
     assert res.exit_code == 0, res.output
     assert (out / "phase1.zip").is_file() and not (out / "phase1.pt").exists()
     assert "learner" not in json.loads(res.output)  # the SB3 path's summary, unchanged
@@ -187,3 +192,17 @@ def test_the_critic_shape_is_a_config_field_and_an_sb3_zip_still_loads_the_actor
     with torch.no_grad():
         np.testing.assert_allclose(small(obs)[1].numpy(), sb3.policy.get_distribution(obs).distribution.mean.numpy(),
                                    atol=1e-6)
+
+
+def test_train_teacher_profile_and_action_set_the_training_world(tmp_path):
+    out = tmp_path / "r"
+    res = CliRunner().invoke(main, ["train", "teacher", "--learner", "batched", "--out", str(out), "--phase", "1",
+                                    "--steps", "128", "--profile", "real", "--action", "ctbr",
+                                    "--set", "world.realism.rotors.tau_s=0.02", *TINY])
+    assert res.exit_code == 0, res.output
+    world = json.loads((out / "train_config.json").read_text())["world"]
+    assert (world["profile"], world["action"]) == ("real", "ctbr")
+    assert world["realism"]["rotors"]["tau_s"] == 0.02  # a --set wins over the profile
+    assert world["realism"]["imu"]["gyro_noise_density"] > 0  # the rest is the real profile's
+    bad = CliRunner().invoke(main, ["train", "teacher", "--out", str(tmp_path / "b"), "--profile", "mars"])
+    assert bad.exit_code == 2 and "mars" in bad.output

@@ -13,7 +13,7 @@ TINY = ["--set", "n_envs=8", "--set", "n_steps=16", "--set", "batch_size=64", "-
 @pytest.mark.parametrize("phase", [1, 2, 3])
 def test_train_teacher_each_phase(tmp_path, phase):
     out = tmp_path / "teacher"
-    res = CliRunner().invoke(main, ["train", "teacher", "--out", str(out), "--phase", str(phase),
+    res = CliRunner().invoke(main, ["train", "teacher", "--learner", "sb3", "--out", str(out), "--phase", str(phase),
                                     "--steps", "256", "--seed", "3", *TINY])
     assert res.exit_code == 0, res.output
     summary = json.loads(res.output)
@@ -24,10 +24,11 @@ def test_train_teacher_each_phase(tmp_path, phase):
 
 def test_train_teacher_phase_two_continues_from_phase_one(tmp_path):
     out = tmp_path / "t"
-    r1 = CliRunner().invoke(main, ["train", "teacher", "--out", str(out), "--phase", "1", "--steps", "128", *TINY])
+    r1 = CliRunner().invoke(main, ["train", "teacher", "--learner", "sb3", "--out", str(out), "--phase", "1",
+                                   "--steps", "128", *TINY])
     assert r1.exit_code == 0, r1.output
-    r2 = CliRunner().invoke(main, ["-v", "train", "teacher", "--out", str(out), "--phase", "2", "--steps", "128",
-                                   *TINY])
+    r2 = CliRunner().invoke(main, ["-v", "train", "teacher", "--learner", "sb3", "--out", str(out), "--phase", "2",
+                                   "--steps", "128", *TINY])
     assert r2.exit_code == 0, r2.output
     assert "phase1.zip" in r2.output or (out / "phase2.zip").is_file()
 
