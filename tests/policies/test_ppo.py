@@ -72,6 +72,9 @@ def test_a_tiny_run_writes_what_the_pipeline_reads(tmp_path):
     for phase, lr in ((1, 1e-3), (2, 5e-4)):  # each phase ran at its own step size
         blob = torch.load(tmp_path / f"phase{phase}.pt", weights_only=True)
         assert blob["optimizer"]["param_groups"][0]["lr"] == pytest.approx(lr)
+        # gSDE's log-std: phase 1 from log_std_init (-2), phase 2 from phase_log_std's -1.5, each moved a little
+        start = {1: cfg.log_std_init, 2: cfg.phase_log_std[1]}[phase]
+        assert float(blob["model"]["log_std"].mean()) == pytest.approx(start, abs=0.05)
     assert summary["phases"][2]["steps"] == 256 and summary["learner"] == "batched"
     assert json.loads((tmp_path / "summary.json").read_text())["phases"]["1"]["steps"] == 256
     assert (tmp_path / "curves.png").stat().st_size > 1000
