@@ -182,10 +182,9 @@ class ActorCritic(nn.Module):
         return torch.bmm(torch.tanh(latent).unsqueeze(1), matrices).squeeze(1)
 
 
-def model_for(cfg: TrainConfig) -> ActorCritic:
-    """The actor-critic a config asks for (the critic's shape is a PPOConfig field; TrainConfig's is SB3's)."""
-    return ActorCritic(cfg.log_std_init, cfg.use_sde, getattr(cfg, "critic_hidden", (256, 256)),
-                       getattr(cfg, "critic_activation", "gelu"))
+def model_for(cfg: PPOConfig) -> ActorCritic:
+    """The actor-critic a config asks for (its critic's shape included)."""
+    return ActorCritic(cfg.log_std_init, cfg.use_sde, cfg.critic_hidden, cfg.critic_activation)
 
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -342,14 +341,14 @@ def adapt_lr(opt: torch.optim.Optimizer, kl: float, cfg: PPOConfig) -> None:
             group["lr"] = min(cfg.lr_max, group["lr"] * 1.5)
 
 
-def update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: TrainConfig,
-           gen: torch.Generator, n_epochs: int | None = None) -> dict[str, float]:
+def update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: PPOConfig,
+           gen: torch.Generator, n_epochs: int) -> dict[str, float]:
     """``n_epochs`` passes over the rollout in shuffled minibatches (SB3's PPO loss); returns the last epoch's means."""
     obs, act = ro.obs.reshape(-1, ro.obs.shape[-1]), ro.actions.reshape(-1, 4)
     logp_old, adv_all, ret_all = ro.log_probs.reshape(-1), ro.advantages.reshape(-1), ro.returns.reshape(-1)
     total = obs.shape[0]
     stats: dict[str, list[float]] = {}
-    for _ in range(n_epochs if n_epochs is not None else int(per_phase(cfg.n_epochs, 1))):
+    for _ in range(n_epochs):
         stats = {"policy_loss": [], "value_loss": [], "entropy": [], "approx_kl": [], "clip_fraction": []}
         perm = torch.randperm(total, generator=gen)
         for start in range(0, total, cfg.batch_size):
@@ -377,7 +376,7 @@ def update(model: ActorCritic, opt: torch.optim.Optimizer, ro: Rollout, cfg: Tra
             stats["policy_loss"].append(policy_loss.item())
             stats["value_loss"].append(value_loss.item())
             stats["entropy"].append(ent.item())
-            if getattr(cfg, "lr_schedule", "constant") == "adaptive":
+            if cfg.lr_schedule == "adaptive":
                 adapt_lr(opt, kl, cfg)
             if cfg.target_kl is not None and kl > 1.5 * cfg.target_kl:
                 return {k: float(np.mean(v)) for k, v in stats.items()}
@@ -488,7 +487,7 @@ class _PhaseLog:
             self.checkpoint(self.out / f"phase{self.phase}_ckpt.pt")
 
 
-def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: TrainConfig, phase: int, budget: int,
+def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: PPOConfig, phase: int, budget: int,
                 on_update: Callable[[int, list[dict[str, np.ndarray]], dict[str, float]], None] | None = None) -> int:
     """``budget`` env steps of one phase (rounded up to whole rollouts); returns the steps done."""
     gen = torch.Generator().manual_seed(cfg.seed + phase)
@@ -497,9 +496,9 @@ def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: TrainConfig
     obs = envs.reset()
     done_steps = 0
     gamma = cfg.gamma[phase - 1]
-    scaler = RewardScaler(envs.n, gamma) if getattr(cfg, "scale_rewards", False) else None
+    scaler = RewardScaler(envs.n, gamma) if cfg.scale_rewards else None
     n_epochs = int(per_phase(cfg.n_epochs, phase))
-    start_log_std = getattr(cfg, "phase_log_std", (None, None, None))[phase - 1]
+    start_log_std = cfg.phase_log_std[phase - 1]
     if start_log_std is not None:
         with torch.no_grad():
             model.log_std.fill_(start_log_std)
@@ -514,7 +513,7 @@ def train_phase(model: ActorCritic, opt: torch.optim.Optimizer, cfg: TrainConfig
     return done_steps
 
 
-def train(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] = (1, 2, 3), steps: int | None = None,
+def train(cfg: PPOConfig, out_dir: str | Path, phases: Sequence[int] = (1, 2, 3), steps: int | None = None,
           init: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the given curriculum phases in order; returns a summary (also written to ``summary.json``).
 

@@ -48,7 +48,15 @@ class _Frozen(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
 
-class RotorConfig(_Frozen):
+class _Effect(_Frozen):
+    """One effect's values; it is on when any of them is not zero (off: no random number is drawn)."""
+
+    @property
+    def active(self) -> bool:
+        return any(v != 0.0 for v in self.model_dump().values())
+
+
+class RotorConfig(_Effect):
     """Between the commanded and the acting rotor speeds."""
 
     tau_s: float = Field(0.0, ge=0.0, le=0.5, description="first-order time constant of the rotor speed; 0: instant")
@@ -56,12 +64,8 @@ class RotorConfig(_Frozen):
     coeff_spread: float = Field(0.0, ge=0.0, le=0.3, description="per-rotor thrust / drag-torque coefficient "
                                 "factor 1 + U(-s, s), drawn once per episode")
 
-    @property
-    def active(self) -> bool:
-        return self.tau_s > 0.0 or self.delay_s > 0.0 or self.coeff_spread > 0.0
 
-
-class ImuConfig(_Frozen):
+class ImuConfig(_Effect):
     """Gyro and accelerometer errors (each axis alike and independent), SI units."""
 
     gyro_noise_density: float = Field(0.0, ge=0.0, le=0.1, description="white noise, rad/s/√Hz")
@@ -71,12 +75,8 @@ class ImuConfig(_Frozen):
     accel_bias_sigma: float = Field(0.0, ge=0.0, le=2.0, description="bias per flight, σ of a normal, m/s²")
     accel_bias_walk: float = Field(0.0, ge=0.0, le=1.0, description="bias random walk, m/s³/√Hz (m/s²/√s)")
 
-    @property
-    def active(self) -> bool:
-        return any(v > 0.0 for v in self.model_dump().values())
 
-
-class EstimatorConfig(_Frozen):
+class EstimatorConfig(_Effect):
     """The flight controller's state estimate of velocity and attitude (as an EKF fusing flow or VIO gives it)."""
 
     vel_noise_m_s: float = Field(0.0, ge=0.0, le=2.0, description="white noise per estimate sample, σ per world "
@@ -90,12 +90,8 @@ class EstimatorConfig(_Frozen):
     delay_s: float = Field(0.0, ge=0.0, le=0.2, description="the estimate is of the state this long ago, rounded "
                            "to whole physics steps")
 
-    @property
-    def active(self) -> bool:
-        return any(v > 0.0 for v in self.model_dump().values())
 
-
-class AirframeRandomConfig(_Frozen):
+class AirframeRandomConfig(_Effect):
     """The actual airframe of an episode around the nominal one (``WorldConfig.airframe``, what the software
     believes: the action map, hover thrust and the rate loop stay on it). Each factor is ``1 + U(−p, p)/100``,
     drawn per episode and env."""
@@ -109,12 +105,8 @@ class AirframeRandomConfig(_Frozen):
     mass_offset: float = Field(0.0, ge=-0.5, le=1.0, description="the actual mass is the nominal times 1 + this, "
                                "before the spread (a robustness sweep's factor)")
 
-    @property
-    def active(self) -> bool:
-        return any(v != 0.0 for v in self.model_dump().values())
 
-
-class CameraEffectsConfig(_Frozen):
+class CameraEffectsConfig(_Effect):
     """What a real small camera does to the frames a policy gets (uint8 RGB, values in 0..255)."""
 
     latency_s: float = Field(0.0, ge=0.0, le=0.5, description="the frame delivered at a control tick was rendered "
@@ -131,10 +123,6 @@ class CameraEffectsConfig(_Frozen):
                                          "(tilt), σ of a normal per episode, degrees")
     mount_yaw_sigma_deg: float = Field(0.0, ge=0.0, le=10.0, description="mounting error about the camera's y "
                                        "(pan), σ of a normal per episode, degrees")
-
-    @property
-    def active(self) -> bool:
-        return any(v > 0.0 for v in self.model_dump().values())
 
     def latency_ticks(self, ctrl_hz: int) -> int:
         return int(round(self.latency_s * ctrl_hz))

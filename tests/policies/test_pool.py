@@ -18,6 +18,8 @@ from skydodge.policies.pool import (
     unpacked_folder,
 )
 
+from tests.helpers import alive
+
 pytestmark = pytest.mark.multiprocess
 TASKS = [1.0, 4.0, 9.0, 16.0, 25.0]
 
@@ -85,14 +87,6 @@ def _children(pid: int) -> list[int]:
     return [int(p) for p in out.split()]
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux-only")
 @pytest.mark.parametrize("how", [signal.SIGINT, signal.SIGKILL])
 def test_ctrl_c_or_a_killed_parent_leaves_no_worker(tmp_path, how):
@@ -101,16 +95,16 @@ def test_ctrl_c_or_a_killed_parent_leaves_no_worker(tmp_path, how):
     parent = subprocess.Popen([sys.executable, str(script)], stderr=subprocess.DEVNULL)
     try:
         deadline = time.monotonic() + 60
-        while len(workers := [p for p in _children(parent.pid) if _alive(p)]) < 2 and time.monotonic() < deadline:
+        while len(workers := [p for p in _children(parent.pid) if alive(p)]) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
         time.sleep(3.0)  # the workers have started and run their tasks: one hangs
-        workers = [p for p in _children(parent.pid) if _alive(p)]
+        workers = [p for p in _children(parent.pid) if alive(p)]
         assert workers, "no workers started"
         parent.send_signal(how)
         parent.wait(20)
         deadline = time.monotonic() + 10
-        while any(_alive(p) for p in workers) and time.monotonic() < deadline:
+        while any(alive(p) for p in workers) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(_alive(p) for p in workers), "a worker outlived its stopped parent"
+        assert not any(alive(p) for p in workers), "a worker outlived its stopped parent"
     finally:
         parent.kill()

@@ -8,6 +8,8 @@ import time
 
 import pytest
 
+from tests.helpers import alive
+
 PARENT = """
 import multiprocessing as mp, os, time
 from concurrent.futures import ProcessPoolExecutor
@@ -23,14 +25,6 @@ if __name__ == "__main__":
 """
 
 
-def _alive(pid: int) -> bool:
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().split(")")[-1].split()[0] != "Z"
-    except FileNotFoundError:
-        return False
-
-
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal is Linux-only")
 def test_a_killed_parent_takes_its_render_workers_with_it(tmp_path):
     script = tmp_path / "parent.py"
@@ -39,13 +33,13 @@ def test_a_killed_parent_takes_its_render_workers_with_it(tmp_path):
                               cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
     try:
         worker = int(parent.stdout.readline())
-        assert _alive(worker)
+        assert alive(worker)
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)
         deadline = time.monotonic() + 10
-        while _alive(worker) and time.monotonic() < deadline:
+        while alive(worker) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not _alive(worker), "render worker outlived its killed parent"
+        assert not alive(worker), "render worker outlived its killed parent"
     finally:
         parent.kill()
 

@@ -10,6 +10,8 @@ from skydodge.simbridge.world import PyBulletWorld
 from skydodge.skywire.config import ConfigError, load_config
 from skydodge.skywire.frames import GRAVITY_M_S2
 
+from tests.helpers import scripted_path
+
 STILL = {"start_pos_noise_m": 0.0, "start_att_noise_deg": 0.0, "start_vel_noise_m_s": 0.0}
 
 
@@ -72,35 +74,21 @@ def test_a_roll_torque_turns_the_drawn_airframe_by_its_lever_and_inertia():
     np.testing.assert_allclose(sim.physics.omega_b_rad_s[:, 0], expected, rtol=1e-9)
 
 
-def _scripted(sim, seed, steps=72):
-    from skydodge.simbridge.scripted import ScriptedController
-
-    rng = np.random.default_rng(seed)
-    sim.reset(rng)
-    ctl, obs, out = ScriptedController(sim.world.airframe), sim.observe(), []
-    for _ in range(steps):
-        obs, _, term, _, _ = sim.step(ctl(obs), rng)
-        out.append(sim.physics.pos_m[0].copy())
-        if term[0]:
-            break
-    return np.array(out)
-
-
 def test_engines_agree_on_a_drawn_airframe():
     """Same seed -> same draw -> the same flight in both engines (within 2 mm over 3 s)."""
     world = WorldConfig(realism={"airframe": {"mass_pct": 20, "inertia_pct": 20, "arm_pct": 10, "drag_pct": 50,
                                               "thrust_pct": 15, "mass_offset": 0.1}}).with_projectiles(False)
     numpy_sim = GateDodgeSim(world, 1)
-    numpy_path = _scripted(numpy_sim, 11)
+    numpy_path = scripted_path(numpy_sim, 11)
     pyb = PyBulletWorld(world)
     try:
-        bullet_path = _scripted(pyb, 11)
+        bullet_path = scripted_path(pyb, 11)
         assert pyb.physics.frame.mass_kg[0] == numpy_sim.physics.frame.mass_kg[0]
     finally:
         pyb.close()
     assert len(numpy_path) == len(bullet_path) > 24
     np.testing.assert_allclose(numpy_path, bullet_path, atol=2e-3)
-    nominal = _scripted(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 11)
+    nominal = scripted_path(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 11)
     assert np.abs(nominal[:24] - numpy_path[:24]).max() > 0.005  # the draw does change the flight
 
 

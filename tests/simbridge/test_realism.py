@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.realism import PROFILES, Imu, ImuConfig, RotorConfig, Rotors
-from skydodge.simbridge.scripted import ScriptedController
 from skydodge.simbridge.sim import GateDodgeSim
 from skydodge.simbridge.world import PyBulletWorld
 from skydodge.skywire.config import ConfigError, load_config
+
+from tests.helpers import scripted_path
 
 HZ = 240
 
@@ -91,28 +92,16 @@ def test_real_profile_values_can_be_overridden_and_bad_ones_are_refused():
             load_config(WorldConfig, None, ["profile=real", bad])
 
 
-def _scripted(sim, seed, steps=72):
-    rng = np.random.default_rng(seed)
-    sim.reset(rng)
-    ctl, obs, out = ScriptedController(sim.world.airframe), sim.observe(), []
-    for _ in range(steps):
-        obs, _, term, _, _ = sim.step(ctl(obs), rng)
-        out.append(sim.physics.pos_m[0].copy())
-        if term[0]:
-            break
-    return np.array(out)
-
-
 def test_real_profile_engines_agree_and_each_is_deterministic():
     world = WorldConfig(profile="real").with_projectiles(False)
-    numpy_path = _scripted(GateDodgeSim(world, 1), 7)
+    numpy_path = scripted_path(GateDodgeSim(world, 1), 7)
     pyb = PyBulletWorld(world)
     try:
-        bullet_path = _scripted(pyb, 7)
+        bullet_path = scripted_path(pyb, 7)
     finally:
         pyb.close()
     assert len(numpy_path) == len(bullet_path) > 24
     np.testing.assert_allclose(numpy_path, bullet_path, atol=2e-3)
-    np.testing.assert_array_equal(numpy_path, _scripted(GateDodgeSim(world, 1), 7))
-    ideal_path = _scripted(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 7)
+    np.testing.assert_array_equal(numpy_path, scripted_path(GateDodgeSim(world, 1), 7))
+    ideal_path = scripted_path(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 7)
     assert np.abs(ideal_path[: len(numpy_path)] - numpy_path[: len(ideal_path)]).max() > 0.01  # it does differ

@@ -1,13 +1,14 @@
 """--ray: tasks on a local Ray started here (one per module) give the serial numbers bit for bit; a dead or
 hung Ray worker is retried once and reported."""
 
-import json
 import math
 
 import pytest
 from click.testing import CliRunner
 from skydodge.policies.pool import FAULT_ENV, PoolConfig, PoolReport, run_tasks
 from skydodge.tools.cli import main
+
+from tests.helpers import json_tail
 
 ray = pytest.importorskip("ray")
 pytestmark = [pytest.mark.multiprocess, pytest.mark.slow]
@@ -22,20 +23,15 @@ def local_ray():
     ray.shutdown()
 
 
-def _result(output: str) -> dict:
-    res = json.loads(output[output.index("{"):])
-    return res
-
-
 def test_eval_on_ray_gives_the_serial_numbers(teacher_zoo):
     for policy in (["--policy", "scripted"], ["--policy", "teacher", "--zoo", str(teacher_zoo)]):
         serial = CliRunner().invoke(main, EVAL + policy)
         assert serial.exit_code == 0, serial.output
         on_ray = CliRunner().invoke(main, EVAL + policy + ["--ray", "auto"])
         assert on_ray.exit_code == 0, on_ray.output
-        res = _result(on_ray.output)
+        res = json_tail(on_ray.output)
         assert res.pop("pool") == {"backend": "ray", "workers": 2, "tasks": 2, "retries": 0, "failures": []}
-        assert res == _result(serial.output)
+        assert res == json_tail(serial.output)
 
 
 @pytest.mark.parametrize("fault,timeout_s", [("die:1", None), ("hang:2", 8.0)])
@@ -48,11 +44,11 @@ def test_a_dead_or_hung_ray_worker_is_retried_once_and_reported(monkeypatch, fau
 
 
 def test_eval_on_ray_with_a_dying_worker_loses_no_layout(monkeypatch):
-    serial = _result(CliRunner().invoke(main, EVAL + ["--policy", "scripted"]).output)
+    serial = json_tail(CliRunner().invoke(main, EVAL + ["--policy", "scripted"]).output)
     monkeypatch.setenv(FAULT_ENV, "die:0")
     r = CliRunner().invoke(main, EVAL + ["--policy", "scripted", "--ray", "auto"])
     assert r.exit_code == 0, r.output
-    res = _result(r.output)
+    res = json_tail(r.output)
     assert res.pop("pool")["retries"] == 1 and res == serial
 
 
@@ -73,7 +69,7 @@ def test_bench_eval_reports_ray_its_cost_per_task_and_a_projection():
     r = CliRunner().invoke(main, ["bench", "eval", "--policy", "scripted", "--layouts", "2", "--seconds", "2",
                                   "--json"])
     assert r.exit_code == 0, r.output
-    res = _result(r.output)
+    res = json_tail(r.output)
     assert res["same_results"] is True and res["same_results_ray"] is True and res["ray_cpus"] == 2
     assert res["ray_episodes_per_s"] > 0 and 0 < res["ray_task_overhead_s"] < res["episode_s"]
     assert res["ray_overhead_fraction_of_episode"] == pytest.approx(res["ray_task_overhead_s"] / res["episode_s"],
