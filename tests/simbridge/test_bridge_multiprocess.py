@@ -12,12 +12,21 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from skydodge.simbridge.bridge import step_of_time_usec, time_usec_of_step
+from skydodge.simbridge.config import WorldConfig
 
 from tests.conftest import TEST_SIGNING_KEY
 
 pytestmark = pytest.mark.multiprocess
 
 CLI = [sys.executable, "-m", "skydodge.tools.cli"]
+
+
+def off_the_sample_clock(t_usec: int) -> int:
+    """A client's own clock reading, moved 1 us off when it lands on a sample's time by chance (sample times
+    are rounded to the microsecond, so odd and even ones occur): the bridge checks any time that is a sample's."""
+    hz = WorldConfig().physics_hz
+    return t_usec + 1 if time_usec_of_step(step_of_time_usec(t_usec, hz), hz) == t_usec else t_usec
 
 
 def start_sitl(tmp: Path, *args: str) -> tuple[subprocess.Popen, dict]:
@@ -378,7 +387,6 @@ def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypa
     """Written from PX4's SimulatorMavlink behaviour, with plain pymavlink (common dialect, none of ours):
     it answers every HIL_SENSOR once, stamped with its own clock, and never echoes the sample's time."""
     from pymavlink import mavutil
-    from skydodge.simbridge.bridge import step_of_time_usec, time_usec_of_step
 
     sitl, info = start_sitl(tmp_path, "--seed", "4", "--seconds", "0.5", "--no-projectiles")
     try:
@@ -396,8 +404,7 @@ def test_a_px4_style_client_with_its_own_clock_flies_lockstep(tmp_path, monkeypa
                 continue
             samples += 1
             own_clock_us = int((time.monotonic() - boot) * 1e6) + 7  # PX4's hrt time since its boot
-            if own_clock_us == time_usec_of_step(step_of_time_usec(own_clock_us, 240), 240):
-                own_clock_us += 1  # one in ~4,000 readings is some sample's time, which the bridge checks
+            own_clock_us = off_the_sample_clock(own_clock_us)
             link.mav.hil_actuator_controls_send(own_clock_us, [0.6] * 4 + [0.0] * 12,
                                                 mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED, 1)
         assert sitl.wait(30) == 0, (tmp_path / "sitl.log").read_text()
@@ -439,7 +446,8 @@ def test_a_px4_style_client_takes_off_from_a_landed_start(tmp_path, monkeypatch)
             armed = samples > 24 + 120
             if not armed:
                 landed_zacc.append(m.zacc)
-            own_clock_us = int((time.monotonic() - boot) * 1e6) * 2 + 1  # odd: never a sample's time
+            own_clock_us = int((time.monotonic() - boot) * 1e6) * 2 + 1
+            own_clock_us = off_the_sample_clock(own_clock_us)
             link.mav.hil_actuator_controls_send(own_clock_us, [0.75 if armed else 0.0] * 4 + [0.0] * 12,
                                                 mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0, 1)
         assert sitl.wait(30) == 0, (tmp_path / "sitl.log").read_text()
