@@ -88,6 +88,11 @@ class PPOConfig(TrainConfig):
         (None, -1.5, None), description="per phase: the gSDE log-std the phase starts from (None: carry the "
         "previous phase's). Phase 2 re-opens exploration: from a phase-1 policy that hovers well, its noise "
         "(std about e^-2.6) kept it hovering in front of the first gate, paid by the perception term")
+    extrinsics_from: str | None = Field(
+        None, description="a teacher.pt whose extrinsics encoder mu the actor takes and keeps frozen: only the "
+        "head (and the critic) train. A teacher for another action space on the same z, so a DDM trained to "
+        "predict that teacher's z carries over to it (RMA's split: the encoder is the environment's, the head "
+        "the policy's)")
     # One torch thread: the engine's numpy runs in the same thread, so a second one only helps the update,
     # and on a busy 2-core machine two OpenMP threads wait on each other (measured: the update 7x slower).
     torch_threads: int = Field(1, ge=1)
@@ -185,6 +190,16 @@ class ActorCritic(nn.Module):
 def model_for(cfg: PPOConfig) -> ActorCritic:
     """The actor-critic a config asks for (its critic's shape included)."""
     return ActorCritic(cfg.log_std_init, cfg.use_sde, cfg.critic_hidden, cfg.critic_activation)
+
+
+def freeze_extrinsics(model: ActorCritic, teacher_path: str | Path) -> None:
+    """Load ``teacher_path``'s extrinsics encoder mu into the actor and stop its gradients (``extrinsics_from``)."""
+    blob = torch.load(teacher_path, map_location="cpu", weights_only=True)
+    if blob.get("kind") != "teacher":
+        raise ValueError(f"extrinsics_from: {teacher_path} is not a teacher checkpoint (kind={blob.get('kind')!r})")
+    mu = {k[len("mu."):]: v for k, v in blob["state_dict"].items() if k.startswith("mu.")}
+    model.teacher.mu.load_state_dict(mu)
+    model.teacher.mu.requires_grad_(False)
 
 
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
@@ -533,6 +548,8 @@ def train(cfg: PPOConfig, out_dir: str | Path, phases: Sequence[int] = (1, 2, 3)
     if init is not None:
         log.info("phase %d starts from %s", phases[0], init)
         load_checkpoint(init, model, opt)
+    if cfg.extrinsics_from is not None:  # after --init: the frozen encoder is the named teacher's
+        freeze_extrinsics(model, cfg.extrinsics_from)
     summary: dict[str, Any] = {"learner": "batched", "phases": {}}
     for phase in phases:
         budget = steps if steps is not None else cfg.phase_steps[phase - 1]

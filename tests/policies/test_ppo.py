@@ -209,3 +209,24 @@ def test_train_teacher_profile_and_action_set_the_training_world(tmp_path):
     assert world["realism"]["imu"]["gyro_noise_density"] > 0  # the rest is the real profile's
     bad = CliRunner().invoke(main, ["train", "teacher", "--out", str(tmp_path / "b"), "--profile", "mars"])
     assert bad.exit_code == 2 and "mars" in bad.output
+
+
+def test_extrinsics_from_keeps_the_named_teachers_encoder_and_trains_the_head(tmp_path):
+    """A CTBR head on the shipped teacher's frozen z encoder: mu is the shipped one bit for bit, the head moved."""
+    from skydodge.companion.runtime import default_zoo
+
+    shipped = default_zoo() / "teacher.pt"
+    cfg = PPOConfig(n_envs=8, n_steps=16, batch_size=64, n_epochs=2, seed=3, extrinsics_from=str(shipped))
+    cfg = cfg.model_copy(update={"world": cfg.world.model_copy(update={"action": "ctbr"})})
+    train(cfg, tmp_path, phases=(1,), steps=256, progress=False)
+    ref = torch.load(shipped, weights_only=True)["state_dict"]
+    got = torch.load(tmp_path / "teacher.pt", weights_only=True)["state_dict"]
+    for k, v in ref.items():
+        if k.startswith("mu."):
+            assert torch.equal(got[k], v), k
+    torch.manual_seed(cfg.seed)
+    head0 = model_for(cfg).teacher.head.state_dict()
+    assert not torch.equal(got["head.features.0.weight"], head0["features.0.weight"])
+    bad = PPOConfig(n_envs=8, n_steps=16, batch_size=64, extrinsics_from=str(tmp_path / "phase1.pt"))
+    with pytest.raises(ValueError, match="not a teacher checkpoint"):
+        train(bad, tmp_path / "b", phases=(1,), steps=128, progress=False)
