@@ -465,6 +465,40 @@ def average_checkpoints(paths: list[str | Path], out_path: str | Path) -> dict[s
     return result
 
 
+def rehead_ddm(ddm_path: str | Path, teacher_path: str | Path, out_path: str | Path) -> dict[str, Any]:
+    """A DDM whose DDMP flies another teacher's head: that of a teacher trained on the DDM's z.
+
+    ``teacher_path`` must have been trained with ``extrinsics_from`` (PPOConfig) naming the teacher whose
+    head the DDM was trained through, and kept that teacher's z encoder: both are checked against the
+    files, so the DDM's ẑ means to the new head what z meant in its training. The result is the DDM with
+    the new head and the new teacher's world (its action space), e.g. a CTBR DDMP from a rotor one.
+    """
+    blob = load_checkpoint(ddm_path)
+    if blob["kind"] != "ddm" or "head_state_dict" not in blob:
+        raise ValueError(f"{ddm_path} is not a DDM with its policy head (kind={blob['kind']!r})")
+    new = torch.load(teacher_path, map_location="cpu", weights_only=True)
+    source_path = new.get("train_config", {}).get("extrinsics_from") if new.get("kind") == "teacher" else None
+    if source_path is None:
+        raise ValueError(f"{teacher_path} is not a teacher trained on another teacher's z (no extrinsics_from)")
+    if not Path(source_path).is_file():
+        raise ValueError(f"{teacher_path} was trained on the z encoder of {source_path}, which is not there")
+    source = torch.load(source_path, map_location="cpu", weights_only=True)["state_dict"]
+    part = {name: {k[len(name) + 1:]: v for k, v in sd.items() if k.startswith(name + ".")}
+            for name, sd in (("mu", new["state_dict"]), ("head", source))}
+    if not same_weights(part["head"], blob["head_state_dict"]):
+        raise ValueError(f"{ddm_path} was not trained through the head of {source_path}, whose z "
+                         f"{teacher_path} reads")
+    if not same_weights(part["mu"], {k[3:]: v for k, v in source.items() if k.startswith("mu.")}):
+        raise ValueError(f"{teacher_path}'s z encoder is not {source_path}'s")
+    head = {k[len("head."):]: v for k, v in new["state_dict"].items() if k.startswith("head.")}
+    meta = dict(blob.get("meta", {}), head_from=str(teacher_path), head_was=str(source_path))
+    out = dict(blob, head_state_dict=head, world=new["world"], meta=meta)
+    Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+    torch.save(out, out_path)
+    return {"kind": "ddm", "head_from": str(teacher_path), "head_was": str(source_path),
+            "action": new["world"].get("action", "rotors")}
+
+
 def history_model_of(blob: dict[str, Any]) -> HistoryModel:
     """A student/DDM checkpoint's blob as an eval-mode model (the export path's builder, one for both)."""
     return build_exportable(blob["kind"], blob).eval()

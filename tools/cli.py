@@ -132,7 +132,10 @@ def sim(seed: int, gui: bool, projectiles: bool, out: str, config_path: str | No
     click.echo(f"plot written to {path}")
 
 
-def _pool_options(f):  # noqa: ANN001, ANN201 - click decorator: --workers, --ray, --task-timeout -> pool
+_WORKERS_HELP = "Local worker processes, one task each at a time (the same numbers as one, bit for bit)."
+
+
+def _pool_options(f, workers_help: str = _WORKERS_HELP):  # noqa: ANN001, ANN201 - decorator: --workers, --ray, ...
     """Where many independent tasks run (skydodge.policies.pool): local processes or a Ray cluster."""
     @functools.wraps(f)
     def with_pool(*args, workers: int, ray_address: str | None, task_timeout_s: float | None, **kwargs):  # noqa: ANN002, ANN003, ANN202
@@ -146,9 +149,23 @@ def _pool_options(f):  # noqa: ANN001, ANN201 - click decorator: --workers, --ra
     g = click.option("--ray", "ray_address", default=None, metavar="auto|local|ADDRESS",
                      help="Run the tasks on Ray (the cluster extra): auto (a running cluster, else a local one), "
                           "local (a new one on this machine) or a cluster's address (docs/cluster.md).")(g)
-    return click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True,
-                        help="Local worker processes, one task each at a time (the same numbers as one, "
-                             "bit for bit).")(g)
+    return click.option("--workers", type=click.IntRange(1, 64), default=1, show_default=True, help=workers_help)(g)
+
+
+def _share_options(f):  # noqa: ANN001, ANN201 - click decorator: --shares and the pool's options -> shares, pool
+    """A dataset made of shares (skydodge.policies.vision.share_plan) rendered on a pool; the callee gets ``shares``
+    (--shares, else --workers) and ``pool``."""
+    @functools.wraps(f)
+    def with_shares(*args, shares: int | None, pool, **kwargs):  # noqa: ANN001, ANN002, ANN003, ANN202
+        return f(*args, shares=shares or pool.workers, pool=pool, **kwargs)
+
+    g = _pool_options(with_shares, workers_help="Local worker processes rendering the shares. Without --shares "
+                      "also the number of shares, so the data change with it: give --shares to keep them.")
+    return click.option("--shares", type=click.IntRange(1, 4096), default=None,
+                        help="Render the dataset in K shares, share i with seed SEED*1000+i (one share: SEED "
+                             "itself, the single stream of a run without --shares or --workers); the data depend "
+                             "on K and --seed only, not on where the shares run (--workers, --ray) "
+                             "[default: --workers; with --ray give it: a share is one task].")(g)
 
 
 def _ray_options(f):  # noqa: ANN001, ANN201 - click decorator: --ray, --task-timeout (the workers: the config's)
@@ -188,7 +205,10 @@ POLICY_CHOICES = ["teacher", "student-tcn", "student-transformer", "ddmp", "scri
 def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int, seconds: float,
              seed_base: int, plot_dir: str | None, pool, as_json: bool, config_path: str | None,  # noqa: ANN001
              overrides: tuple[str, ...]) -> None:
-    """Score a policy with the paper's protocol (layouts x seconds on the PyBullet engine)."""
+    """Score a policy with the paper's protocol (layouts x seconds on the PyBullet engine).
+
+    The world's action space is the policy's own, from its file (a CTBR teacher flies through the flight
+    controller); a --set action=… or --config that contradicts it is an error."""
     from skydodge.policies.evaluate import EvalConfig, evaluate, format_table
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import build_config, load_config
@@ -202,7 +222,6 @@ def eval_cmd(policy_name: str, runtime: str, zoo: str | None, projectiles: bool,
             raise click.UsageError("--plot needs --workers 1 and no --ray (the plots are drawn where the layouts fly)")
         from skydodge.tools.workers import evaluate_in_workers
 
-        build_policy(policy_name, runtime, zoo, world)  # a missing or corrupt model fails here, once
         res = evaluate_in_workers(policy_name, runtime, zoo, world, cfg, progress=not as_json, pool=pool)
     else:
         policy = build_policy(policy_name, runtime, zoo, world)
@@ -314,19 +333,31 @@ def dataset() -> None:
               help="pybullet: TinyRenderer, the reference; batched: the batched numpy renderer "
                    "(simbridge/render.py), the same flights rendered a shard at a time.")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_share_options
 @_world_options
 def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, seed: int, renderer: str,
-                         progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
-    """Auto-labelled camera frames (boxes from sim ground truth) while flying the teacher and scripted."""
+                         progress: bool, shares: int, pool, config_path: str | None,  # noqa: ANN001
+                         overrides: tuple[str, ...]) -> None:
+    """Auto-labelled camera frames (boxes from sim ground truth) while flying the teacher and scripted.
+
+    With --shares K (or --workers N) the frames are rendered in shares, each into its own shards, merged in share
+    order into OUT (frames_XXXX.npz numbered on; the printed counts summed)."""
     from skydodge.policies.datasets import collect_detector_frames
     from skydodge.policies.teacher import load_teacher
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
-    teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+    teacher_path = teacher_path or _zoo_file("teacher.pt")
+    teacher, _ = load_teacher(teacher_path)  # a missing or corrupt teacher fails here, once
     world = load_config(WorldConfig, config_path, overrides)
-    _echo_json(collect_detector_frames(world, teacher, frames, out_dir, seed=seed, progress=progress,
-                                       renderer=renderer))
+    if shares == 1 and pool.ray is None:  # one stream in this process, as before shares existed
+        _echo_json(collect_detector_frames(world, teacher, frames, out_dir, seed=seed, progress=progress,
+                                           renderer=renderer))
+        return
+    from skydodge.policies.vision import collect_detector_parallel
+
+    _echo_json(collect_detector_parallel(world, shares, teacher_path, frames, out_dir, seed=seed, pool=pool,
+                                         progress=progress, renderer=renderer))
 
 
 @dataset.command("policy")
@@ -338,21 +369,36 @@ def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, se
 @click.option("--store-frames", is_flag=True, help="Also keep each step's camera frame (PNG, in OUT.frames.npz), "
               "so another detector can re-embed the data (`skydodge dataset reembed`).")
 @click.option("--progress/--no-progress", default=True, show_default=True)
+@_share_options
 @_world_options
 def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, detector_path: str | None, seed: int,
-                       store_frames: bool, progress: bool, config_path: str | None, overrides: tuple[str, ...]) -> None:
-    """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action."""
+                       store_frames: bool, progress: bool, shares: int, pool, config_path: str | None,  # noqa: ANN001
+                       overrides: tuple[str, ...]) -> None:
+    """Unroll the teacher with the camera: per step state, detector embedding, teacher z and action.
+
+    With --shares K (or --workers N) the steps are rendered in shares, merged in share order into OUT (episodes
+    numbered on), with a summary in OUT's .json beside it."""
+    from pathlib import Path
+
     from skydodge.policies.datasets import collect_policy_data
     from skydodge.policies.networks import load_detector
     from skydodge.policies.teacher import load_teacher
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
-    teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
-    detector = load_detector(detector_path or _zoo_file("detector.pt"))
+    teacher_path = teacher_path or _zoo_file("teacher.pt")
+    detector_path = detector_path or _zoo_file("detector.pt")
+    teacher, _ = load_teacher(teacher_path)  # a missing or corrupt checkpoint fails here, once
+    detector = load_detector(detector_path)
     world = load_config(WorldConfig, config_path, overrides)
-    _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress,
-                                   store_frames=store_frames))
+    if shares == 1 and pool.ray is None:  # one stream in this process, as before shares existed
+        _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress,
+                                       store_frames=store_frames))
+        return
+    from skydodge.policies.vision import collect_parallel
+
+    _echo_json(collect_parallel(world, shares, teacher_path, Path(detector_path), steps, Path(out_path), seed=seed,
+                                progress=progress, store_frames=store_frames, pool=pool, plain_single=True))
 
 
 @dataset.command("reembed")
@@ -503,6 +549,23 @@ def train_soup_cmd(checkpoints: tuple[str, ...], out_path: str) -> None:
 
     try:
         _echo_json(average_checkpoints(list(checkpoints), out_path))
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+
+
+@train.command("rehead")
+@click.option("--ddm", "ddm_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="The DDM (its ddm.pt carries the head it was trained through).")
+@click.option("--teacher", "teacher_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="A teacher trained with --set extrinsics_from=T on that head's teacher T (its z encoder, "
+                   "frozen), e.g. a CTBR one: its head and action space replace the DDM's.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), required=True, help="Output .pt.")
+def train_rehead_cmd(ddm_path: str, teacher_path: str, out_path: str) -> None:
+    """Give a DDM another teacher's head (same z): e.g. the shipped DDM's DDMP flying collective thrust + rates."""
+    from skydodge.policies.students import rehead_ddm
+
+    try:
+        _echo_json(rehead_ddm(ddm_path, teacher_path, out_path))
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
 
@@ -866,8 +929,9 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
         if unused:
             raise click.UsageError(f"{', '.join(unused)} do(es) not apply to --fc px4")
         if policy_name not in (None, "hover"):
-            raise click.UsageError(f"--fc px4 flies CTBR policies; none is trained yet, only the scripted 'hover' "
-                                   f"(got --policy {policy_name})")
+            raise click.UsageError(f"--fc px4 flies only the scripted 'hover' yet (the CTBR teacher reads the "
+                                   f"simulator's privileged vector, which an autopilot does not send; got --policy "
+                                   f"{policy_name})")
         given = {"connect": connect, "stats_json": stats_json}
         data.update({k: v for k, v in given.items() if v is not None})
         code, stats = run_offboard(build_config(OffboardConfig, apply_overrides(data, overrides)))

@@ -230,3 +230,35 @@ def test_extrinsics_from_keeps_the_named_teachers_encoder_and_trains_the_head(tm
     bad = PPOConfig(n_envs=8, n_steps=16, batch_size=64, extrinsics_from=str(tmp_path / "phase1.pt"))
     with pytest.raises(ValueError, match="not a teacher checkpoint"):
         train(bad, tmp_path / "b", phases=(1,), steps=128, progress=False)
+
+
+def test_rehead_gives_the_ddm_a_head_trained_on_its_z_and_refuses_other_pairings(tmp_path):
+    """The DDMP of another action space: the shipped DDM with a CTBR head trained on its teacher's frozen z."""
+    from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.students import load_checkpoint as load_history_blob
+
+    ddm_path = default_zoo() / "ddm.pt"
+    ddm = load_history_blob(ddm_path)
+    source = torch.load(default_zoo() / "teacher.pt", weights_only=True)  # a teacher with the DDM's head
+    source["state_dict"].update({f"head.{k}": v for k, v in ddm["head_state_dict"].items()})
+    torch.save(source, tmp_path / "source.pt")
+    cfg = PPOConfig(n_envs=8, n_steps=16, batch_size=64, seed=2, extrinsics_from=str(tmp_path / "source.pt"))
+    cfg = cfg.model_copy(update={"world": cfg.world.model_copy(update={"action": "ctbr"})})
+    train(cfg, tmp_path / "ctbr", phases=(1,), steps=128, progress=False)
+    new = torch.load(tmp_path / "ctbr" / "teacher.pt", weights_only=True)["state_dict"]
+    res = CliRunner().invoke(main, ["train", "rehead", "--ddm", str(ddm_path), "--teacher",
+                                    str(tmp_path / "ctbr" / "teacher.pt"), "--out", str(tmp_path / "ddm.pt")])
+    assert res.exit_code == 0, res.output
+    assert json.loads(res.output)["action"] == "ctbr"
+    out = load_history_blob(tmp_path / "ddm.pt")
+    assert out["world"]["action"] == "ctbr"
+    assert all(torch.equal(v, new[f"head.{k}"]) for k, v in out["head_state_dict"].items())
+    assert all(torch.equal(v, ddm["state_dict"][k]) for k, v in out["state_dict"].items())  # the DDM itself as it was
+    # refused: a teacher not trained on another's z, and a source teacher whose head is not the DDM's
+    plain = CliRunner().invoke(main, ["train", "rehead", "--ddm", str(ddm_path), "--teacher",
+                                      str(default_zoo() / "teacher.pt"), "--out", str(tmp_path / "x.pt")])
+    assert plain.exit_code == 2 and "extrinsics_from" in plain.output
+    torch.save(torch.load(default_zoo() / "teacher.pt", weights_only=True), tmp_path / "source.pt")
+    other = CliRunner().invoke(main, ["train", "rehead", "--ddm", str(ddm_path), "--teacher",
+                                      str(tmp_path / "ctbr" / "teacher.pt"), "--out", str(tmp_path / "x.pt")])
+    assert other.exit_code == 2 and "not trained through the head" in other.output
