@@ -105,11 +105,25 @@ def _collect_share(task: tuple, shared: dict | None = None) -> tuple[dict, bytes
         return info, part.read_bytes(), frames_path(part).read_bytes() if store_frames else None
 
 
+def share_plan(total: int, shares: int, seed: int, plain_single: bool = False) -> list[tuple[int, int]]:
+    """(count, seed) of each share of a dataset of ``total`` items in ``shares`` shares (at most ``total``):
+    near-equal counts, the first ones one more; share i seeded ``seed * 1000 + i``. With ``plain_single`` a
+    dataset of one share is seeded ``seed`` itself: the one random stream of ``skydodge dataset policy`` and
+    ``dataset detector`` without ``--shares`` (``train vision`` / ``train dagger`` seed even one share
+    ``seed * 1000``)."""
+    n = min(shares, total)
+    if plain_single and n == 1:
+        return [(total, seed)]
+    return [(total // n + (i < total % n), seed * 1000 + i) for i in range(n)]
+
+
 def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path, detector_path: Path, n_steps: int,
                      out_path: Path, seed: int, ddm_path: Path | None = None, beta: float = 0.0,
-                     progress: bool = True, store_frames: bool = False, pool: PoolConfig | None = None) -> dict:
-    """Render a policy dataset in ``workers`` shares (share i seeded ``seed * 1000 + i``); merge into ``out_path``
-    (and, with ``store_frames``, the camera frames into :func:`skydodge.policies.datasets.frames_path`).
+                     progress: bool = True, store_frames: bool = False, pool: PoolConfig | None = None,
+                     plain_single: bool = False) -> dict:
+    """Render a policy dataset in ``workers`` shares (:func:`share_plan`: share i seeded ``seed * 1000 + i``); merge
+    into ``out_path`` (and, with ``store_frames``, the camera frames into
+    :func:`skydodge.policies.datasets.frames_path`).
 
     The shares run on ``pool`` (:mod:`skydodge.policies.pool`; default: ``workers`` local processes), so the
     data depends on ``workers`` only, not on where the shares ran (local processes or Ray: the same arrays).
@@ -119,12 +133,13 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
     from skydodge.policies.pool import pack_files, run_tasks
     from skydodge.policies.students import load_policy_data
 
-    n = min(workers, n_steps)
-    shares = [n_steps // n + (i < n_steps % n) for i in range(n)]
+    plan = share_plan(n_steps, workers, seed, plain_single)
+    n = len(plan)
     parts = [out_path.with_name(f"{out_path.stem}.part{i}.npz") for i in range(n)]
     tasks = [(world.model_dump(mode="json"), str(teacher_path), str(detector_path),
-              None if ddm_path is None else str(ddm_path), shares[i], seed * 1000 + i, beta,
-              progress and i == 0 and not (pool and pool.ray), store_frames) for i in range(n)]
+              None if ddm_path is None else str(ddm_path), steps, share_seed, beta,
+              progress and i == 0 and not (pool and pool.ray), store_frames)
+             for i, (steps, share_seed) in enumerate(plan)]
     pool = pool or PoolConfig(workers=n)
     shared = None
     if pool.ray:
@@ -150,6 +165,62 @@ def collect_parallel(world: WorldConfig, workers: int, teacher_path: str | Path,
     info["gates_mean"] = float(sum(gates) / max(1, info["episodes"]))
     out_path.with_suffix(".json").write_text(json.dumps(info, indent=2))
     log.info("%s: %s", out_path.name, info)
+    return info
+
+
+def _detector_share(task: tuple, shared: dict | None = None) -> tuple[dict, list[bytes]]:
+    """One share of a detector dataset, in a pool's worker: its info and the bytes of its shards, in order
+    (``shared``: the teacher checkpoint shipped to it, on Ray)."""
+    import tempfile
+
+    import torch
+
+    world_json, teacher_path, n_frames, seed, options = task
+    if shared is not None:
+        from skydodge.policies.pool import unpacked_folder
+
+        teacher_path = str(Path(unpacked_folder(shared)) / "teacher.pt")
+    torch.set_num_threads(1)  # as a policy data share: the same teacher arithmetic in every backend
+    teacher, _ = load_teacher(teacher_path)
+    with tempfile.TemporaryDirectory(prefix="skydodge-share-") as tmp:
+        info = collect_detector_frames(WorldConfig.model_validate(world_json), teacher, n_frames, tmp, seed=seed,
+                                       **options)
+        return info, [p.read_bytes() for p in sorted(Path(tmp).glob("frames_*.npz"))]
+
+
+def collect_detector_parallel(world: WorldConfig, shares: int, teacher_path: str | Path, n_frames: int,
+                              out_dir: str | Path, seed: int = 0, pool: PoolConfig | None = None,
+                              progress: bool = True, **options: Any) -> dict:
+    """Render a detector dataset (:func:`skydodge.policies.datasets.collect_detector_frames`) in ``shares`` shares
+    (:func:`share_plan` with ``plain_single``: share i renders its frames with seed ``seed * 1000 + i``, a single
+    share with ``seed``, the plain command's stream) on ``pool`` (default: a local process per share).
+
+    Each share writes its own shards; they are merged in share order into ``out_dir/frames_XXXX.npz``, named
+    consecutively (:func:`skydodge.policies.detector_data.load_frames` reads them in that order), and the info's
+    counts are summed. The data depends on ``shares`` and ``seed`` only, not on where the shares ran.
+    ``options``: the rest of ``collect_detector_frames``' keywords (``every``, ``shard_size``, ``fire_prob``,
+    ``renderer``), the same for every share."""
+    from skydodge.policies.pool import pack_files, run_tasks
+    from skydodge.simbridge.camera import CLASS_NAMES
+
+    plan = share_plan(n_frames, shares, seed, plain_single=True)
+    tasks = [(world.model_dump(mode="json"), str(teacher_path), count, share_seed,
+              options | {"progress": progress and i == 0 and not (pool and pool.ray)})
+             for i, (count, share_seed) in enumerate(plan)]
+    pool = pool or PoolConfig(workers=len(plan))
+    shared = pack_files({"teacher.pt": teacher_path}) if pool.ray else None
+    results = run_tasks(_detector_share, tasks, pool, shared=shared, desc="shares",
+                        progress=progress and bool(pool.ray))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    shard = 0
+    for _, shards in results:
+        for data in shards:
+            (out / f"frames_{shard:04d}.npz").write_bytes(data)
+            shard += 1
+    objects = {name: sum(info["objects"][name] for info, _ in results) for name in CLASS_NAMES}
+    info = {"frames": sum(i["frames"] for i, _ in results), "shards": shard, "objects": objects, "shares": len(plan)}
+    log.info("%s: %s", out.name, info)
     return info
 
 

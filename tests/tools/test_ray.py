@@ -77,3 +77,38 @@ def test_bench_eval_reports_ray_its_cost_per_task_and_a_projection():
     shapes = [(p["nodes"], p["cores_per_node"]) for p in res["projection"]]
     rates = [p["episodes_per_s"] for p in res["projection"]]
     assert shapes[0] == (1, 2) and rates == sorted(rates) and rates[-1] > rates[0]
+
+
+def test_dataset_shares_on_ray_are_the_in_process_data(tmp_path, teacher_zoo):
+    """`dataset policy` / `dataset detector --shares 2` on Ray write the arrays of the same shares rendered in
+    this process; one share on Ray is the library function's single stream (the plain seed)."""
+    import numpy as np
+    from skydodge.policies.datasets import collect_detector_frames, collect_policy_data
+    from skydodge.policies.detector_data import load_frames
+    from skydodge.policies.networks import load_detector
+    from skydodge.policies.teacher import load_teacher
+    from skydodge.simbridge.config import WorldConfig
+
+    from tests.policies.test_collect_pool import make_detector
+    from tests.tools.test_dataset_shares import FRAMES, SEED, STEPS, detector_frames, policy_data, same_arrays
+
+    detector = make_detector(tmp_path / "detector.pt")
+    serial = policy_data(tmp_path / "serial.npz", teacher_zoo, detector, "--shares", "2", "--workers", "1")
+    on_ray = policy_data(tmp_path / "ray.npz", teacher_zoo, detector, "--shares", "2", "--ray", "auto")
+    assert on_ray[0] == serial[0]
+    same_arrays(on_ray[1], serial[1])
+    same_arrays(on_ray[2], serial[2])
+    frames = detector_frames(tmp_path / "serial", teacher_zoo, "--shares", "2", "--workers", "1")
+    frames_ray = detector_frames(tmp_path / "ray", teacher_zoo, "--shares", "2", "--ray", "auto")
+    assert frames_ray[0] == frames[0] and frames_ray[2] == frames[2]
+    same_arrays(frames_ray[1], frames[1])
+
+    teacher, _ = load_teacher(teacher_zoo / "teacher.pt")
+    one = policy_data(tmp_path / "one.npz", teacher_zoo, detector, "--ray", "auto")
+    collect_policy_data(WorldConfig(), teacher, load_detector(detector), STEPS, tmp_path / "lib.npz", seed=SEED,
+                        progress=False, store_frames=True)
+    same_arrays(one[1], dict(np.load(tmp_path / "lib.npz")))
+    one = detector_frames(tmp_path / "one", teacher_zoo, "--ray", "auto")
+    info = collect_detector_frames(WorldConfig(), teacher, FRAMES, tmp_path / "lib", seed=SEED, progress=False)
+    assert one[0] == info | {"shares": 1}
+    same_arrays(one[1], load_frames(tmp_path / "lib"))
