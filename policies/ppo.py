@@ -56,9 +56,10 @@ class PPOConfig(TrainConfig):
 
     Per update: ``n_envs × n_steps`` env steps, ``n_epochs`` passes over them in minibatches of
     ``batch_size``. On two cores the gradient passes cost most, so: one pass in small minibatches (more
-    gradient steps per sample for a fifth of SB3's compute) while hovering and navigating, three passes
+    gradient steps per sample for a fifth of SB3's compute) while hovering and navigating, two passes
     at a lower step size in phase 3 (the projectiles and the larger crash penalty move the value function
-    most, and one pass did not follow: 1.0 gates after 2 M steps against 2.4 after 1 M with three);
+    most, and one pass did not follow: 1.0 gates after 2 M steps against 2.4 after 1 M with three; two
+    passes from the same phase-2 weights flew as well as three, in 0.7x the time);
     rewards divided by the running std of the return, so the value loss does not take over the shared
     gradient-norm clip; a (128, 128) tanh critic, 3.5x cheaper than SB3's (256, 256) GELU one (the critic
     is training-only: the actor, which ships, is the teacher's network unchanged).
@@ -69,7 +70,7 @@ class PPOConfig(TrainConfig):
     n_envs: int = Field(2048, ge=1, le=65536)
     n_steps: int = Field(16, ge=2, description="rollout length per env per update")
     batch_size: int = Field(1024, ge=32)
-    n_epochs: int | tuple[int, int, int] = Field((1, 1, 3), description="passes over each rollout, one for "
+    n_epochs: int | tuple[int, int, int] = Field((1, 1, 2), description="passes over each rollout, one for "
                                                   "every phase or one per phase")
     learning_rate: float | tuple[float, float, float] = Field(
         (1e-3, 1e-3, 3e-4), description="Adam's step size, one for every phase or one per phase")
