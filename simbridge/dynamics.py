@@ -1,7 +1,8 @@
 """Rigid-body physics backends behind one small interface.
 
 Both backends integrate the same forces: rotor thrust along body +z and rotor torques from
-:meth:`Airframe.wrench_body`, gravity, and linear drag ``-drag_kg_s · v``, at ``physics_hz``.
+:meth:`Airframe.wrench_body`, gravity, and linear drag ``-drag_kg_s · (v − w)`` on the velocity relative to the
+air (``w`` the wind, :attr:`Physics.wind`, ``realism.wind``; still air without one), at ``physics_hz``.
 :class:`NumpyPhysics` steps ``n`` drones as arrays with semi-implicit Euler (velocities first, then
 positions with the new velocities; orientation by the exponential map of the new body rate),
 which is also how Bullet integrates, so the two agree to well under a centimetre over a second.
@@ -20,7 +21,7 @@ from typing import Protocol
 
 import numpy as np
 from skydodge.simbridge.airframe import Airframe
-from skydodge.simbridge.realism import AirframeDraw, Rotors
+from skydodge.simbridge.realism import AirframeDraw, Rotors, Wind
 from skydodge.skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
 
 
@@ -40,6 +41,7 @@ class Physics(Protocol):
     landed_z_m: float | None  # ground start: the height at which the drone rests on the ground
     rotors: Rotors | None  # rotor dynamics between command and thrust (None: instant, the ideal world)
     frame: AirframeDraw | None  # the actual airframes, drawn per episode (None: the nominal one)
+    wind: Wind | None  # the air's velocity, stepped every physics step (None: still air, the ideal world)
     pos_m: np.ndarray
     quat_xyzw: np.ndarray
     vel_m_s: np.ndarray
@@ -71,6 +73,7 @@ class NumpyPhysics:
         self.landed_z_m: float | None = None
         self.rotors: Rotors | None = None
         self.frame: AirframeDraw | None = None
+        self.wind: Wind | None = None
 
     def set_state(self, idx: np.ndarray, pos_m: np.ndarray, quat_xyzw: np.ndarray, vel_m_s: np.ndarray,
                   omega_b_rad_s: np.ndarray) -> None:
@@ -96,7 +99,7 @@ class NumpyPhysics:
         wx, wy, wz = self.omega_b_rad_s.T.copy()
         tx, ty, tz = torque_b.T
         accel = np.empty_like(v)
-        rotors = self.rotors
+        rotors, wind = self.rotors, self.wind
         for k in range(substeps):
             if rotors is not None:  # the acting rotor speeds change every physics step
                 thrust_n, torque_b = self._wrench(rotors.step(rpm))
@@ -107,7 +110,10 @@ class NumpyPhysics:
             accel[:, 0] = thrust_acc * 2.0 * (x * z + w * y)
             accel[:, 1] = thrust_acc * 2.0 * (y * z - w * x)
             accel[:, 2] = thrust_acc * (1.0 - 2.0 * (x * x + y * y)) - GRAVITY_M_S2
-            accel -= drag * v
+            if wind is None:
+                accel -= drag * v
+            else:  # drag on the velocity relative to the air
+                accel -= drag * (v - wind.step())
             held = None
             if self.landed_z_m is not None:
                 held = held_by_ground(p[:, 2], thrust_n * (1.0 - 2.0 * (x * x + y * y)), weight, self.landed_z_m)

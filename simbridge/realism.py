@@ -22,6 +22,11 @@ One implementation of each effect, used by both engines:
   the attitude of ``delay_s`` ago (whole physics steps, through a :class:`DelayLine`), the velocity
   with a bias per flight and white noise per sample (normal, per world axis), the attitude turned by
   a small rotation ``q ⊗ exp(β + ν)`` about the body axes, ``β`` per flight and ``ν`` per sample.
+- :class:`Wind` is the air's velocity (world ENU) that the airframe's drag acts on, every physics step: a mean
+  wind per episode (horizontal, speed ``U(min, max)``, direction uniform) plus gusts, a first-order Gauss-Markov
+  (Ornstein-Uhlenbeck) process per axis with time constant ``τ`` and stationary σ, stepped exactly:
+  ``x += (1 − e^(−dt/τ))(−x) + σ·√(1 − e^(−2dt/τ))·N(0, 1)``. Its per-step draws come from each env's own
+  stream, seeded at its reset (so the task's draws do not depend on how many physics steps are run).
 
 Profiles (:data:`PROFILES`): ``ideal`` is every effect off (today's world, bit for bit: no random
 number is drawn); ``real`` holds the values of ``docs/world.md``, each with its source.
@@ -37,7 +42,7 @@ from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from skydodge.simbridge.airframe import Airframe
 from skydodge.skywire.frames import GRAVITY_M_S2, quat_from_rotvec, quat_multiply
 
@@ -128,12 +133,35 @@ class CameraEffectsConfig(_Effect):
         return int(round(self.latency_s * ctrl_hz))
 
 
+class WindConfig(_Effect):
+    """The air's velocity (world ENU) that the airframe's drag acts on: a mean wind per episode and gusts."""
+
+    speed_min_m_s: float = Field(0.0, ge=0.0, le=15.0, description="mean wind speed, drawn U(min, max) per episode; "
+                                 "horizontal, its direction uniform")
+    speed_max_m_s: float = Field(0.0, ge=0.0, le=15.0, description="see speed_min_m_s")
+    gust_sigma_m_s: float = Field(0.0, ge=0.0, le=5.0, description="gusts on each horizontal axis: the stationary σ "
+                                  "of a first-order Gauss-Markov process")
+    gust_vertical_sigma_m_s: float = Field(0.0, ge=0.0, le=5.0, description="gusts on the vertical axis: its "
+                                           "stationary σ")
+    gust_tau_s: float = Field(0.0, ge=0.0, le=60.0, description="the gusts' time constant (autocorrelation "
+                              "e^(−Δt/τ)); must be > 0 when a gust σ is")
+
+    @model_validator(mode="after")
+    def _ranges(self) -> WindConfig:
+        if self.speed_min_m_s > self.speed_max_m_s:
+            raise ValueError(f"speed_min_m_s ({self.speed_min_m_s}) must be <= speed_max_m_s ({self.speed_max_m_s})")
+        if (self.gust_sigma_m_s or self.gust_vertical_sigma_m_s) and self.gust_tau_s <= 0.0:
+            raise ValueError(f"gust_tau_s must be > 0 (in (0, 60] s) when a gust σ is set, got {self.gust_tau_s}")
+        return self
+
+
 class RealismConfig(_Frozen):
     rotors: RotorConfig = RotorConfig()
     imu: ImuConfig = ImuConfig()
     estimator: EstimatorConfig = EstimatorConfig()
     airframe: AirframeRandomConfig = AirframeRandomConfig()
     camera: CameraEffectsConfig = CameraEffectsConfig()
+    wind: WindConfig = WindConfig()
 
 
 DEG = math.pi / 180.0
@@ -160,6 +188,13 @@ PROFILES: dict[str, RealismConfig] = {
         # (42 ms at 24 Hz) late, ±20 % gain, ±10 % contrast, σ 3 of 255 noise, a light blur, ±1° mounting.
         camera=CameraEffectsConfig(latency_s=1 / 24, gain_pct=20.0, contrast_pct=10.0, noise_sigma=3.0, blur=0.2,
                                    mount_pitch_sigma_deg=1.0, mount_yaw_sigma_deg=1.0),
+        # Wind: a light wind, 0-3 m/s mean (assumed), with gusts scaled from the Dryden model's low-altitude
+        # relations (MIL-F-8785C / MIL-HDBK-1797): σ_w = 0.1·W20, σ_u = σ_v = σ_w / (0.177 + 0.000823 h)^0.4 (h in
+        # ft); at W20 = 3 m/s and h ≈ 5 ft (1.5 m, below the model's nominal range) σ_w = 0.3 m/s, σ_u ≈ 0.6 m/s:
+        # taken as 0.5 and 0.3 m/s. τ 2 s assumed (Dryden's longitudinal gust is this first-order process with
+        # τ = L_u / V; L_u ≈ 12 m at 1.5 m over a few m/s gives 2-6 s).
+        wind=WindConfig(speed_min_m_s=0.0, speed_max_m_s=3.0, gust_sigma_m_s=0.5, gust_vertical_sigma_m_s=0.3,
+                        gust_tau_s=2.0),
     ),
 }
 
@@ -238,6 +273,55 @@ class Imu:
         self.gyro_bias = self.gyro_bias + rng.normal(0.0, c.gyro_bias_walk * root_dt, (self.n, 3))
         self.accel_bias = self.accel_bias + rng.normal(0.0, c.accel_bias_walk * root_dt, (self.n, 3))
         return g, a
+
+
+class Wind:
+    """The air's velocity (n, 3), world ENU, m/s, one physics step at a time (see the module doc)."""
+
+    BLOCK = 64  # gust draws are taken from each env's stream this many steps at a time
+
+    def __init__(self, cfg: WindConfig, n: int, physics_hz: int) -> None:
+        self.cfg = cfg
+        self.n = n
+        dt = 1.0 / physics_hz
+        self.sigma = np.array([cfg.gust_sigma_m_s, cfg.gust_sigma_m_s, cfg.gust_vertical_sigma_m_s])
+        self.gusts = bool(self.sigma.any())
+        tau = cfg.gust_tau_s if self.gusts else 1.0
+        self.alpha = 1.0 - math.exp(-dt / tau)
+        self.kick = self.sigma * math.sqrt(1.0 - math.exp(-2.0 * dt / tau))
+        self.mean_m_s = np.zeros((n, 3))
+        self.gust_m_s = np.zeros((n, 3))
+        self.rngs: list[np.random.Generator | None] = [None] * n
+        self._rows = np.arange(n)
+        self._noise = np.zeros((n, self.BLOCK, 3)) if self.gusts else None
+        self._at = np.full(n, self.BLOCK)
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        """New winds for envs ``idx``: a mean (speed, direction), a stream for the gusts, the gusts drawn from
+        their stationary distribution (the air was turbulent before the episode)."""
+        c, idx = self.cfg, np.atleast_1d(idx)
+        m = idx.size
+        speed = rng.uniform(c.speed_min_m_s, c.speed_max_m_s, m)
+        heading = rng.uniform(0.0, 2.0 * math.pi, m)
+        seeds = rng.integers(0, 2**63 - 1, m)
+        self.mean_m_s[idx] = np.stack([speed * np.cos(heading), speed * np.sin(heading), np.zeros(m)], axis=1)
+        for i, s in zip(idx.tolist(), seeds.tolist()):
+            self.rngs[i] = np.random.default_rng(s)
+            self.gust_m_s[i] = self.rngs[i].normal(0.0, 1.0, 3) * self.sigma if self.gusts else 0.0
+        self._at[idx] = self.BLOCK
+
+    def step(self) -> np.ndarray:
+        """One physics step: the gusts move on; the air's velocity over this step (n, 3)."""
+        if self.gusts:
+            at = self._at
+            for i in np.flatnonzero(at >= self.BLOCK).tolist():
+                self._noise[i] = self.rngs[i].standard_normal((self.BLOCK, 3))
+                at[i] = 0
+            z = self._noise[self._rows, at]
+            at += 1
+            x = self.gust_m_s
+            self.gust_m_s = x + self.alpha * (-x) + self.kick * z
+        return self.mean_m_s + self.gust_m_s
 
 
 class DelayLine:

@@ -34,7 +34,7 @@ from skydodge.simbridge.course import course_bounds, crossing, frame_distance, g
 from skydodge.simbridge.dynamics import NumpyPhysics, Physics
 from skydodge.simbridge.flight_controller import RateController
 from skydodge.simbridge.projectiles import ProjectileState, ballistic_position, closest_approach, launch
-from skydodge.simbridge.realism import AirframeDraw, CameraEffects, DelayLine, Estimator, Imu, Rotors
+from skydodge.simbridge.realism import AirframeDraw, CameraEffects, DelayLine, Estimator, Imu, Rotors, Wind
 from skydodge.simbridge.rewards import RewardConfig, reward_terms
 from skydodge.skywire.contract import OBS_DIM, PRIV_DIM, STATE_DIM  # noqa: F401 - the contract's sizes
 from skydodge.skywire.frames import matrix_to_rpy, quat_to_matrix, rpy_to_quat
@@ -136,6 +136,10 @@ class GateDodgeSim:
             self.physics.rotors = Rotors(real.rotors, n, world.physics_hz)
         if real.airframe.active:  # the physics flies each episode's drawn airframe; the software, world.airframe
             self.physics.frame = AirframeDraw(real.airframe, world.airframe, n)
+        # The air's velocity that the drag acts on (the physics steps it, every physics step); drawn per episode.
+        self.wind = Wind(real.wind, n, world.physics_hz) if real.wind.active else None
+        if self.wind is not None:
+            self.physics.wind = self.wind
         # The policy's rate observation is one gyro sample per control step (as the companion reads HIL_SENSOR).
         self.imu = Imu(real.imu, n, world.physics_hz) if real.imu.active else None
         self._last_gyro = np.zeros((n, 3))  # CTBR with IMU errors: the rate the flight controller read last
@@ -219,6 +223,8 @@ class GateDodgeSim:
             self._est_line.reset(idx, np.concatenate([vel, quat], axis=1))
             self._est_seen[idx] = np.concatenate([vel, quat], axis=1)
             self.est_vel_m_s[idx], self.est_quat_xyzw[idx] = self.estimator.corrupt(vel, quat, rng, idx)
+        if self.wind is not None:
+            self.wind.reset(idx, rng)
         self.gate_idx[idx] = k
         if self.phase == 1:
             self.target_m[idx] = pos + rng.uniform(-1.0, 1.0, (m, 3)) * [1.0, 1.0, 0.5]

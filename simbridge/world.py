@@ -2,7 +2,8 @@
 
 :class:`PyBulletPhysics` is a physics backend for :class:`~skydodge.simbridge.sim.GateDodgeSim` with one
 drone: Bullet integrates the rigid body (default damping off, the airframe's inertia), the rotor
-wrench and drag are applied as external force and torque in the world frame at every physics step.
+wrench and drag (on the velocity relative to the air, with ``realism.wind``) are applied as external force and
+torque in the world frame at every physics step.
 Gates have collision shapes, so contacts are physical too; the task's crash logic is the shared
 geometric one so both engines end episodes identically.
 
@@ -82,6 +83,7 @@ class PyBulletPhysics:
         self.landed_z_m: float | None = None
         self.rotors = None  # simbridge.realism.Rotors, set by GateDodgeSim for a world with rotor dynamics
         self.frame = None  # simbridge.realism.AirframeDraw, set by GateDodgeSim for a world with drawn airframes
+        self.wind = None  # simbridge.realism.Wind, set by GateDodgeSim for a world with wind
         self.camera_turn: np.ndarray | None = None  # the camera's mounting error (realism.camera), per episode
 
     def _make_gate(self) -> int:
@@ -145,10 +147,13 @@ class PyBulletPhysics:
         v0 = v
         w_world = (quat_to_matrix(self.quat_xyzw[0]) @ self.omega_b_rad_s[0]).tolist()
         weight = af.weight_n if fr is None else float(fr.weight_n[0])
+        wind, air = self.wind, (0.0, 0.0, 0.0)  # the air's velocity (still air: v − 0.0 is v, bit for bit)
         for k in range(substeps):
             if self.rotors is not None:  # the acting rotor speeds change every physics step
                 thrust_a, torque_a = self._wrench(self.rotors.step(np.asarray(rpm).reshape(1, 4))[0])
                 thrust, tx, ty, tz = float(thrust_a), *torque_a.tolist()
+            if wind is not None:  # every physics step, held on the ground or not (one stream, as the numpy engine)
+                air = wind.step()[0].tolist()
             # Rotation matrix columns from the quaternion, written out: this loop is the hot path.
             r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
             r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
@@ -159,7 +164,8 @@ class PyBulletPhysics:
                 v0 = v = w_world = (0.0, 0.0, 0.0)
                 path[0, k + 1] = pos
                 continue
-            force = [thrust * r02 - drag * v[0], thrust * r12 - drag * v[1], thrust * r22 - drag * v[2]]
+            force = [thrust * r02 - drag * (v[0] - air[0]), thrust * r12 - drag * (v[1] - air[1]),
+                     thrust * r22 - drag * (v[2] - air[2])]
             torque = [r00 * tx + r01 * ty + r02 * tz, r10 * tx + r11 * ty + r12 * tz, r20 * tx + r21 * ty + r22 * tz]
             pb.applyExternalForce(body, -1, force, pos, pb.WORLD_FRAME, physicsClientId=c)
             pb.applyExternalTorque(body, -1, torque, pb.WORLD_FRAME, physicsClientId=c)

@@ -78,7 +78,7 @@ def test_ideal_is_todays_world_and_draws_nothing_extra():
         sim, rng = GateDodgeSim(WorldConfig(profile=profile), 2), np.random.default_rng(4)
         sim.reset(rng)
         states.append(rng.random())
-        assert (sim.physics.rotors is None and sim.imu is None) == (profile == "ideal")
+        assert (sim.physics.rotors is None and sim.imu is None and sim.wind is None) == (profile == "ideal")
     assert states[0] != states[1]
 
 
