@@ -19,9 +19,10 @@ LOCAL_POSITION_NED         sample's time, ms, truncated), q NED<-FRD (w, x, y, z
                            as rollspeed/pitchspeed/yawspeed; NED position and velocity (float m/s). Their
                            values are the estimate: the state of ``delay_s`` ago with its errors
 HIL_SENSOR                 the IMU sample: ``time_usec`` = sim time, specific force FRD m/s², gyro
-                           FRD rad/s, mag FRD gauss, baro (ISA) hPa, pressure altitude m, temperature
-                           °C, ``fields_updated`` = every field but diff_pressure (0x1BFF). It closes
-                           the sample: a companion acts when it arrives.
+                           FRD rad/s, mag FRD gauss, baro (ISA) hPa, pressure altitude m (the ISA
+                           altitude of that pressure), temperature °C, ``fields_updated`` = every field
+                           but diff_pressure (0x1BFF); with ``realism.imu`` / ``baro`` / ``mag`` the
+                           sensors' errors. It closes the sample: a companion acts when it arrives.
 HEARTBEAT                  1 Hz of wall time, both ways
 =========================  ======================================================================
 
@@ -68,14 +69,19 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, NonNegativeInt, field_validator
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.protocol import Course, LayoutRun, ProtocolConfig, fly_protocol, profile_fields
-from skydodge.simbridge.realism import DelayLine, Estimator, Imu
+from skydodge.simbridge.realism import Baro, DelayLine, Estimator, Imu, Mag
 from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.rollout import EpisodeResult
 from skydodge.simbridge.sim import CRASH_CAUSES, PRIV_SLICE
 from skydodge.simbridge.video import H264Writer, overlay
 from skydodge.skywire import mavlink as mv
 from skydodge.skywire.camera_stream import encode_frame
-from skydodge.skywire.frames import GRAVITY_M_S2, MAG_FIELD_NED_GAUSS, pressure_hpa_from_altitude_m
+from skydodge.skywire.frames import (
+    GRAVITY_M_S2,
+    MAG_FIELD_NED_GAUSS,
+    altitude_m_from_pressure_hpa,
+    pressure_hpa_from_altitude_m,
+)
 
 log = logging.getLogger(__name__)
 
@@ -226,6 +232,20 @@ def sensor_sample(pos: list[float], quat_xyzw: list[float], vel: list[float], om
     }
 
 
+def baro_mag_readings(s: dict[str, Any], baro: Baro | None, mag: Mag | None,
+                      rng: np.random.Generator) -> tuple[float, float, tuple[float, float, float]]:
+    """What the barometer and the magnetometer read at sample ``s`` (:func:`sensor_sample`): the absolute pressure
+    (hPa), its pressure altitude (m, the ISA altitude of that pressure) and the field (FRD, gauss), with the errors
+    of ``baro`` and ``mag`` (None: the exact values), drawn from ``rng`` (the baro's first, then the mag's)."""
+    p_hpa, alt_m, field = s["abs_pressure_hpa"], s["alt_m"], s["mag_frd"]
+    if baro is not None:
+        p_hpa = float(baro.measure(np.array([p_hpa * 100.0]), rng)[0]) / 100.0
+        alt_m = float(altitude_m_from_pressure_hpa(p_hpa))
+    if mag is not None:
+        field = tuple(mag.measure(np.array([field]), rng)[0].tolist())
+    return p_hpa, alt_m, field
+
+
 # HIL_GPS as a u-blox receiver in the open reports it (a perfect fix: the world has no GPS error model).
 GPS_FIX_3D = 3
 GPS_DOP_X100 = 100  # eph / epv: HDOP / VDOP 1.0, times 100 as MAVLink carries them
@@ -262,6 +282,10 @@ class SitlBridge:
         imu = self.world.realism.imu
         self._imu = Imu(imu, 1, self.world.physics_hz) if imu.active else None  # HIL_SENSOR's errors
         self._imu_rng = np.random.default_rng(0)
+        real = self.world.realism  # the baro's and the magnetometer's errors (HIL_SENSOR), on a stream of their own
+        self._baro = Baro(real.baro, 1) if real.baro.active else None
+        self._mag = Mag(real.mag, 1) if real.mag.active else None
+        self._baro_mag_rng = np.random.default_rng(0)
         est = self.world.realism.estimator  # the flight controller's estimate instead of HIL_STATE_QUATERNION
         self._est = Estimator(est, 1, self.world.physics_hz) if est.active else None
         self._est_line = DelayLine(self._est.delay_steps, 1, 10) if self._est is not None else None
@@ -436,7 +460,7 @@ class SitlBridge:
         gx, gy, gz = s["gyro_frd"]
         speed = min(65535, int(round(100.0 * math.sqrt(vn * vn + ve * ve + vd * vd))))
         mg = 1000.0 / GRAVITY_M_S2
-        mx, my, mz = s["mag_frd"]
+        pressure_hpa, pressure_alt_m, (mx, my, mz) = baro_mag_readings(s, self._baro, self._mag, self._baro_mag_rng)
         igx, igy, igz, iax, iay, iaz = gx, gy, gz, ax, ay, az  # what the IMU reads (HIL_SENSOR)
         if self._imu is not None:  # the IMU's errors are in HIL_SENSOR only (HIL_STATE_QUATERNION is the truth)
             g, a = self._imu.measure(np.array([s["gyro_frd"]]), np.array([s["accel_frd"]]), self._imu_rng)
@@ -457,8 +481,8 @@ class SitlBridge:
                                int(round(s["alt_m"] * 1000.0)), GPS_DOP_X100, GPS_DOP_X100,
                                min(65535, int(round(ground_cm_s))), _i16(100.0 * vn), _i16(100.0 * ve),
                                _i16(100.0 * vd), cog_cdeg, GPS_SATELLITES, 0, 0)
-        sensor = self._pk_sensor(t_usec, iax, iay, iaz, igx, igy, igz, mx, my, mz, s["abs_pressure_hpa"], 0.0,
-                                 s["alt_m"], s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
+        sensor = self._pk_sensor(t_usec, iax, iay, iaz, igx, igy, igz, mx, my, mz, pressure_hpa, 0.0, pressure_alt_m,
+                                 s["temperature_c"], SENSOR_FIELDS_UPDATED, 0)
         return state + gps + sensor
 
     def _estimate_bytes(self, t_usec: int, gyro_frd: tuple[float, float, float]) -> bytes:
@@ -659,11 +683,17 @@ class SitlBridge:
         fly_protocol(self.protocol, self.world, fly_episode)
 
     def _reset_sensors(self, seed: int, episode: int) -> None:
-        """At an episode's start (the world reset): the IMU's and the estimate's errors drawn anew, each from a
-        stream of its own per episode (the task's draws stay those of eval; the IMU's, those without an estimate)."""
+        """At an episode's start (the world reset): the IMU's, the estimate's and the baro's and magnetometer's
+        errors drawn anew, each from a stream of its own per episode (the task's draws stay those of eval; the
+        IMU's, those without an estimate or a baro)."""
         if self._imu is not None:
             self._imu_rng = np.random.default_rng([seed, episode])
             self._imu.reset(np.arange(1), self._imu_rng)
+        if self._baro is not None or self._mag is not None:
+            self._baro_mag_rng = np.random.default_rng([seed, episode, 2])
+            for sensor in (self._baro, self._mag):
+                if sensor is not None:
+                    sensor.reset(np.arange(1), self._baro_mag_rng)
         if self._est is not None:  # the delay line holds the start state: as if the drone had been there all along
             self._est_rng = np.random.default_rng([seed, episode, 1])
             self._est.reset(np.arange(1), self._est_rng)

@@ -60,8 +60,9 @@ from skydodge.simbridge.autopilot import (
     Px4Model,
     VehicleState,
 )
-from skydodge.simbridge.bridge import EARTH_RADIUS_M, sensor_sample
+from skydodge.simbridge.bridge import EARTH_RADIUS_M, baro_mag_readings, sensor_sample
 from skydodge.simbridge.config import WorldConfig
+from skydodge.simbridge.realism import Baro, Mag
 from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.sim import CRASH_CAUSES
 from skydodge.skywire import mavlink as mv
@@ -157,6 +158,13 @@ class Px4Endpoint:
         self._cam_listen: socket.socket | None = None
         self._cam: socket.socket | None = None
         self._rng = np.random.default_rng(cfg.seed)
+        real = self.world.realism  # HIGHRES_IMU's baro and magnetometer errors, on their own stream (the task's stays)
+        self._baro = Baro(real.baro, 1) if real.baro.active else None
+        self._mag = Mag(real.mag, 1) if real.mag.active else None
+        self._baro_mag_rng = np.random.default_rng([cfg.seed, 2])
+        for sensor in (self._baro, self._mag):
+            if sensor is not None:
+                sensor.reset(np.arange(1), self._baro_mag_rng)
         self._param_names: list[str] = []
         self._read_only: dict[str, float] = {}
         self._boot_wall = time.time()
@@ -507,6 +515,8 @@ class Px4Endpoint:
         ph, c = self._sim.physics, self.cfg
         pos, q, vel, w = ph.pos_m[0], ph.quat_xyzw[0], ph.vel_m_s[0], ph.omega_b_rad_s[0]
         s = sensor_sample(pos.tolist(), q.tolist(), vel.tolist(), w.tolist(), ph.accel_m_s2[0].tolist(), c.home_alt_m)
+        s["abs_pressure_hpa"], s["pressure_alt_m"], s["mag_frd"] = baro_mag_readings(s, self._baro, self._mag,
+                                                                                      self._baro_mag_rng)
         qw, qx, qy, qz = s["q_ned_frd_wxyz"]
         if qw < 0:
             qw, qx, qy, qz = -qw, -qx, -qy, -qz
@@ -573,7 +583,8 @@ class Px4Endpoint:
             (ax, ay, az), (gx, gy, gz), (mx, my, mz) = s["accel_frd"], s["gyro_frd_meas"], s["mag_frd"]
             return pk("HIGHRES_IMU", time_usec=s["time_usec"], xacc=ax, yacc=ay, zacc=az, xgyro=gx, ygyro=gy,
                       zgyro=gz, xmag=mx, ymag=my, zmag=mz, abs_pressure=s["abs_pressure_hpa"], diff_pressure=0.0,
-                      pressure_alt=s["alt_m"], temperature=s["temperature_c"], fields_updated=HIGHRES_FIELDS_UPDATED)
+                      pressure_alt=s["pressure_alt_m"], temperature=s["temperature_c"],
+                      fields_updated=HIGHRES_FIELDS_UPDATED)
         if name == "ODOMETRY":
             d = mv.dialect()
             (x, y, z), (vx, vy, vz), (gx, gy, gz) = s["local_ned"], s["vel_frd"], s["gyro_frd"]

@@ -27,6 +27,8 @@ One implementation of each effect, used by both engines:
   (Ornstein-Uhlenbeck) process per axis with time constant ``τ`` and stationary σ, stepped exactly:
   ``x += (1 − e^(−dt/τ))(−x) + σ·√(1 − e^(−2dt/τ))·N(0, 1)``. Its per-step draws come from each env's own
   stream, seeded at its reset (so the task's draws do not depend on how many physics steps are run).
+- :class:`Baro` and :class:`Mag` add to a true barometer / magnetometer reading a bias drawn per flight and white
+  noise per sample (normal; the magnetometer per body axis).
 
 Profiles (:data:`PROFILES`): ``ideal`` is every effect off (today's world, bit for bit: no random
 number is drawn); ``real`` holds the values of ``docs/world.md``, each with its source.
@@ -155,6 +157,20 @@ class WindConfig(_Effect):
         return self
 
 
+class BaroConfig(_Effect):
+    """Barometer errors, on the absolute pressure (the pressure altitude follows it)."""
+
+    noise_pa: float = Field(0.0, ge=0.0, le=100.0, description="white noise per sample, σ, Pa")
+    bias_sigma_pa: float = Field(0.0, ge=0.0, le=500.0, description="bias per flight, σ of a normal, Pa")
+
+
+class MagConfig(_Effect):
+    """Magnetometer errors (each body axis alike and independent)."""
+
+    noise_gauss: float = Field(0.0, ge=0.0, le=0.5, description="white noise per sample, σ per axis, gauss")
+    bias_sigma_gauss: float = Field(0.0, ge=0.0, le=1.0, description="bias per flight, σ of a normal per axis, gauss")
+
+
 class RealismConfig(_Frozen):
     rotors: RotorConfig = RotorConfig()
     imu: ImuConfig = ImuConfig()
@@ -162,6 +178,8 @@ class RealismConfig(_Frozen):
     airframe: AirframeRandomConfig = AirframeRandomConfig()
     camera: CameraEffectsConfig = CameraEffectsConfig()
     wind: WindConfig = WindConfig()
+    baro: BaroConfig = BaroConfig()
+    mag: MagConfig = MagConfig()
 
 
 DEG = math.pi / 180.0
@@ -195,6 +213,14 @@ PROFILES: dict[str, RealismConfig] = {
         # τ = L_u / V; L_u ≈ 12 m at 1.5 m over a few m/s gives 2-6 s).
         wind=WindConfig(speed_min_m_s=0.0, speed_max_m_s=3.0, gust_sigma_m_s=0.5, gust_vertical_sigma_m_s=0.3,
                         gust_tau_s=2.0),
+        # Baro: Bosch BMP388 (the Crazyflie 2.1's), datasheet BST-BMP388-DS001-07: RMS noise 0.9 Pa at ×8 pressure
+        # oversampling with IIR coefficient 3 (the datasheet's "drone" setting, 50 Hz); bias per flight: its
+        # relative accuracy ±0.08 hPa (900-1100 hPa, 25-40 °C) taken as σ 8 Pa.
+        baro=BaroConfig(noise_pa=0.9, bias_sigma_pa=8.0),
+        # Mag: the Crazyflie 2.1 has none; a common flight-controller magnetometer, the Bosch BMM150 (datasheet
+        # BST-BMM150-DS001): RMS noise 0.6 µT (0.006 gauss) in its "regular" preset; bias per flight σ 2 µT
+        # (0.02 gauss) assumed, the residual of a hard-iron calibration.
+        mag=MagConfig(noise_gauss=0.006, bias_sigma_gauss=0.02),
     ),
 }
 
@@ -273,6 +299,38 @@ class Imu:
         self.gyro_bias = self.gyro_bias + rng.normal(0.0, c.gyro_bias_walk * root_dt, (self.n, 3))
         self.accel_bias = self.accel_bias + rng.normal(0.0, c.accel_bias_walk * root_dt, (self.n, 3))
         return g, a
+
+
+class Baro:
+    """A barometer with errors (see the module doc): absolute pressures (n,) in Pa."""
+
+    def __init__(self, cfg: BaroConfig, n: int) -> None:
+        self.cfg = cfg
+        self.n = n
+        self.bias_pa = np.zeros(n)
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        self.bias_pa[idx] = rng.normal(0.0, self.cfg.bias_sigma_pa, np.size(idx))
+
+    def measure(self, pressure_pa: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One sample: the pressures with the bias and a new draw of the noise."""
+        return pressure_pa + self.bias_pa + rng.normal(0.0, self.cfg.noise_pa, self.n)
+
+
+class Mag:
+    """A magnetometer with errors (see the module doc): readings (n, 3) in any body frame, gauss."""
+
+    def __init__(self, cfg: MagConfig, n: int) -> None:
+        self.cfg = cfg
+        self.n = n
+        self.bias_gauss = np.zeros((n, 3))
+
+    def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
+        self.bias_gauss[idx] = rng.normal(0.0, self.cfg.bias_sigma_gauss, (np.size(idx), 3))
+
+    def measure(self, field_gauss: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """One sample: the field with the bias and a new draw of the noise."""
+        return field_gauss + self.bias_gauss + rng.normal(0.0, self.cfg.noise_gauss, (self.n, 3))
 
 
 class Wind:
