@@ -345,14 +345,15 @@ class Wind:
         self.sigma = np.array([cfg.gust_sigma_m_s, cfg.gust_sigma_m_s, cfg.gust_vertical_sigma_m_s])
         self.gusts = bool(self.sigma.any())
         tau = cfg.gust_tau_s if self.gusts else 1.0
-        self.alpha = 1.0 - math.exp(-dt / tau)
+        self.keep = math.exp(-dt / tau)  # x += (1 − e^(−dt/τ))(−x) + kick·z, written as x·e^(−dt/τ) + kick·z
         self.kick = self.sigma * math.sqrt(1.0 - math.exp(-2.0 * dt / tau))
         self.mean_m_s = np.zeros((n, 3))
         self.gust_m_s = np.zeros((n, 3))
         self.rngs: list[np.random.Generator | None] = [None] * n
         self._rows = np.arange(n)
         self._noise = np.zeros((n, self.BLOCK, 3)) if self.gusts else None
-        self._at = np.full(n, self.BLOCK)
+        self._at = np.full(n, self.BLOCK)  # each env's next draw in its block (BLOCK: a new block is due)
+        self._until = 0  # steps before any env's block runs out
 
     def reset(self, idx: np.ndarray, rng: np.random.Generator) -> None:
         """New winds for envs ``idx``: a mean (speed, direction), a stream for the gusts, the gusts drawn from
@@ -367,18 +368,21 @@ class Wind:
             self.rngs[i] = np.random.default_rng(s)
             self.gust_m_s[i] = self.rngs[i].normal(0.0, 1.0, 3) * self.sigma if self.gusts else 0.0
         self._at[idx] = self.BLOCK
+        self._until = 0
 
     def step(self) -> np.ndarray:
         """One physics step: the gusts move on; the air's velocity over this step (n, 3)."""
         if self.gusts:
             at = self._at
-            for i in np.flatnonzero(at >= self.BLOCK).tolist():
-                self._noise[i] = self.rngs[i].standard_normal((self.BLOCK, 3))
-                at[i] = 0
+            if self._until <= 0:
+                for i in np.flatnonzero(at >= self.BLOCK).tolist():
+                    self._noise[i] = self.rngs[i].standard_normal((self.BLOCK, 3))
+                    at[i] = 0
+                self._until = self.BLOCK - int(at.max())
             z = self._noise[self._rows, at]
             at += 1
-            x = self.gust_m_s
-            self.gust_m_s = x + self.alpha * (-x) + self.kick * z
+            self._until -= 1
+            self.gust_m_s = self.gust_m_s * self.keep + self.kick * z
         return self.mean_m_s + self.gust_m_s
 
 
