@@ -27,6 +27,7 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 from skydodge.simbridge.airframe import ROTOR_SPIN_SIGN, Airframe
+from skydodge.skywire.ctbr import ctbr_setpoint
 from skydodge.skywire.frames import GRAVITY_M_S2
 
 I_FACTOR_RATE = math.radians(400.0)  # PX4: the I gain fades out with rate errors towards 400 °/s
@@ -135,10 +136,9 @@ class RateController:
 
     def action_to_setpoint(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A CTBR action (n, 4) in [-1, 1]: collective ``T_h + a0 (1 − T_h)`` clipped to [0, 1] (a0 = 0 hovers,
-        as the rotor actions' 0 is the hover speed), rates ``a1:4 × MC_ACRO_*_MAX``."""
-        a = np.clip(action, -1.0, 1.0)
-        hover = self.hover_thrust_n
-        return np.clip(hover + a[:, 0] * (1.0 - hover), 0.0, 1.0), a[:, 1:4] * self.g["max_rate"]
+        as the rotor actions' 0 is the hover speed), rates FLU ``a1:4 × MC_ACRO_*_MAX``: :func:`ctbr_setpoint`,
+        the mapping the companion flies a flight controller with too."""
+        return ctbr_setpoint(action, self.hover_thrust_n, self.g["max_rate"])
 
     def step(self, thrust_n: np.ndarray, rate_sp: np.ndarray, rate: np.ndarray) -> np.ndarray:
         """One physics step: setpoints (n,), (n, 3) rad/s FLU and the measured rate (n, 3) → rotor speeds (n, 4)."""

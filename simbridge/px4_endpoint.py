@@ -31,8 +31,10 @@ so simulated time then runs slower than the wall clock, never faster. Message ti
 ``time_usec``) are simulation time since boot. The autopilot reads the simulator's state as its
 estimate, and the world's gyro (with the IMU's errors, for ``--profile real``) every physics step.
 
-The task's logic runs beside it each control step (gates passed, crashes: logged and in the result),
-but nothing ends: the vehicle flies one course (``seed``) until stopped. The camera (``camera``) is
+The task's logic runs beside it each control step (gates passed, crashes, projectiles fired: logged and in
+the result's ``stats.task_events``, with their simulated time), but nothing ends: the vehicle flies one course
+(``seed``) until stopped, so no episode restarts (``skydodge fly --fc px4`` scores a layout's first episode
+from these events: :mod:`skydodge.tools.fly_px4`). The camera (``camera``) is
 served as the bridge serves it: a TCP stream of skywire frames at the control rate, to one client.
 """
 
@@ -67,6 +69,7 @@ from skydodge.simbridge.rewards import RewardConfig
 from skydodge.simbridge.sim import CRASH_CAUSES
 from skydodge.skywire import mavlink as mv
 from skydodge.skywire.camera_stream import encode_frame
+from skydodge.skywire.ctbr import ctbr_action
 from skydodge.skywire.frames import quat_to_matrix
 from skydodge.skywire.px4 import decode_custom_mode, mode_name
 
@@ -80,6 +83,7 @@ SYS_SENSORS = ("SENSOR_3D_GYRO", "SENSOR_3D_ACCEL", "SENSOR_3D_MAG", "SENSOR_ABS
                "SENSOR_Z_ALTITUDE_CONTROL", "SENSOR_XY_POSITION_CONTROL", "SENSOR_MOTOR_OUTPUTS", "AHRS",
                "PREARM_CHECK")
 UINT16_UNKNOWN = 65535
+MAX_TASK_EVENTS = 2000  # gates, crashes and projectiles fired kept in the results (a 20 s episode has far fewer)
 
 
 @dataclass
@@ -304,12 +308,13 @@ class Px4Endpoint:
     def _task_step(self, out: tuple[float, np.ndarray] | None) -> None:
         """The task's logic over the last control step (gates, crashes), and the camera frame."""
         sim, st = self._sim, self.stats
-        if out is None:
-            action = np.array([-1.0, 0.0, 0.0, 0.0])
-        else:
-            action = np.clip(np.r_[2.0 * out[0] - 1.0, out[1] / sim.fc.g["max_rate"]], -1.0, 1.0)
+        # The task's previous action: the CTBR action that asks this setpoint (the rotors stopped: zero thrust).
+        thrust, rates = (0.0, np.zeros(3)) if out is None else out
+        action = ctbr_action(thrust, rates, sim.fc.hover_thrust_n, sim.fc.g["max_rate"])
         _, _, _, _, ev = sim.update_task(action[None], self._rng)
         t = round(float(sim.t_s[0]), 3)
+        if ev.fired[0]:
+            self._event({"t_s": t, "event": "projectile_fired"})
         if ev.gate_passed[0]:
             st.gates_passed += 1
             self._event({"t_s": t, "event": "gate_passed", "gate": int(sim.gate_idx[0]) - 1})
@@ -321,7 +326,7 @@ class Px4Endpoint:
 
     def _event(self, ev: dict) -> None:
         log.info("task: %s", ev)
-        if len(self.stats.task_events) < 200:
+        if len(self.stats.task_events) < MAX_TASK_EVENTS:
             self.stats.task_events.append(ev)
 
     def _camera(self) -> None:
