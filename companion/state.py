@@ -55,6 +55,19 @@ STATE_HIGH = np.array([30.0] * 3 + [60.0] * 3 + [np.pi] * 3 + [1.0] * 4, dtype=n
 STATE_LOW = -STATE_HIGH
 
 
+def policy_state(vel_ned_m_s: Any, rates_frd_rad_s: Any, q_ned_frd_wxyz: tuple[float, float, float, float],
+                 prev_action: np.ndarray) -> np.ndarray:
+    """The 13-d policy state (float32, clipped as the simulator clips it) from what a flight controller sends:
+    NED velocity m/s, FRD body rates rad/s and the NED<-FRD attitude quaternion (w, x, y, z), and the action
+    last sent. Every frame change is :mod:`skydodge.skywire.frames`'."""
+    s = np.empty(STATE_DIM)
+    s[0:3] = ned_to_enu(np.asarray(vel_ned_m_s, dtype=np.float64))
+    s[3:6] = frd_to_flu(np.asarray(rates_frd_rad_s, dtype=np.float64))
+    s[6:9] = rpy_enu_flu_of_ned_frd(tuple(q_ned_frd_wxyz))  # closed form, straight from the quaternion
+    s[9:13] = prev_action
+    return np.clip(s, STATE_LOW, STATE_HIGH).astype(np.float32)
+
+
 @dataclass
 class Sample:
     """One IMU sample (a HIL_SENSOR), with whether the policy runs on it."""
@@ -197,12 +210,7 @@ class StateDecoder:
         for name, (t, _) in (("attitude", self.attitude), ("velocity", self.velocity)):
             if sample.time_usec - t > max_age_usec:
                 return None, f"{name} estimate is {(sample.time_usec - t) / 1e3:.1f} ms old"
-        s = np.empty(STATE_DIM)
-        s[0:3] = ned_to_enu(np.asarray(self.velocity[1], dtype=np.float64))
-        s[3:6] = frd_to_flu(np.asarray(sample.gyro_frd, dtype=np.float64))
-        s[6:9] = rpy_enu_flu_of_ned_frd(self.attitude[1])  # closed form, straight from the quaternion
-        s[9:13] = prev_action
-        return np.clip(s, STATE_LOW, STATE_HIGH).astype(np.float32), ""
+        return policy_state(self.velocity[1], sample.gyro_frd, self.attitude[1], prev_action), ""
 
     def privileged_for(self, sample: Sample) -> np.ndarray | None:
         """The SITL-only privileged vector sent for this very sample, or None."""

@@ -907,14 +907,18 @@ def _sitl_px4(ctx: click.Context, *, seed: int | None, projectiles: bool, host: 
 @click.option("--fc", type=click.Choice(["px4"]), default=None,
               help="Fly a flight controller instead of the simulator protocol: px4 streams collective thrust + body "
                    "rates (SET_ATTITUDE_TARGET) in Offboard mode to a PX4 or `skydodge sitl --fc px4` "
-                   "[--connect default: udpin:0.0.0.0:14540; --set takes OffboardConfig fields; policy: hover].")
+                   "[--connect default: udpin:0.0.0.0:14540; --set takes OffboardConfig fields; --policy: hover "
+                   "(scripted, the default) or a CTBR vision policy with --camera: it takes off with the hover to "
+                   "the policies' start height and hands over; a rotor policy is refused].")
 def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | None, zoo: str | None,
                   camera: str | None, failsafe: str | None, cpus: tuple[int, ...] | None, signing_key: str | None,
                   tlog: str | None, stats_json: str | None, as_json: bool, config_path: str | None,
                   overrides: tuple[str, ...], fc: str | None) -> None:
     """Onboard companion: decode the link, run the policy at the control rate, command the rotors.
 
-    With --fc px4: a companion of a real flight controller, flying CTBR setpoints in Offboard mode."""
+    With --fc px4: a companion of a real flight controller, flying CTBR setpoints in Offboard mode: the scripted
+    hover, or a CTBR vision policy (--policy ddmp --zoo ZOO --camera sim:tcp:HOST:PORT) from the camera and the
+    autopilot's estimate (docs/flight-controller.md)."""
     from skydodge.companion.app import run_companion
     from skydodge.companion.config import CompanionConfig
     from skydodge.skywire.config import build_config, read_mapping
@@ -924,21 +928,24 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
         from skydodge.companion.offboard import OffboardConfig, run_offboard
         from skydodge.skywire.config import apply_overrides
 
-        unused = [n for n, v in (("--runtime", runtime), ("--zoo", zoo), ("--camera", camera), ("--failsafe", failsafe),
-                                 ("--cpus", cpus), ("--signing-key", signing_key), ("--tlog", tlog)) if v is not None]
+        unused = [n for n, v in (("--failsafe", failsafe), ("--cpus", cpus), ("--signing-key", signing_key),
+                                 ("--tlog", tlog)) if v is not None]
         if unused:
-            raise click.UsageError(f"{', '.join(unused)} do(es) not apply to --fc px4")
-        if policy_name not in (None, "hover"):
-            raise click.UsageError(f"--fc px4 flies only the scripted 'hover' yet (the CTBR teacher reads the "
-                                   f"simulator's privileged vector, which an autopilot does not send; got --policy "
-                                   f"{policy_name})")
-        given = {"connect": connect, "stats_json": stats_json}
+            raise click.UsageError(f"{', '.join(unused)} do(es) not apply to --fc px4 (the autopilot's failsafe "
+                                   "takes over when the companion stops streaming)")
+        vision_only = [n for n, v in (("--runtime", runtime), ("--zoo", zoo), ("--camera", camera)) if v is not None]
+        if policy_name in (None, "hover") and vision_only:
+            raise click.UsageError(f"{', '.join(vision_only)} do(es) not apply to the scripted hover (they are a "
+                                   "vision policy's: --policy ddmp --zoo ZOO --camera sim:tcp:HOST:PORT)")
+        given = {"connect": connect, "stats_json": stats_json, "policy": policy_name, "runtime": runtime, "zoo": zoo,
+                 "camera": camera}
         data.update({k: v for k, v in given.items() if v is not None})
         code, stats = run_offboard(build_config(OffboardConfig, apply_overrides(data, overrides)))
         if as_json:
             _echo_json(stats)
         else:
-            click.echo(f"companion --fc px4: {stats['exit_reason']} ({stats['setpoints_sent']} setpoints, "
+            ticks = f", {stats['policy_ticks']} policy ticks" if stats["policy"] != "hover" else ""
+            click.echo(f"companion --fc px4: {stats['exit_reason']} ({stats['setpoints_sent']} setpoints{ticks}, "
                        f"{stats['flight_s']:.1f} s of flight, up to {stats['max_height_m']:.2f} m)", err=True)
         sys.exit(code)
     given = {"connect": connect, "policy": policy_name, "runtime": runtime, "zoo": zoo, "camera": camera,

@@ -92,9 +92,11 @@ def test_companion_failure_stops_the_stream_and_the_autopilot_failsafe_takes_ove
 
 
 def test_companion_fc_px4_refuses_what_does_not_apply():
-    res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--policy", "ddmp"])
-    assert res.exit_code == 2 and "hover" in res.output
-    res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--zoo", "x"])
-    assert res.exit_code == 2 and "--zoo" in res.output
+    res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--policy", "ddmp"])  # a vision policy, no camera
+    assert res.exit_code == 2 and "camera" in res.output
+    res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--zoo", "x"])  # the hover has no weights
+    assert res.exit_code == 2 and "--zoo" in res.output and "hover" in res.output
+    res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--failsafe", "hover"])
+    assert res.exit_code == 2 and "--failsafe" in res.output
     res = CliRunner().invoke(main, ["companion", "--fc", "px4", "--set", "ctrl_hz=1"])
     assert res.exit_code == 2 and "ctrl_hz" in res.output
