@@ -977,15 +977,23 @@ def companion_cmd(connect: str | None, policy_name: str | None, runtime: str | N
               help="Both processes poll (busy) this many seconds for the other's message before blocking: "
                    "a shorter lockstep round trip for two cores kept awake; 0 blocks at once.")
 @click.option("--pin/--no-pin", default=False, show_default=True, help=_PIN_HELP)
+@click.option("--fc", type=click.Choice(["px4"]), default=None,
+              help="Fly a flight controller instead: per layout, `sitl --fc px4 --seed SEED` (the PX4-like autopilot, "
+                   "real time) and `companion --fc px4` (heartbeat, setpoints, arm, Offboard, take-off to the "
+                   "policies' start height, handover) fly a CTBR vision policy (--policy ddmp --zoo "
+                   "policies/zoo/ctbr); a layout scores its first episode: handover to the first crash, the last "
+                   "gate or min(--seconds, episode_s) (docs/flight-controller.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object instead of a table.")
 @_world_options
 @click.pass_context
 def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, projectiles: bool, layouts: int,
             seconds: float, seed_base: int, camera: bool | None, record: str | None, port: int,
             signing_key: str | None,
-            tlog: str | None, spin_s: float, pin: bool, as_json: bool, config_path: str | None,
+            tlog: str | None, spin_s: float, pin: bool, fc: str | None, as_json: bool, config_path: str | None,
             overrides: tuple[str, ...]) -> None:
-    """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics."""
+    """Fly seeded courses over the wire: `sitl` and `companion` as two processes, the `eval` metrics.
+
+    With --fc px4: a CTBR vision policy through the PX4-like autopilot endpoint, one layout at a time."""
     from skydodge.policies.evaluate import EvalConfig, format_table
     from skydodge.skywire.config import build_config
     from skydodge.tools.sitl import SitlError, fly
@@ -994,6 +1002,9 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
         raise click.UsageError(f"--no-camera: {policy_name} flies on the camera (camera + IMU); drop --no-camera")
     cfg = build_config(EvalConfig, {"layouts": layouts, "seconds": seconds, "seed_base": seed_base,
                                     "projectiles": projectiles})
+    if fc == "px4":
+        _fly_px4(ctx, policy_name, runtime, zoo, cfg, as_json, config_path, overrides)
+        return
     try:
         res = fly(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides,
                   camera=bool(camera), record=record, signing_key=signing_key, port=port, tlog=tlog, spin_s=spin_s,
@@ -1011,6 +1022,43 @@ def fly_cmd(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None,
         click.echo(f"wire              {w['steps']} physics steps, {w['realtime_factor']:.1f}x real time")
         if record:
             click.echo(f"video written to {record}")
+
+
+_NOT_FLY_PX4 = ("camera", "record", "port", "signing_key", "tlog", "spin_s", "pin")
+
+
+def _fly_px4(ctx: click.Context, policy_name: str, runtime: str, zoo: str | None, cfg: object, as_json: bool,
+             config_path: str | None, overrides: tuple[str, ...]) -> None:
+    """``fly --fc px4``: skydodge.tools.fly_px4."""
+    from skydodge.policies.evaluate import format_table
+    from skydodge.tools.fly_px4 import fly_px4
+    from skydodge.tools.sitl import SitlError
+
+    given = [p.opts[0] for p in ctx.command.params if p.name in _NOT_FLY_PX4
+             and ctx.get_parameter_source(p.name) == click.core.ParameterSource.COMMANDLINE]
+    if given:
+        raise click.UsageError(f"{', '.join(given)} do(es) not apply to --fc px4 (the companion always flies on the "
+                               "camera stream, over UDP on loopback)")
+    if ctx.get_parameter_source("policy_name") != click.core.ParameterSource.COMMANDLINE:
+        raise click.UsageError("--fc px4 needs --policy: a CTBR vision policy (ddmp, student-tcn, "
+                               "student-transformer; the teacher reads the simulator's privileged vector)")
+    try:
+        res = fly_px4(policy_name, runtime, cfg, zoo=zoo, config_path=config_path, overrides=overrides,
+                      verbose=ctx.find_root().params.get("verbose", 0), progress=not as_json)
+    except SitlError as exc:
+        click.echo(f"fly --fc px4 failed: {exc}", err=True)
+        sys.exit(1)
+    except (ValueError, FileNotFoundError) as exc:  # a rotor or privileged policy, a missing model, a bad world
+        raise click.UsageError(str(exc)) from None
+    if as_json:
+        _echo_json(res)
+        return
+    click.echo(format_table(res, f"{policy_name} ({runtime}, companion --fc px4 through the autopilot endpoint)"))
+    rt = [w["endpoint"]["realtime_factor"] for w in res["wire"]["layouts"]]
+    hz = [w["companion"]["policy_hz"] for w in res["wire"]["layouts"] if w["companion"]["policy_hz"]]
+    click.echo(f"scoring           {res['scoring']}")
+    click.echo(f"wire              {len(rt)} layouts in {res['wire']['wall_s']:.0f} s; endpoint {min(rt):.2f}-"
+               f"{max(rt):.2f}x real time, policy at {sum(hz) / len(hz) if hz else float('nan'):.1f} Hz")
 
 
 @main.command("replay")
