@@ -117,6 +117,12 @@ class Companion:
             from skydodge.companion.runtime import make_policy
 
             self.policy = make_policy(cfg.policy, cfg.runtime, Path(cfg.zoo) if cfg.zoo else None, cfg.threads)
+        from skydodge.companion.runtime import check_action
+
+        # This link carries rotor commands: a CTBR policy's outputs are never sent as rotor speeds.
+        check_action(self.policy, "rotors", "the companion's link (PX4's simulator protocol: rotor commands, "
+                     "HIL_ACTUATOR_CONTROLS)", "a CTBR policy flies in process (skydodge eval) or through a flight "
+                     "controller's rate loop (`companion --fc px4`)")
         if getattr(self.policy, "needs_camera", False) and not cfg.camera:
             raise ValueError(f"policy {cfg.policy!r} needs a camera: pass --camera")
         if self.link is None:

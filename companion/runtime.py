@@ -22,8 +22,17 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+from skydodge.skywire.config import ConfigError
 from skydodge.skywire.contract import FEATURE_DIM, IMAGE_HW
-from skydodge.skywire.models import POLICIES, RUNTIMES, VISION_POLICIES, onnx_file, pipeline_of
+from skydodge.skywire.models import (
+    ACTION_METADATA,
+    ACTIONS,
+    POLICIES,
+    RUNTIMES,
+    VISION_POLICIES,
+    onnx_file,
+    pipeline_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -46,11 +55,27 @@ def corrupt(path: Path, exc: BaseException) -> ModelFileError:
     return ModelFileError(f"model {path.name} in {path.parent} is corrupt or truncated ({detail})")
 
 
+class ActionMismatch(ConfigError):
+    """A policy asked to fly in an action space it was not trained for (a CTBR policy's outputs taken as
+    rotor commands, or the other way round): never flown, refused with both named."""
+
+
+def check_action(policy: Any, action: str, given: str, hint: str = "") -> None:
+    """Refuse ``policy`` where ``action`` is asked for (``given``: who asks, for the message) and it commands
+    another action space (its ``commands``, from its file; a policy without one, the scripted, flies any)."""
+    own = getattr(policy, "commands", None)
+    if own is not None and own != action:
+        raise ActionMismatch(f"{given} asks for action {action}, but policy {getattr(policy, 'name', '?')} commands "
+                             f"{own} (its {getattr(policy, 'source', 'file')} says so)" + (f"; {hint}" if hint else ""))
+
+
 class OnnxModel:
     """An onnxruntime session with named float32 inputs/outputs, single-threaded by default.
 
     ``batch`` fixes the graphs' dynamic batch axis (onboard, one sample per tick: 1), so that
     onnxruntime folds the shape arithmetic away at load time; ``None`` keeps it dynamic.
+    ``commands``: what the graph's action output commands (its metadata's, :data:`ACTION_METADATA`;
+    a graph exported before the CTBR action has none: rotors).
     """
 
     def __init__(self, path: Path, threads: int = 1, batch: int | None = 1) -> None:
@@ -70,6 +95,11 @@ class OnnxModel:
             raise corrupt(path, exc) from None
         self.outputs = [o.name for o in self.session.get_outputs()]
         self.history_len = history_len({i.name: i.shape for i in self.session.get_inputs()})
+        self.source = str(path)
+        self.commands = self.session.get_modelmeta().custom_metadata_map.get(ACTION_METADATA, "rotors")
+        if self.commands not in ACTIONS:
+            raise ModelFileError(f"model {path.name} in {path.parent} records action {self.commands!r}, "
+                                 f"not one of {ACTIONS}")
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         feed = {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in inputs.items()}
@@ -113,14 +143,24 @@ def history_len(input_shapes: dict[str, Any]) -> int | None:
     return None
 
 
+def _file_fields(runtime: Any, model: Any) -> None:
+    """A runtime's ``commands`` (what its outputs command) and ``source`` (the file that says so): its model's."""
+    runtime.commands = getattr(model, "commands", "rotors")
+    runtime.source = getattr(model, "source", "model")
+
+
 class TeacherRuntime:
-    """The privileged teacher: reads the SITL-only privileged vector. Not for a real drone."""
+    """The privileged teacher: reads the SITL-only privileged vector. Not for a real drone.
+
+    ``commands``: what it commands (``rotors`` or ``ctbr``, a world's ``action``), from its file (``source``)."""
 
     privileged = True
     needs_camera = False
+    name = "teacher"
 
     def __init__(self, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> None:
         self.model = load_model("teacher", runtime, zoo, threads)
+        _file_fields(self, self.model)
         self._last: dict[str, np.ndarray] | None = None
 
     def reset(self) -> None:
@@ -165,9 +205,10 @@ class VisionRuntime:
     def __init__(self, kind: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1) -> None:
         if kind not in VISION_POLICIES:
             raise ValueError(f"unknown vision policy {kind!r}")
-        self.kind = kind
+        self.kind = self.name = kind
         # The pipeline holds the detector its policy was trained on (the export and the torch build refuse another).
         self.pipeline = load_model(pipeline_of(kind), runtime, zoo, threads)
+        _file_fields(self, self.pipeline)
         from skydodge.companion.telemetry import TickTimer
 
         k = self.pipeline.history_len or 12
@@ -212,7 +253,7 @@ _FRESH, _NOT_FRESH = np.ones((1, 1), np.float32), np.zeros((1, 1), np.float32)
 
 
 def make_policy(name: str, runtime: str = "onnx", zoo: Path | None = None, threads: int = 1):  # noqa: ANN201
-    """A runtime for a shipped policy by name."""
+    """A runtime for a shipped policy by name; its ``commands`` says what its outputs command (its file's)."""
     if name == "teacher":
         return TeacherRuntime(runtime, zoo, threads)
     if name in VISION_POLICIES:

@@ -109,6 +109,10 @@ def _io(rows: list[Mapping[str, Any]]) -> str:
     return ", ".join(f"`{r['name']}` {tuple(r['shape'])}" for r in rows)
 
 
+_COMMANDS = {"rotors": "the four rotor speeds",
+             "ctbr": "collective thrust + body rates, tracked by the flight controller's rate loop and mixer"}
+
+
 def export_lines(entry: Mapping[str, Any]) -> list[str]:
     """A graph's export record as a few markdown lines."""
     p = entry["parity"]
@@ -123,6 +127,9 @@ def export_lines(entry: Mapping[str, Any]) -> list[str]:
         f"- clipping: {entry['clipping']}",
         f"- checker: {entry['checker']}",
     ]
+    if "action" in entry:  # what the action output commands (the graph's metadata says it to the runtimes)
+        lines.append(f"- action: `{entry['action']}`, {_COMMANDS.get(entry['action'], entry['action'])} "
+                     "(ONNX metadata `action`: the runtimes fly it so)")
     if "quantisation" in entry:
         q = entry["quantisation"]
         lines.append(f"- int8: {q['int8_matmuls']} weight MatMuls with {q['weights']} weights and {q['activations']} "

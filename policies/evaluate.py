@@ -34,9 +34,28 @@ log = logging.getLogger(__name__)
 EvalConfig = ProtocolConfig  # the protocol's settings, as eval names them
 
 
+def policy_world(policy: Policy, world: WorldConfig) -> WorldConfig:
+    """The world ``policy`` flies in: its action space is the policy's own (``policy.commands``, from its file:
+    a CTBR teacher's outputs go through the flight controller, a rotor one's to the rotors). A world that sets
+    ``action`` itself (``--set action=…``, a config file, a world read back from JSON) must agree, else
+    :class:`~skydodge.companion.runtime.ActionMismatch`. A policy without ``commands`` (the scripted)
+    flies the world as it is."""
+    from skydodge.companion.runtime import check_action
+
+    own = getattr(policy, "commands", None)
+    if own is None or own == world.action:
+        return world
+    if "action" in world.model_fields_set:
+        check_action(policy, world.action, "the world config (--set action=… or --config)",
+                     f"leave action unset to fly the policy's own, or give --set action={own}")
+    return world.model_copy(update={"action": own})
+
+
 def evaluate(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str | Path | None = None,
              progress: bool = False) -> dict[str, Any]:
-    """Fly ``policy`` through the protocol on the PyBullet engine; returns the metrics dict."""
+    """Fly ``policy`` through the protocol on the PyBullet engine (in its action space: :func:`policy_world`);
+    returns the metrics dict, which names the world's profile and action."""
+    world = policy_world(policy, world)
     runs = fly_layouts(policy, world, cfg, plot_dir, progress)
     return protocol_result(runs, cfg, world.course.n_gates) | profile_fields(world)
 
@@ -44,10 +63,11 @@ def evaluate(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str 
 def fly_layouts(policy: Policy, world: WorldConfig, cfg: EvalConfig, plot_dir: str | Path | None = None,
                 progress: bool = False) -> list[LayoutRun]:
     """The protocol's layouts flown by ``policy``, each on its own seed: a layout's episodes depend on its
-    seed only, not on the layouts flown before it (so layouts may be flown apart and gathered)."""
+    seed only, not on the layouts flown before it (so layouts may be flown apart and gathered). The world's
+    action space is the policy's (:func:`policy_world`)."""
     from skydodge.simbridge.world import PyBulletWorld
 
-    world = world.with_projectiles(cfg.projectiles)
+    world = policy_world(policy, world).with_projectiles(cfg.projectiles)
     sim = PyBulletWorld(world, RewardConfig.for_phase(3 if cfg.projectiles else 2))
     record = plot_dir is not None
     bar = None

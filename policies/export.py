@@ -19,6 +19,11 @@ The graph is written under a temporary name and takes its own only once every ch
 a graph that fails one never lies where the runtimes load it, and the graph and record from before
 stay as they were. A failed parity check still leaves its report: ``<name>.rejected.json``.
 
+A graph with an ``action`` output also records what that output commands, ``rotors`` or ``ctbr``
+(:data:`skydodge.skywire.models.ACTIONS`), in its ONNX metadata (``action``) and its entry: the
+checkpoint's training world's (:func:`skydodge.skywire.models.checkpoint_action`). The onnx runtimes read it,
+so a CTBR policy flies as CTBR without torch or its checkpoint (a graph without it: rotors).
+
 Adding a network is one line in :data:`INPUT_SHAPES` (per-sample shapes of its inputs) once
 ``build_exportable`` knows its name. The TorchScript exporter is used (the dynamo exporter needs
 onnxscript, which is not a dependency); PyTorch's fused multi-head-attention fast path is switched
@@ -57,11 +62,13 @@ from skydodge.policies.cards import put_export
 from skydodge.policies.networks import EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM, build_exportable, load_pipeline
 from skydodge.skywire.contract import HISTORY_STEPS, IMAGE_HW, INPUT_MEANINGS
 from skydodge.skywire.models import (
+    ACTION_METADATA,
     INT8_ARTIFACTS,
     IO_NAMES,
     ONNX_OPSET,
     PIPELINE_PARTS,
     VISION_POLICIES,
+    checkpoint_action,
     checkpoint_of,
     pipeline_of,
 )
@@ -145,14 +152,16 @@ def _torch_outputs(module: nn.Module, inputs: Mapping[str, np.ndarray], names: t
 
 def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shapes: Mapping[str, tuple[int, ...]],
                   tol: float = DEFAULT_TOL, parity_batch: int = 256, seed: int = 0,
-                  extra_entry: Mapping[str, Any] | None = None) -> dict[str, Any]:
+                  extra_entry: Mapping[str, Any] | None = None, action: str = "rotors") -> dict[str, Any]:
     """Export ``module`` as ``out_dir/<name>.onnx`` with the names of ``IO_NAMES[name]``; check it; record it
-    (the module docstring). Returns the graph's export entry."""
+    (the module docstring). ``action``: what its ``action`` output commands (metadata and entry; a graph
+    without that output records none). Returns the graph's export entry."""
     import onnx
 
     if name not in IO_NAMES:
         raise ValueError(f"no I/O names for {name!r} in skywire.models.IO_NAMES")
     in_names, out_names = IO_NAMES[name]
+    commands = {"action": action} if "action" in out_names else {}
     if set(input_shapes) != set(in_names):
         raise ValueError(f"{name}: input shapes given for {sorted(input_shapes)}, expected {list(in_names)}")
     out_dir = Path(out_dir)
@@ -172,7 +181,7 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                               input_names=list(in_names), output_names=list(out_names), opset_version=ONNX_OPSET,
                               dynamic_axes=dynamic, do_constant_folding=True, dynamo=False)
         model = onnx.load(str(onnx_path))
-        _write_meanings(model, in_names, onnx_path)
+        _write_meanings(model, in_names, onnx_path, commands)
         try:
             onnx.checker.check_model(model, full_check=True)
         except onnx.checker.ValidationError as exc:
@@ -206,17 +215,19 @@ def export_module(module: nn.Module, name: str, out_dir: str | Path, input_shape
                    "reference": "torch (eval, no_grad) vs onnxruntime CPU, 1 thread", "ties_set_aside": ties,
                    "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
-    } | dict(extra_entry or {})
+    } | commands | dict(extra_entry or {})
     log.info("exported %s: opset %d, max abs diff %.2e", final_path, ONNX_OPSET, max_diff)
     return _record_graph(entry, out_dir / name, "torch vs onnxruntime", final_path)
 
 
-def _write_meanings(model: Any, in_names: tuple[str, ...], path: Path) -> None:
-    """Write each input's fields, units and normalisation into the graph's metadata (``input.<name>``)."""
+def _write_meanings(model: Any, in_names: tuple[str, ...], path: Path, commands: Mapping[str, str]) -> None:
+    """Write each input's fields, units and normalisation into the graph's metadata (``input.<name>``), and
+    what its action output commands (``action``: rotors or ctbr) where it has one."""
     import onnx
 
     props = {p.key: p.value for p in model.metadata_props}
     props |= {f"input.{n}": INPUT_MEANINGS[n] for n in in_names if n in INPUT_MEANINGS}
+    props |= {ACTION_METADATA: commands["action"]} if commands else {}
     onnx.helper.set_model_props(model, props)
     onnx.save(model, str(path))
 
@@ -338,7 +349,8 @@ def export_model(name: str, pt_path: str | Path, out_dir: str | Path, tol: float
         extra["detector_fingerprint"] = fingerprint(module)
     elif blob.get("detector"):
         extra["detector_fingerprint"] = blob["detector"]
-    return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_entry=extra)
+    return export_module(module, name, out_dir, input_shapes_for(name, blob), tol=tol, extra_entry=extra,
+                         action=checkpoint_action(blob))
 
 
 class _DropMessage(logging.Filter):
@@ -384,6 +396,10 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
         finally:
             root.removeFilter(hint)
         quantised = onnx.load(str(dst))
+        props = {p.key: p.value for p in onnx.load(str(src), load_external_data=False).metadata_props}
+        if props and {p.key: p.value for p in quantised.metadata_props} != props:
+            onnx.helper.set_model_props(quantised, props)  # what it reads and commands: the float graph's
+            onnx.save(quantised, str(dst))
         n_int8 = sum(n.op_type == "MatMulInteger" for n in quantised.graph.node)
         try:
             onnx.checker.check_model(quantised, full_check=True)
@@ -415,7 +431,7 @@ def quantize_int8(name: str, out_dir: str | Path, input_shapes: Mapping[str, tup
                    "reference": "onnxruntime CPU, 1 thread, both graphs", "ties_set_aside": ties,
                    "passed": max_diff <= tol},
         "clipping": "not in the graph: the graph returns raw outputs; the runtimes clip actions to [-1, 1]",
-    }
+    } | ({"action": props[ACTION_METADATA]} if ACTION_METADATA in props else {})
     log.info("quantised %s: %d MatMuls int8, max abs diff %.2e vs float", final, n_int8, max_diff)
     return _record_graph(entry, out_dir / f"{name}.int8", "int8 vs float graph", final)
 
@@ -433,7 +449,7 @@ def export_pipeline(policy: str, zoo: str | Path, out_dir: str | Path, tol: floa
              "parts": list(PIPELINE_PARTS[name]), "detector_fingerprint": fingerprint(module.detector),
              "history": module.history}
     shapes = pipeline_shapes(module.history, module.model.embed_dim)
-    return export_module(module, name, out_dir, shapes, tol=tol, extra_entry=extra)
+    return export_module(module, name, out_dir, shapes, tol=tol, extra_entry=extra, action=module.commands)
 
 
 def _sha256_files(paths: list[Path]) -> str:

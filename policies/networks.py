@@ -20,7 +20,7 @@ from pathlib import Path
 
 import torch
 from skydodge.skywire.contract import ACTION_DIM, EMBED_DIM, PRIV_DIM, STATE_DIM, Z_DIM  # noqa: F401
-from skydodge.skywire.models import PIPELINE_PARTS, pipeline_of
+from skydodge.skywire.models import PIPELINE_PARTS, checkpoint_action, pipeline_of
 from torch import nn
 
 # Fixed input scales: v (m/s), ω (rad/s), rpy (rad), previous action.
@@ -255,12 +255,15 @@ class VisionPipeline(nn.Module):
     ``past`` is the k - 1 steps before this one; where ``fresh`` is 1 (an episode's first step) the
     history is this step repeated instead, the rule of :class:`skydodge.skywire.history.HistoryBuffer`. The
     caller feeds ``next_past`` back at the next tick, so the history lives in the graph's terms.
+    ``commands`` is what its action output commands (the policy checkpoint's, ``source``).
     """
 
-    def __init__(self, detector: nn.Module, model: HistoryModel, head: PolicyHead | None = None) -> None:
+    def __init__(self, detector: nn.Module, model: HistoryModel, head: PolicyHead | None = None,
+                 commands: str = "rotors", source: str = "") -> None:
         super().__init__()
         self.detector, self.model, self.head = detector, model, head
         self.history = model.history
+        self.commands, self.source = commands, source
 
     def forward(self, image: torch.Tensor, state: torch.Tensor, past: torch.Tensor,
                 fresh: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -290,7 +293,8 @@ def build_pipeline(policy: str, detector_blob: dict, model_blob: dict) -> Vision
                          f"is {made}: ship the detector it was trained with")
     model = build_exportable(model_name, model_blob)
     head = build_exportable(head_name[0], model_blob) if head_name else None
-    return VisionPipeline(det, model, head).eval()
+    # What its action output commands: the policy checkpoint's (the DDMP's head is the teacher's it was trained on).
+    return VisionPipeline(det, model, head, checkpoint_action(model_blob), f"{model_name}.pt").eval()
 
 
 def load_pipeline(policy: str, zoo: str | Path) -> VisionPipeline:
@@ -301,7 +305,9 @@ def load_pipeline(policy: str, zoo: str | Path) -> VisionPipeline:
         if not path.is_file():
             raise FileNotFoundError(f"checkpoint not found: {path}")
     det, model = (torch.load(p, map_location="cpu", weights_only=True) for p in paths)
-    return build_pipeline(policy, det, model)
+    pipeline = build_pipeline(policy, det, model)
+    pipeline.source = str(paths[1])
+    return pipeline
 
 
 def load_detector(path: str | Path) -> nn.Module:

@@ -15,17 +15,21 @@ import numpy as np
 import torch
 from skydodge.companion.runtime import corrupt
 from skydodge.policies.networks import build_exportable, load_pipeline
-from skydodge.skywire.models import IO_NAMES, VISION_POLICIES, checkpoint_of, pipeline_of
+from skydodge.skywire.models import IO_NAMES, VISION_POLICIES, checkpoint_action, checkpoint_of, pipeline_of
 
 
 class TorchModel:
-    """A :mod:`skydodge.policies.networks` module behind the same named-array interface as the onnx backend."""
+    """A :mod:`skydodge.policies.networks` module behind the same named-array interface as the onnx backend.
 
-    def __init__(self, module: Any, name: str, threads: int = 1) -> None:
+    ``commands``: what its outputs command, from its checkpoint (``source``): :func:`checkpoint_action`."""
+
+    def __init__(self, module: Any, name: str, threads: int = 1, commands: str = "rotors",
+                 source: str = "") -> None:
         torch.set_num_threads(threads)
         self.module = module.eval()
         self.inputs, self.outputs = IO_NAMES[name]
         self.history_len = getattr(self.module, "history", None)
+        self.commands, self.source = commands, source or name
 
     def __call__(self, **inputs: np.ndarray) -> dict[str, np.ndarray]:
         with torch.inference_mode():
@@ -39,7 +43,8 @@ def load_torch_model(name: str, zoo: Path, threads: int = 1) -> TorchModel:
     """The artifact ``name`` (a network or a vision policy's pipeline) of ``zoo`` on torch."""
     policy = next((p for p in VISION_POLICIES if pipeline_of(p) == name), None)
     if policy is not None:
-        return TorchModel(load_pipeline(policy, zoo), name, threads)
+        pipeline = load_pipeline(policy, zoo)
+        return TorchModel(pipeline, name, threads, pipeline.commands, pipeline.source)
     path = zoo / f"{checkpoint_of(name)}.pt"
     if not path.is_file():
         raise FileNotFoundError(f"model not found: {path}")
@@ -47,4 +52,4 @@ def load_torch_model(name: str, zoo: Path, threads: int = 1) -> TorchModel:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # a truncated zip, a pickle that is not a state dict, ...
         raise corrupt(path, exc) from None
-    return TorchModel(build_exportable(name, blob), name, threads)
+    return TorchModel(build_exportable(name, blob), name, threads, checkpoint_action(blob), str(path))

@@ -260,6 +260,10 @@ class SitlBridge:
     """Serve the protocol of layouts to one companion. ``open()`` binds, ``run()`` flies, ``close()``."""
 
     def __init__(self, world: WorldConfig, cfg: BridgeConfig) -> None:
+        if world.action != "rotors":  # the actuator message holds rotor commands: nothing here runs a rate loop
+            raise ValueError(f"the lockstep bridge carries rotor commands (HIL_ACTUATOR_CONTROLS), not action "
+                             f"{world.action}: a CTBR world is served by the flight-controller endpoint, "
+                             "`skydodge sitl --fc px4`")
         self.world = world.with_projectiles(cfg.projectiles)
         self.cfg = cfg
         self.key = mv.parse_signing_key(cfg.signing_key)

@@ -123,15 +123,21 @@ def protocol_result(runs: list[LayoutRun], cfg: ProtocolConfig, n_gates: int) ->
 
 
 def profile_fields(world: WorldConfig) -> dict[str, Any]:
-    """What a result names of its world: ``profile`` and ``realism_overrides``, the realism values set off that
-    profile's (dotted field -> value; empty for the profile as it is)."""
-    return {"profile": world.profile, "realism_overrides": profile_overrides(world.profile, world.realism)}
+    """What a result names of its world: ``profile``, ``realism_overrides`` (the realism values set off that
+    profile's: dotted field -> value; empty for the profile as it is) and ``action``, what the policy's outputs
+    commanded (rotors, or ctbr through the flight controller)."""
+    return {"profile": world.profile, "realism_overrides": profile_overrides(world.profile, world.realism),
+            "action": world.action}
 
 
 def _world_line(result: dict[str, Any]) -> str:
     over = result.get("realism_overrides") or {}
     return result.get("profile", "ideal") + ("" if not over else " with " + ", ".join(
         f"realism.{k}={v:g}" for k, v in over.items()))
+
+
+_ACTIONS = {"rotors": "rotors (the policy commands the four rotor speeds)",
+            "ctbr": "ctbr (collective thrust + body rates, through the flight controller's rate loop)"}
 
 
 def _pct(v: float | None) -> str:
@@ -145,6 +151,7 @@ def format_table(result: dict[str, Any], name: str = "") -> str:
         f"policy            {name}",
         f"projectiles       {'on' if result.get('projectiles') else 'off'}",
         f"world profile     {_world_line(result)}",
+        f"action            {_ACTIONS.get(result.get('action', 'rotors'), result.get('action'))}",
         f"layouts x seconds {result.get('layouts')} x {result.get('seconds_per_layout')} "
         "(episodes flown back to back on each layout)",
         f"episodes          {result['episodes']}",

@@ -74,3 +74,20 @@ def onnx_file(artifact: str, runtime: str = "onnx") -> str:
     if runtime not in RUNTIMES[1:]:
         raise ValueError(f"not an onnx runtime: {runtime!r} (choose from {RUNTIMES[1:]})")
     return f"{artifact}.int8.onnx" if runtime == "onnx-int8" and artifact in INT8_ARTIFACTS else f"{artifact}.onnx"
+
+
+# What a policy's four outputs command (the world's ``action``): ``rotors``, the rotor speeds, or ``ctbr``,
+# collective thrust + body rates that a flight controller's rate loop and mixer track. A policy's files say
+# which: a checkpoint as ``blob["world"]["action"]`` (the training world), an exported graph as its ONNX
+# metadata ``action`` (:data:`ACTION_METADATA`). A file that says neither predates the CTBR action: rotors.
+ACTIONS = ("rotors", "ctbr")
+ACTION_METADATA = "action"
+
+
+def checkpoint_action(blob: object) -> str:
+    """The action space a checkpoint's policy commands (its training world's ``action``; rotors if unrecorded)."""
+    world = blob.get("world") if isinstance(blob, dict) else None
+    action = world.get("action", "rotors") if isinstance(world, dict) else "rotors"
+    if action not in ACTIONS:
+        raise ValueError(f"checkpoint records action {action!r}, not one of {ACTIONS}")
+    return action

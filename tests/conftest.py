@@ -24,8 +24,9 @@ def pytest_configure(config):  # noqa: ANN001, ARG001 - pytest hook
     torch.set_num_threads = lambda n: one_thread(1)  # noqa: ARG005
 
 
-def make_teacher_zoo(zoo: Path, seed: int = 0) -> Path:
-    """Save a random TeacherPolicy in save_teacher's .pt format into ``zoo`` and export it to ONNX."""
+def make_teacher_zoo(zoo: Path, seed: int = 0, action: str = "rotors") -> Path:
+    """Save a random TeacherPolicy in save_teacher's .pt format into ``zoo`` and export it to ONNX; its
+    training world's ``action`` (what its outputs command) is ``action``."""
     import torch
     from skydodge.policies.export import export_policy
     from skydodge.policies.networks import TeacherPolicy
@@ -34,7 +35,7 @@ def make_teacher_zoo(zoo: Path, seed: int = 0) -> Path:
     zoo.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     torch.save({"kind": "teacher", "state_dict": TeacherPolicy().state_dict(),
-                "world": WorldConfig().model_dump(mode="json"), "train_config": {},
+                "world": WorldConfig(action=action).model_dump(mode="json"), "train_config": {},
                 "meta": {"note": "random init (tests)"}}, zoo / "teacher.pt")
     export_policy("teacher", zoo, zoo)
     return zoo
@@ -43,3 +44,9 @@ def make_teacher_zoo(zoo: Path, seed: int = 0) -> Path:
 @pytest.fixture(scope="session")
 def teacher_zoo(tmp_path_factory) -> Path:
     return make_teacher_zoo(tmp_path_factory.mktemp("zoo"))
+
+
+@pytest.fixture(scope="session")
+def ctbr_teacher_zoo(tmp_path_factory) -> Path:
+    """A random teacher trained (so its files say) for the CTBR action: collective thrust + body rates."""
+    return make_teacher_zoo(tmp_path_factory.mktemp("ctbr_zoo"), action="ctbr")

@@ -65,7 +65,7 @@ def _point(task: tuple[str, str, str | None, str, list[str], dict[str, Any]], sh
     policy = worker_policy(policy_name, runtime, task_zoo(zoo, shared), world)
     res = evaluate(policy, world, build_config(EvalConfig, protocol))
     return {k: res[k] for k in ("gates_passed_mean", "success_rate", "episodes", "time_to_gate_mean_s",
-                                "crash_causes")}
+                                "crash_causes", "action")}  # action: the policy's own (evaluate's policy_world)
 
 
 def sweep(policies: list[str], runtime: str = "onnx", zoo: str | None = None, around: str = "real",

@@ -90,7 +90,8 @@ def metrics_from_bridge(res: dict[str, Any]) -> dict[str, Any]:
     for ep, raw in zip(episodes_from_bridge(res), res["episodes"]):
         runs[raw["layout"]].episodes.append(ep)
     return protocol_result(runs, cfg, res["n_gates"]) | {"profile": res.get("profile", "ideal"),
-                                                         "realism_overrides": res.get("realism_overrides", {})}
+                                                         "realism_overrides": res.get("realism_overrides", {}),
+                                                         "action": res.get("action", "rotors")}
 
 
 @dataclass(frozen=True)
@@ -150,6 +151,17 @@ def fly(policy: str = "teacher", runtime: str = "onnx", cfg: EvalConfig | None =
     if policy in VISION_POLICIES and not link.camera:  # a vision policy flies on the camera stream
         link = replace(link, camera=True)
     world = load_config(WorldConfig, config_path, overrides)  # fails here, not in a child, on a bad config
+    # The world in the policy's action space (a contradicting --set fails here); the wire carries rotor commands.
+    from skydodge.policies.evaluate import policy_world
+    from skydodge.tools.policies import build_policy
+
+    world = policy_world(build_policy(policy, runtime, zoo, world), world)
+    if world.action != "rotors":
+        raise ValueError(f"fly flies PX4's simulator protocol, which carries rotor commands (HIL_ACTUATOR_CONTROLS), "
+                         f"but policy {policy} ({Path(zoo) if zoo else 'the shipped zoo'}) commands {world.action}: "
+                         f"score it in process (skydodge eval --policy {policy}"
+                         + (f" --zoo {zoo}" if zoo else "") + "); over the wire a CTBR policy needs a flight "
+                         "controller's link (`sitl --fc px4` and `companion --fc px4`)")
     tmp = tempfile.TemporaryDirectory(prefix="skydodge-fly-") if link.workdir is None else None
     files = _Files(Path(tmp.name if tmp is not None else link.workdir))
     try:

@@ -58,9 +58,13 @@ def evaluate_in_workers(policy_name: str, runtime: str, zoo: str | None, world: 
                         progress: bool = False, pool: PoolConfig | None = None) -> dict[str, Any]:
     """:func:`skydodge.policies.evaluate.evaluate`'s result, the layouts flown by a pool (``workers`` local
     processes unless ``pool`` says otherwise), with ``pool``: the backend, retries and failures."""
-    from skydodge.policies.evaluate import profile_fields, protocol_result
+    from skydodge.policies.evaluate import policy_world, profile_fields, protocol_result
+    from skydodge.tools.policies import build_policy
 
     pool = pool or PoolConfig(workers=workers)
+    # Built here once: a missing or corrupt model fails before any task, and the tasks get the world in the
+    # policy's action space (a world read back in a worker sets every field: it must be the policy's already).
+    world = policy_world(build_policy(policy_name, runtime, zoo, world), world)
     world_data = world.model_dump(mode="json")
     tasks = [(policy_name, runtime, zoo, world_data, cfg.model_copy(update={"layouts": 1, "seed_base": seed})
               .model_dump()) for seed in cfg.seeds()]

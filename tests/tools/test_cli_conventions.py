@@ -82,11 +82,17 @@ def test_sitl_says_where_it_listens():
 
 
 @pytest.mark.multiprocess
-def test_fly_stops_at_once_when_the_companion_fails_to_start(tmp_path):
+def test_fly_stops_at_once_when_the_companion_fails_to_start(tmp_path, monkeypatch):
     import time
+    from types import SimpleNamespace
 
     (tmp_path / "empty").mkdir()
+    args = ["fly", "--zoo", str(tmp_path / "empty"), "--layouts", "1", "--seconds", "1"]
+    res = CliRunner().invoke(main, args)  # fly loads the policy first (its action space): nothing starts
+    assert res.exit_code == 2 and "model not found" in res.output and "companion exited" not in res.output
+    # A companion that fails to start all the same (here: fly's own load skipped) ends the flight at once.
+    monkeypatch.setattr("skydodge.tools.policies.build_policy", lambda *a, **k: SimpleNamespace(commands="rotors"))
     t0 = time.monotonic()
-    res = CliRunner().invoke(main, ["fly", "--zoo", str(tmp_path / "empty"), "--layouts", "1", "--seconds", "1"])
+    res = CliRunner().invoke(main, args)
     assert res.exit_code == 1 and "companion exited" in res.output and "model not found" in res.output
     assert time.monotonic() - t0 < 30  # not after the bridge's 60 s connect timeout
