@@ -35,19 +35,24 @@ clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
 
 # Retrain every shipped model from scratch (about 10 h on 2 CPU cores): each recipe runs its steps in order
-# (resumable: a step whose outputs exist is skipped), ships its files into policies/zoo, exports the graphs and
-# writes the records; zoo-eval measures every record's scores again (hours), cards renders every card.
+# (resumable: a step whose outputs exist is skipped), ships its files into policies/zoo (the CTBR teacher's:
+# policies/zoo/ctbr), exports the graphs and writes the records; zoo-eval measures every record's scores again
+# (hours), cards renders every card.
 # RECIPE_ARGS passes options on, e.g. make train-vision RECIPE_ARGS=--dry-run (or "--budget tiny", "--from ddm").
 RECIPE_ARGS ?=
-.PHONY: train-teacher train-vision zoo-eval cards
+.PHONY: train-teacher train-teacher-ctbr train-vision zoo-eval cards
 train-teacher: setup
 	$(BIN)/skydodge train --recipe recipes/teacher.yaml $(RECIPE_ARGS)
+
+train-teacher-ctbr: setup
+	$(BIN)/skydodge train --recipe recipes/teacher-ctbr.yaml $(RECIPE_ARGS)
 
 train-vision: setup
 	$(BIN)/skydodge train --recipe recipes/vision.yaml $(RECIPE_ARGS)
 
+ZOOS = policies/zoo policies/zoo/ctbr
 zoo-eval: setup
-	$(PY) -m skydodge.tools.cards policies/zoo --eval
+	for z in $(ZOOS); do $(PY) -m skydodge.tools.cards $$z --eval || exit 1; done
 
 cards: setup
-	$(PY) -m skydodge.tools.cards policies/zoo
+	for z in $(ZOOS); do $(PY) -m skydodge.tools.cards $$z || exit 1; done

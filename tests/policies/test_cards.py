@@ -1,4 +1,7 @@
-"""The shipped zoo: every graph and weights file has one card, and every card is its record's render."""
+"""The shipped zoos: every graph and weights file has one card, and every card is its record's render.
+
+The shipped zoo is ``policies/zoo`` (rotor policies) and the zoos of other action spaces in its sub-folders
+(``ctbr/``), each a zoo of its own with the same rules (``--zoo policies/zoo/ctbr``)."""
 
 import json
 import shlex
@@ -12,11 +15,14 @@ from skydodge.tools.recipe import load_recipe, shipped
 ROOT = Path(__file__).resolve().parents[2]
 ZOO = ROOT / "policies" / "zoo"
 RECIPES = sorted((ROOT / "recipes").glob("*.yaml"))
+# Each shipped zoo (relative to policies/zoo) and its models.
+MODELS = {".": {"teacher", "detector", "ddm", "student-tcn", "student-transformer"}, "ctbr": {"teacher"}}
+ZOOS = {name: ZOO / name for name in MODELS}
 
 
-def _records() -> dict[str, dict]:
+def _records(zoo: Path = ZOO) -> dict[str, dict]:
     out = {}
-    for path in sorted(ZOO.glob("*.json")):
+    for path in sorted(zoo.glob("*.json")):
         record = json.loads(path.read_text())
         assert record.get("model") == path.stem, f"{path.name} is not a model's record"
         out[path.stem] = record
@@ -24,13 +30,17 @@ def _records() -> dict[str, dict]:
 
 
 @pytest.mark.zoo
-def test_every_shipped_file_belongs_to_one_model_and_every_graph_has_its_export_record():
-    records = _records()
-    assert set(records) == {"teacher", "detector", "ddm", "student-tcn", "student-transformer"}
+@pytest.mark.parametrize("zoo_name", MODELS)
+def test_every_shipped_file_belongs_to_one_model_and_every_graph_has_its_export_record(zoo_name):
+    zoo = ZOOS[zoo_name]
+    records = _records(zoo)
+    assert set(records) == MODELS[zoo_name]
     figures = {f for r in records.values() for f in r.get("figures", {})}
-    for path in ZOO.iterdir():
+    for path in zoo.iterdir():
         name = path.name
-        assert path.is_file(), f"{name}: the zoo holds files only (v1/ left it at commit 70ea1b8)"
+        if path.is_dir():  # a zoo of another action space, one level down (v1/ left at commit 70ea1b8)
+            assert zoo == ZOO and name in ZOOS, f"{name}/: not a shipped zoo ({', '.join(ZOOS)})"
+            continue
         if name.endswith(".onnx"):
             holders = [m for m, r in records.items() if name in r.get("export", {})]
             assert holders == [model_of(name)], f"{name}: recorded by {holders}, belongs to {model_of(name)}"
@@ -39,18 +49,20 @@ def test_every_shipped_file_belongs_to_one_model_and_every_graph_has_its_export_
         else:
             assert name in figures, f"{name}: neither weights, a graph, a record, a card nor a card's figure"
     for model, record in records.items():
-        assert (ZOO / f"{model}.pt").is_file() and (ZOO / f"{model}.md").is_file()
+        assert (zoo / f"{model}.pt").is_file() and (zoo / f"{model}.md").is_file()
         for graph, entry in record.get("export", {}).items():
-            assert (ZOO / graph).is_file(), f"{model}.json records {graph}, which does not ship"
+            assert (zoo / graph).is_file(), f"{model}.json records {graph}, which does not ship"
             assert entry["file"] == graph and entry["parity"]["passed"]
-        assert all((ZOO / f).is_file() for f in record.get("figures", {}))
+        assert all((zoo / f).is_file() for f in record.get("figures", {}))
 
 
 @pytest.mark.zoo
-def test_every_card_is_its_records_render_and_its_scores_are_the_records():
-    for model, record in _records().items():
-        card = (ZOO / f"{model}.md").read_text()
-        assert card == render(record), f"{model}.md is not its record's render: python -m tools.cards policies/zoo"
+@pytest.mark.parametrize("zoo_name", MODELS)
+def test_every_card_is_its_records_render_and_its_scores_are_the_records(zoo_name):
+    zoo = ZOOS[zoo_name]
+    for model, record in _records(zoo).items():
+        card = (zoo / f"{model}.md").read_text()
+        assert card == render(record), f"{model}.md is not its record's render: python -m tools.cards {zoo}"
         settings = (record.get("evaluation") or {}).get("settings") or {}
         if settings:
             assert eval_table(settings) in card  # the score table, freshly rendered from the record's results
@@ -62,23 +74,29 @@ def test_every_card_is_its_records_render_and_its_scores_are_the_records():
                     int(opt["--seed-base"])) == (r["policy"], r["runtime"], r["layouts"], r["seconds_per_layout"],
                                                  r["seed_base"]), f"{model}, {label}"
             assert ("--projectiles" in argv) == r["projectiles"] != ("--no-projectiles" in argv), f"{model}, {label}"
-    assert cards_main([str(ZOO), "--check"]) == 0
+            if zoo != ZOO:  # another zoo's scores are its own models' (the command names the zoo)
+                assert Path(opt["--zoo"]) == zoo.relative_to(ROOT), f"{model}, {label}"
+    assert cards_main([str(zoo), "--check"]) == 0
 
 
 @pytest.mark.zoo
 def test_each_model_names_the_recipe_step_that_made_it_and_the_recipes_ship_the_whole_zoo():
-    made = {}
+    made = {}  # (zoo, file) -> the recipe step that ships it
     for path in RECIPES:
         recipe = load_recipe(path)
         for step in recipe.steps:
             for name in shipped(step, recipe.zoo):
-                assert name not in made, f"{name} shipped by {made[name]} and {path.name}:{step.name}"
-                made[name] = f"{path.name}:{step.name}"
-    for model, record in _records().items():
-        recipe = load_recipe(ROOT / record["made_by"]["recipe"])
-        step = recipe.steps[recipe.step(record["made_by"]["step"])]
-        assert f"{model}.pt" in shipped(step, recipe.zoo), f"{model}: step {step.name} does not ship {model}.pt"
-    weights_and_graphs = {p.name for p in ZOO.iterdir() if p.suffix in (".pt", ".onnx", ".png")}
+                where = (ROOT / recipe.zoo, name)
+                assert where not in made, f"{name} shipped by {made[where]} and {path.name}:{step.name}"
+                made[where] = f"{path.name}:{step.name}"
+    for zoo in ZOOS.values():
+        for model, record in _records(zoo).items():
+            recipe = load_recipe(ROOT / record["made_by"]["recipe"])
+            step = recipe.steps[recipe.step(record["made_by"]["step"])]
+            assert ROOT / recipe.zoo == zoo, f"{model}: {recipe.path} ships into {recipe.zoo}, not {zoo}"
+            assert f"{model}.pt" in shipped(step, recipe.zoo), f"{model}: step {step.name} does not ship {model}.pt"
+    weights_and_graphs = {(zoo, p.name) for zoo in ZOOS.values() for p in zoo.iterdir()
+                          if p.suffix in (".pt", ".onnx", ".png")}
     assert set(made) == weights_and_graphs
 
 

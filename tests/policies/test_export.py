@@ -93,29 +93,37 @@ def test_unknown_names_are_rejected(tmp_path):
 
 
 SHIPPED = ["teacher", "teacher-head", "detector", "student-tcn", "student-transformer", "ddm", "ddm-head"]
+SHIPPED_CTBR = ["teacher", "teacher-head"]  # policies/zoo/ctbr: the CTBR teacher's zoo
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("name", SHIPPED)
-def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(name, tmp_path):
+@pytest.mark.parametrize("sub, name", [(".", n) for n in SHIPPED] + [("ctbr", n) for n in SHIPPED_CTBR])
+def test_every_shipped_model_exports_with_parity_and_matches_its_onnx(sub, name, tmp_path):
     from skydodge.companion.runtime import default_zoo
+    from skydodge.policies.cards import load_record, model_of
     from skydodge.policies.export import input_shapes_for, random_inputs
-    from skydodge.skywire.models import checkpoint_of
+    from skydodge.skywire.models import checkpoint_action, checkpoint_of
 
-    zoo = default_zoo()
+    zoo = default_zoo() / sub
     pt = zoo / f"{checkpoint_of(name)}.pt"
     if not pt.exists():
         pytest.fail(f"shipped checkpoint missing: {pt}")
-    card = export_model(name, pt, tmp_path)
-    assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= 1e-5
+    # The tolerance its record names (the CTBR teacher's raw actions are large: 1e-4, see its card)
+    tol = load_record(zoo, model_of(f"{name}.onnx"))["export"][f"{name}.onnx"]["parity"]["tolerance"]
+    assert tol <= 1e-4
+    card = export_model(name, pt, tmp_path, tol=tol)
+    assert card["parity"]["passed"] and card["parity"]["max_abs_diff"] <= tol
+    blob = torch.load(pt, map_location="cpu", weights_only=True)
+    if "action" in IO_NAMES[name][1]:  # what the action output commands: the checkpoint's, in graph and record
+        props = {p.key: p.value for p in onnx.load(str(tmp_path / f"{name}.onnx")).metadata_props}
+        assert props["action"] == card["action"] == checkpoint_action(blob) == ("ctbr" if sub == "ctbr" else "rotors")
     # The shipped .onnx is the export of the shipped .pt (not a stale file).
     shipped = ort.InferenceSession(str(zoo / f"{name}.onnx"), providers=["CPUExecutionProvider"])
     fresh = ort.InferenceSession(str(tmp_path / f"{name}.onnx"), providers=["CPUExecutionProvider"])
-    blob = torch.load(pt, map_location="cpu", weights_only=True)
     feed = random_inputs(input_shapes_for(name, blob), 4, np.random.default_rng(0))
     for a, b in zip(shipped.run(None, feed), fresh.run(None, feed)):
         # a stale graph differs by far more; a re-export by other onnx / onnxruntime builds by a few 1e-6
-        np.testing.assert_allclose(a, b, atol=DEFAULT_TOL)
+        np.testing.assert_allclose(a, b, atol=DEFAULT_TOL, rtol=1e-6)
 
 
 @pytest.mark.slow

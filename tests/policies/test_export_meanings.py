@@ -23,10 +23,13 @@ def test_the_contract_lists_every_value_once():
 def test_every_shipped_graph_names_its_inputs_fields():
     from skydodge.companion.runtime import default_zoo
 
-    graphs = sorted(default_zoo().glob("*.onnx"))
-    assert len(graphs) >= 10
+    graphs = sorted(default_zoo().glob("*.onnx")) + sorted(default_zoo().glob("*/*.onnx"))  # and ctbr/'s
+    assert len(graphs) >= 12
     for path in graphs:
         model = onnx.load(str(path), load_external_data=False)
         props = {p.key: p.value for p in model.metadata_props}
         inputs = [i.name for i in model.graph.input]
         assert inputs and all(props.get(f"input.{n}") == INPUT_MEANINGS[n] for n in inputs), path.name
+        if "action" in [o.name for o in model.graph.output]:  # what it commands: ctbr/'s say so; the rest
+            want = "ctbr" if path.parent.name == "ctbr" else "rotors"  # predate the key, which means rotors
+            assert props.get("action", "rotors") == want, path.name

@@ -53,6 +53,20 @@ def test_shipped_teacher_clears_floor_without_projectiles():
     assert res["gates_passed_mean"] >= 4.0, res
 
 
+@pytest.mark.slow
+def test_shipped_ctbr_teacher_clears_floor_without_projectiles_in_its_own_action_space():
+    """policies/zoo/ctbr: flown in a world that names no action, it flies CTBR (its file's), on the seeds above."""
+    from skydodge.companion.runtime import TeacherRuntime, default_zoo
+
+    zoo = default_zoo() / "ctbr"
+    if not (zoo / "teacher.pt").exists():
+        pytest.fail("policies/zoo/ctbr/teacher.pt is missing")
+    res = evaluate(TeacherRuntime("torch", zoo), WorldConfig(), EvalConfig(layouts=3, seconds=30.0, projectiles=False,
+                                                                           seed_base=100))
+    assert res["action"] == "ctbr"
+    assert res["gates_passed_mean"] >= 4.0, res  # measured 5.00 (16 episodes, 2026-12-18; onnx: 5.00, 17)
+
+
 @pytest.mark.parametrize("earlier_log", [False, True])
 def test_the_progress_bar_shows_on_a_fresh_out_dir_too(tmp_path, earlier_log):
     from types import SimpleNamespace

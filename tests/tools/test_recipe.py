@@ -117,7 +117,7 @@ def test_cli_errors_are_usage_errors(tmp_path):
     assert "--recipe" in CliRunner().invoke(main, ["train"]).output  # no subcommand, no recipe: the help
 
 
-@pytest.mark.parametrize("name", ["teacher", "vision"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (ROOT / "recipes").glob("*.yaml")))
 @pytest.mark.parametrize("budget", [None, "tiny"])
 def test_the_shipped_recipes_load_and_dry_run(name, budget):
     recipe = load_recipe(ROOT / "recipes" / f"{name}.yaml", budget)
@@ -136,4 +136,27 @@ def test_the_shipped_recipes_load_and_dry_run(name, budget):
         made |= set(step.makes)
     if budget == "tiny":
         assert all(str(recipe.runs) in m or str(recipe.zoo) in m for s in recipe.steps for m in s.makes)
-        assert str(recipe.zoo) == "runs/tiny/zoo"
+        assert str(recipe.zoo) in ("runs/tiny/zoo", "runs/tiny/zoo/ctbr")  # each zoo's tiny copy
+
+
+@pytest.mark.zoo
+def test_the_ctbr_recipe_pins_the_config_that_made_the_shipped_ctbr_teacher():
+    """Its step writes out PPOConfig's own fields (the learner's defaults, being tuned), so that a change of those
+    defaults leaves what it makes alone; with them it is the config that made the shipped CTBR teacher."""
+    import torch
+    from skydodge.policies.ppo import PPOConfig
+    from skydodge.policies.teacher import TrainConfig
+    from skydodge.skywire.config import load_config
+
+    argv = list(load_recipe(ROOT / "recipes" / "teacher-ctbr.yaml").steps[0].argv)
+    assert argv[:3] == ["skydodge", "train", "teacher"] and argv[argv.index("--action") + 1] == "ctbr"
+    sets = tuple(argv[i + 1] for i, a in enumerate(argv) if a == "--set")
+    pinned = {s.split("=", 1)[0] for s in sets}
+    shipped = torch.load(ROOT / "policies" / "zoo" / "ctbr" / "teacher.pt", map_location="cpu",
+                         weights_only=True)["train_config"]
+    # PPOConfig's own fields of when it was trained (a field added since is not in its config); the adaptive
+    # step-size rule's three are unused with lr_schedule=constant, which is pinned.
+    own = (set(PPOConfig.model_fields) - set(TrainConfig.model_fields)) & set(shipped)
+    assert own - pinned == {"desired_kl", "lr_min", "lr_max"}, own - pinned
+    cfg = load_config(PPOConfig, None, ("world.action=ctbr", *sets, "seed=0")).model_dump(mode="json")
+    assert {k: cfg[k] for k in shipped} == shipped
