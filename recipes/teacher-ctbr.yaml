@@ -21,8 +21,9 @@ budgets:
 steps:
   - name: curriculum
     about: all three phases with the batched learner (policies/ppo.py) in a CTBR world. PPOConfig's own fields are
-      pinned to the values it was trained with (its defaults of 2026-12-18, runs/teacher_ctbr/train_config.json),
-      so that a later change of the defaults does not change what this step makes; the rest are TrainConfig's.
+      pinned to the values it was trained with (its defaults then, runs/teacher_ctbr/train_config.json; since
+      2bdeffd phase 3 defaults to two passes, not three), so that a change of the defaults does not change what
+      this step makes; the rest are TrainConfig's.
     run: [skydodge, train, teacher, --action, ctbr, --out, "{runs}/teacher_ctbr", --seed, "0",
           --set, "phase_steps=[2000000,6000000,3000000]", --set, n_envs=2048, --set, n_steps=16,
           --set, batch_size=1024, --set, "n_epochs=[1,1,3]", --set, "learning_rate=[0.001,0.001,0.0003]",

@@ -159,4 +159,8 @@ def test_the_ctbr_recipe_pins_the_config_that_made_the_shipped_ctbr_teacher():
     own = (set(PPOConfig.model_fields) - set(TrainConfig.model_fields)) & set(shipped)
     assert own - pinned == {"desired_kl", "lr_min", "lr_max"}, own - pinned
     cfg = load_config(PPOConfig, None, ("world.action=ctbr", *sets, "seed=0")).model_dump(mode="json")
-    assert {k: cfg[k] for k in shipped} == shipped
+
+    def within(got: dict, want: dict) -> dict:  # got, cut to want's keys at every depth (fields added since)
+        return {k: within(got[k], v) if isinstance(v, dict) else got[k] for k, v in want.items()}
+
+    assert within(cfg, shipped) == shipped
