@@ -257,6 +257,21 @@ def load_teacher(path: str | Path) -> tuple[TeacherPolicy, dict[str, Any]]:
     return net, blob
 
 
+def teacher_world(world: WorldConfig, blob: dict[str, Any], source: str = "the teacher") -> WorldConfig:
+    """The world a teacher flies and labels in (datasets, DAgger): its own action space, that of its training
+    world (a file without one predates CTBR: rotors). A world that sets ``action`` itself must agree, else
+    :class:`~skydodge.companion.runtime.ActionMismatch` (a CTBR teacher's outputs are no rotor commands)."""
+    own = blob.get("world", {}).get("action", "rotors")
+    if own == world.action:
+        return world
+    if "action" in world.model_fields_set:
+        from skydodge.companion.runtime import ActionMismatch
+
+        raise ActionMismatch(f"the world config asks for action {world.action}, but {source} commands {own} "
+                             f"(its training world); leave action unset or give action={own}")
+    return world.model_copy(update={"action": own})
+
+
 def train_teacher(cfg: TrainConfig, out_dir: str | Path, phases: Sequence[int] = (1, 2, 3),
                   steps: int | None = None, init: str | Path | None = None, progress: bool = True) -> dict[str, Any]:
     """Run the given curriculum phases in order; returns a summary (also written to ``summary.json``).

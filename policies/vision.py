@@ -37,7 +37,7 @@ from skydodge.policies.students import (
     same_detector,
     train_history_model,
 )
-from skydodge.policies.teacher import load_teacher
+from skydodge.policies.teacher import load_teacher, teacher_world
 from skydodge.simbridge.config import WorldConfig
 
 log = logging.getLogger(__name__)
@@ -236,8 +236,9 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
                  progress: bool = True, pool: PoolConfig | None = None) -> dict[str, Any]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    teacher, blob = load_teacher(teacher_path)
+    cfg = cfg.model_copy(update={"world": teacher_world(cfg.world, blob, str(teacher_path))})  # its action space
     (out / "vision_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
-    teacher, _ = load_teacher(teacher_path)
     report: dict[str, Any] = {"teacher": str(teacher_path), "wall_s": {}}
     t0 = time.time()
 
@@ -323,8 +324,9 @@ def dagger(cfg: DaggerConfig, teacher_path: str | Path, detector_path: str | Pat
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    teacher, blob = load_teacher(teacher_path)
+    cfg = cfg.model_copy(update={"world": teacher_world(cfg.world, blob, str(teacher_path))})  # its action space
     (out / "dagger_config.json").write_text(json.dumps(cfg.model_dump(mode="json"), indent=2))
-    teacher, _ = load_teacher(teacher_path)
     all_data = [Path(d) for d in data]
     current = Path(ddm_path)
     start = load_checkpoint(current)

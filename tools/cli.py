@@ -343,13 +343,13 @@ def dataset_detector_cmd(frames: int, out_dir: str, teacher_path: str | None, se
     With --shares K (or --workers N) the frames are rendered in shares, each into its own shards, merged in share
     order into OUT (frames_XXXX.npz numbered on; the printed counts summed)."""
     from skydodge.policies.datasets import collect_detector_frames
-    from skydodge.policies.teacher import load_teacher
+    from skydodge.policies.teacher import load_teacher, teacher_world
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
     teacher_path = teacher_path or _zoo_file("teacher.pt")
-    teacher, _ = load_teacher(teacher_path)  # a missing or corrupt teacher fails here, once
-    world = load_config(WorldConfig, config_path, overrides)
+    teacher, blob = load_teacher(teacher_path)  # a missing or corrupt teacher fails here, once
+    world = teacher_world(load_config(WorldConfig, config_path, overrides), blob, teacher_path)  # its actions
     if shares == 1 and pool.ray is None:  # one stream in this process, as before shares existed
         _echo_json(collect_detector_frames(world, teacher, frames, out_dir, seed=seed, progress=progress,
                                            renderer=renderer))
@@ -382,15 +382,15 @@ def dataset_policy_cmd(steps: int, out_path: str, teacher_path: str | None, dete
 
     from skydodge.policies.datasets import collect_policy_data
     from skydodge.policies.networks import load_detector
-    from skydodge.policies.teacher import load_teacher
+    from skydodge.policies.teacher import load_teacher, teacher_world
     from skydodge.simbridge.config import WorldConfig
     from skydodge.skywire.config import load_config
 
     teacher_path = teacher_path or _zoo_file("teacher.pt")
     detector_path = detector_path or _zoo_file("detector.pt")
-    teacher, _ = load_teacher(teacher_path)  # a missing or corrupt checkpoint fails here, once
+    teacher, blob = load_teacher(teacher_path)  # a missing or corrupt checkpoint fails here, once
     detector = load_detector(detector_path)
-    world = load_config(WorldConfig, config_path, overrides)
+    world = teacher_world(load_config(WorldConfig, config_path, overrides), blob, teacher_path)  # its actions
     if shares == 1 and pool.ray is None:  # one stream in this process, as before shares existed
         _echo_json(collect_policy_data(world, teacher, detector, steps, out_path, seed=seed, progress=progress,
                                        store_frames=store_frames))

@@ -97,3 +97,29 @@ def test_the_rotor_wire_refuses_a_ctbr_policy_before_it_flies(ctbr_teacher_zoo, 
     assert res.exit_code == 2 and "asks for action rotors, but policy teacher commands ctbr" in res.output
     res = CliRunner().invoke(main, ["sitl", "--set", "action=ctbr", "--port", "0", "--connect-timeout", "0.1"])
     assert res.exit_code == 2 and "sitl --fc px4" in res.output
+
+
+def test_datasets_fly_the_teachers_action_space_and_refuse_another(ctbr_teacher_zoo, tmp_path):
+    """dataset policy / detector and DAgger fly their teacher in its own action space (teacher_world)."""
+    import numpy as np
+
+    teacher = str(ctbr_teacher_zoo / "teacher.pt")
+    arrays = []
+    for name, extra in (("auto", []), ("told", ["--set", "action=ctbr"])):
+        out = tmp_path / f"{name}.npz"
+        res = CliRunner().invoke(main, ["dataset", "policy", "--steps", "12", "--seed", "4", "--teacher", teacher,
+                                        "--out", str(out), "--no-progress", *extra])
+        assert res.exit_code == 0, res.output
+        arrays.append(np.load(out)["state"])
+    np.testing.assert_array_equal(arrays[0], arrays[1])  # unset = the teacher's own ctbr, bit for bit
+    for cmd in (["dataset", "policy", "--steps", "12", "--out", str(tmp_path / "x.npz")],
+                ["dataset", "detector", "--frames", "4", "--out", str(tmp_path / "frames")]):
+        res = CliRunner().invoke(main, [*cmd, "--teacher", teacher, "--set", "action=rotors", "--no-progress"])
+        assert res.exit_code == 2 and "commands ctbr" in res.output, res.output
+    from skydodge.policies.teacher import teacher_world
+
+    blob = {"world": {"action": "ctbr"}}
+    assert teacher_world(WorldConfig(), blob).action == "ctbr"
+    assert teacher_world(WorldConfig(), {}).action == "rotors"  # a file from before CTBR: rotors
+    with pytest.raises(ActionMismatch):
+        teacher_world(load_config(WorldConfig, None, ("action=rotors",)), blob)
