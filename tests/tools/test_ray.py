@@ -34,7 +34,9 @@ def test_eval_on_ray_gives_the_serial_numbers(teacher_zoo):
         assert res == json_tail(serial.output)
 
 
-@pytest.mark.parametrize("fault,timeout_s", [("die:1", None), ("hang:2", 8.0)])
+# 20 s: the tasks after a killed worker wait for a fresh one, which starts slowly on a busy 2-core machine
+# (with 8 s the task after the hung one timed out too, beside a training run)
+@pytest.mark.parametrize("fault,timeout_s", [("die:1", None), ("hang:2", 20.0)])
 def test_a_dead_or_hung_ray_worker_is_retried_once_and_reported(monkeypatch, fault, timeout_s):
     monkeypatch.setenv(FAULT_ENV, fault)
     rep = PoolReport("ray", 2)
