@@ -148,8 +148,13 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
                         teacher: TeacherPolicy | None = None,
                         init_encoder: str | Path | None = None,
                         distill_from: str | Path | None = None,
-                        source_data: list[str | Path] | None = None) -> dict[str, Any]:
+                        source_data: list[str | Path] | None = None,
+                        world: dict[str, Any] | None = None) -> dict[str, Any]:
     """Train (or fine-tune from ``init``) a student or DDM; writes ``out_path`` (.pt) and a .json report.
+
+    ``world``: the training world of the teacher whose labels (and head) it learns, saved with it so that its
+    actions are flown in that teacher's action space (a CTBR teacher's student commands CTBR); by default
+    ``init``'s, else ``distill_from``'s (a file without one: rotors).
 
     ``init_encoder`` starts the input scaling and the TCN/Transformer encoder from another history
     model of the same architecture (e.g. a student from the DDM, whose encoder already reads the
@@ -215,7 +220,9 @@ def train_history_model(data_paths: list[str | Path], out_path: str | Path, cfg:
             result["source_data"] = [str(p) for p in source_data]
         if init_blocks is not None:
             result["init_blocks"] = init_blocks
-    _save_history_model(out_path, model, cfg, result, detector, head_net)
+    if world is None:
+        world = next((b["world"] for b in (init_blob, source) if b is not None and "world" in b), None)
+    _save_history_model(out_path, model, cfg, result, detector, head_net, world)
     return result
 
 
@@ -347,12 +354,15 @@ def _fit(model: HistoryModel, losses_of: LossFn, tr: np.ndarray, va: np.ndarray,
 
 
 def _save_history_model(out_path: str | Path, model: HistoryModel, cfg: StudentTrainConfig, result: dict[str, Any],
-                        detector: str | None, head_net: torch.nn.Module | None) -> None:
+                        detector: str | None, head_net: torch.nn.Module | None,
+                        world: dict[str, Any] | None = None) -> None:
     """Write the checkpoint (.pt) and its report (.json beside it)."""
     meta = {k: v for k, v in result.items() if k != "history"}
     blob = {"kind": cfg.kind, "state_dict": model.state_dict(),
             "model": model.spec(),
             "train_config": cfg.model_dump(mode="json"), "meta": meta}
+    if world is not None:
+        blob["world"] = world  # the labels' teacher's: what its actions command
     if detector is not None:
         blob["detector"] = result["detector"] = detector  # the embedding it was trained on
     if cfg.kind == "ddm" and head_net is not None:

@@ -260,7 +260,8 @@ def train_vision(cfg: VisionConfig, teacher_path: str | Path, out_dir: str | Pat
     def fit(kind: str, epochs: int, init: Path | None, path: Path) -> None:
         arch = "tcn" if kind == "student-tcn" else "transformer"
         sc = StudentTrainConfig(kind=kind, arch=arch, history=cfg.history, epochs=epochs, seed=cfg.seed)
-        train_history_model(data, path, sc, init=init, progress=progress, teacher=teacher)
+        train_history_model(data, path, sc, init=init, progress=progress, teacher=teacher,
+                            world=blob.get("world"))  # the teacher's: its action space
 
     ddm_path = out / "ddm_round0.pt"
     if _step(ddm_path, "DDM round 0"):

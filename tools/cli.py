@@ -475,15 +475,16 @@ def _train_history(kind: str, data: tuple[str, ...], out_path: str, epochs: int 
 
     extra = [f"kind={kind}"] + ([f"epochs={epochs}"] if epochs else []) + ([f"arch={arch}"] if arch else [])
     cfg = load_config(StudentTrainConfig, None, tuple(extra) + overrides)
-    teacher = None
+    teacher, world = None, None
     if kind == "ddm" and (teacher_path or not distill_from):  # a distilled DDM flies its source's head
         from skydodge.policies.teacher import load_teacher
 
-        teacher, _ = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+        teacher, blob = load_teacher(teacher_path or _zoo_file("teacher.pt"))
+        world = blob.get("world")  # its head's action space
     try:
         res = train_history_model(list(data), out_path, cfg, init=init, progress=progress, teacher=teacher,
                                   init_encoder=init_encoder, distill_from=distill_from,
-                                  source_data=list(source_data))
+                                  source_data=list(source_data), world=world)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
     _echo_json({k: v for k, v in res.items() if k != "history"})

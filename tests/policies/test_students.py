@@ -257,3 +257,15 @@ def test_a_ddm_distilled_across_detectors_learns_the_sources_outputs_on_the_sour
     with pytest.raises(ValueError, match="det-"):  # without the source's own embedding, A's start is refused on B
         train_history_model([tmp_path / "b.npz"], tmp_path / "y.pt", ft, progress=False, init=tmp_path / "src.pt",
                             teacher=teacher)
+
+
+def test_a_history_model_keeps_its_teachers_action_space_through_fine_tunes(tmp_path, teacher):
+    """The labels' teacher's world ships with the model (a CTBR teacher's DDM commands CTBR), and a fine-tune
+    from it keeps it; without one the file has none (rotors, as before CTBR)."""
+    data = _dataset(tmp_path / "d.npz", teacher, n_eps=8)
+    cfg = StudentTrainConfig(kind="ddm", history=4, epochs=1, batch_size=32)
+    train_history_model([data], tmp_path / "a.pt", cfg, progress=False, teacher=teacher, world={"action": "ctbr"})
+    train_history_model([data], tmp_path / "b.pt", cfg, progress=False, teacher=teacher, init=tmp_path / "a.pt")
+    train_history_model([data], tmp_path / "c.pt", cfg, progress=False, teacher=teacher)
+    worlds = [load_history_model(tmp_path / f"{n}.pt")[1].get("world") for n in "abc"]
+    assert worlds == [{"action": "ctbr"}, {"action": "ctbr"}, None]
