@@ -284,7 +284,7 @@ def train(ctx: click.Context, recipe_path: str | None, dry_run: bool, from_step:
                    "batched learner (or an SB3 .zip's weights); with --learner sb3 an SB3 .zip.")
 @click.option("--learner", type=click.Choice(["batched", "sb3"]), default="batched", show_default=True,
               help="batched: the batched PPO learner (policies/ppo.py, PPOConfig's defaults: the curriculum in "
-                   "about 11 min on 2 cores); sb3: Stable-Baselines3's PPO (TrainConfig's defaults, about 31 min), "
+                   "about 10 min on 2 cores); sb3: Stable-Baselines3's PPO (TrainConfig's defaults, about 31 min), "
                    "the reference, which made the shipped teacher (docs/training.md).")
 @click.option("--profile", type=click.Choice(["ideal", "real"]), default=None,
               help="The training world's profile (world.profile), randomized per episode: " + _PROFILE_HELP)
