@@ -40,7 +40,14 @@ import numpy as np
 import torch
 from pydantic import Field, field_validator
 from skydodge.policies.networks import PRIV_DIM, PRIV_SCALE, STATE_DIM, STATE_SCALE, Scale, TeacherPolicy
-from skydodge.policies.teacher import LOG_FIELDS, TrainConfig, _TeacherExtractor, drop_log_rows_from_phase, plot_curves
+from skydodge.policies.teacher import (
+    LOG_FIELDS,
+    TrainConfig,
+    _TeacherExtractor,
+    drop_log_rows_from_phase,
+    load_teacher,
+    plot_curves,
+)
 from skydodge.simbridge.envs import world_for
 from skydodge.simbridge.rewards import TERM_NAMES
 from skydodge.simbridge.sim import CRASH_CAUSES, GateDodgeSim, random_start_gates
@@ -195,11 +202,8 @@ def model_for(cfg: PPOConfig) -> ActorCritic:
 
 def freeze_extrinsics(model: ActorCritic, teacher_path: str | Path) -> None:
     """Load ``teacher_path``'s extrinsics encoder mu into the actor and stop its gradients (``extrinsics_from``)."""
-    blob = torch.load(teacher_path, map_location="cpu", weights_only=True)
-    if blob.get("kind") != "teacher":
-        raise ValueError(f"extrinsics_from: {teacher_path} is not a teacher checkpoint (kind={blob.get('kind')!r})")
-    mu = {k[len("mu."):]: v for k, v in blob["state_dict"].items() if k.startswith("mu.")}
-    model.teacher.mu.load_state_dict(mu)
+    source, _ = load_teacher(teacher_path)
+    model.teacher.mu.load_state_dict(source.mu.state_dict())
     model.teacher.mu.requires_grad_(False)
 
 

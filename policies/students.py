@@ -486,21 +486,21 @@ def rehead_ddm(ddm_path: str | Path, teacher_path: str | Path, out_path: str | P
     blob = load_checkpoint(ddm_path)
     if blob["kind"] != "ddm" or "head_state_dict" not in blob:
         raise ValueError(f"{ddm_path} is not a DDM with its policy head (kind={blob['kind']!r})")
-    new = torch.load(teacher_path, map_location="cpu", weights_only=True)
-    source_path = new.get("train_config", {}).get("extrinsics_from") if new.get("kind") == "teacher" else None
+    from skydodge.policies.teacher import load_teacher  # SB3 comes with it: only here
+
+    new_net, new = load_teacher(teacher_path)
+    source_path = new.get("train_config", {}).get("extrinsics_from")
     if source_path is None:
         raise ValueError(f"{teacher_path} is not a teacher trained on another teacher's z (no extrinsics_from)")
     if not Path(source_path).is_file():
         raise ValueError(f"{teacher_path} was trained on the z encoder of {source_path}, which is not there")
-    source = torch.load(source_path, map_location="cpu", weights_only=True)["state_dict"]
-    part = {name: {k[len(name) + 1:]: v for k, v in sd.items() if k.startswith(name + ".")}
-            for name, sd in (("mu", new["state_dict"]), ("head", source))}
-    if not same_weights(part["head"], blob["head_state_dict"]):
+    source, _ = load_teacher(source_path)
+    if not same_weights(source.head.state_dict(), blob["head_state_dict"]):
         raise ValueError(f"{ddm_path} was not trained through the head of {source_path}, whose z "
                          f"{teacher_path} reads")
-    if not same_weights(part["mu"], {k[3:]: v for k, v in source.items() if k.startswith("mu.")}):
+    if not same_weights(new_net.mu.state_dict(), source.mu.state_dict()):
         raise ValueError(f"{teacher_path}'s z encoder is not {source_path}'s")
-    head = {k[len("head."):]: v for k, v in new["state_dict"].items() if k.startswith("head.")}
+    head = new_net.head.state_dict()
     meta = dict(blob.get("meta", {}), head_from=str(teacher_path), head_was=str(source_path))
     out = dict(blob, head_state_dict=head, world=new["world"], meta=meta)
     Path(out_path).parent.mkdir(parents=True, exist_ok=True)

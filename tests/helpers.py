@@ -32,3 +32,21 @@ def scripted_path(sim, seed: int, steps: int = 72) -> np.ndarray:
         if term[0]:
             break
     return np.array(out)
+
+
+def assert_engines_agree(world, seed: int) -> np.ndarray:
+    """The batched engine and PyBullet fly ``world``'s scripted path alike (2 mm), the batched one repeatably;
+    returns the batched engine's path."""
+    from skydodge.simbridge.sim import GateDodgeSim
+    from skydodge.simbridge.world import PyBulletWorld
+
+    numpy_path = scripted_path(GateDodgeSim(world, 1), seed)
+    pyb = PyBulletWorld(world)
+    try:
+        bullet_path = scripted_path(pyb, seed)
+    finally:
+        pyb.close()
+    assert len(numpy_path) == len(bullet_path) > 24
+    np.testing.assert_allclose(numpy_path, bullet_path, atol=2e-3)
+    np.testing.assert_array_equal(numpy_path, scripted_path(GateDodgeSim(world, 1), seed))  # deterministic
+    return numpy_path

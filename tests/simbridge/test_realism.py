@@ -7,10 +7,9 @@ import pytest
 from skydodge.simbridge.config import WorldConfig
 from skydodge.simbridge.realism import PROFILES, Imu, ImuConfig, RotorConfig, Rotors
 from skydodge.simbridge.sim import GateDodgeSim
-from skydodge.simbridge.world import PyBulletWorld
 from skydodge.skywire.config import ConfigError, load_config
 
-from tests.helpers import scripted_path
+from tests.helpers import assert_engines_agree, scripted_path
 
 HZ = 240
 
@@ -94,14 +93,6 @@ def test_real_profile_values_can_be_overridden_and_bad_ones_are_refused():
 
 def test_real_profile_engines_agree_and_each_is_deterministic():
     world = WorldConfig(profile="real").with_projectiles(False)
-    numpy_path = scripted_path(GateDodgeSim(world, 1), 7)
-    pyb = PyBulletWorld(world)
-    try:
-        bullet_path = scripted_path(pyb, 7)
-    finally:
-        pyb.close()
-    assert len(numpy_path) == len(bullet_path) > 24
-    np.testing.assert_allclose(numpy_path, bullet_path, atol=2e-3)
-    np.testing.assert_array_equal(numpy_path, scripted_path(GateDodgeSim(world, 1), 7))
+    numpy_path = assert_engines_agree(world, 7)
     ideal_path = scripted_path(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 7)
     assert np.abs(ideal_path[: len(numpy_path)] - numpy_path[: len(ideal_path)]).max() > 0.01  # it does differ

@@ -11,7 +11,7 @@ from skydodge.simbridge.sim import GateDodgeSim
 from skydodge.simbridge.world import PyBulletWorld
 from skydodge.skywire.config import ConfigError, load_config
 
-from tests.helpers import scripted_path
+from tests.helpers import assert_engines_agree, scripted_path
 
 HZ = 240
 STILL = {"start_pos_noise_m": 0.0, "start_att_noise_deg": 0.0, "start_vel_noise_m_s": 0.0}
@@ -92,15 +92,7 @@ def test_a_drone_at_rest_in_the_wind_feels_the_drag_of_the_air_speed(engine):
 def test_engines_agree_in_a_gusty_wind_and_the_wind_moves_the_flight():
     world = WorldConfig(realism={"wind": {"speed_min_m_s": 2.0, "speed_max_m_s": 3.0, "gust_sigma_m_s": 0.8,
                                           "gust_vertical_sigma_m_s": 0.4, "gust_tau_s": 1.0}}).with_projectiles(False)
-    numpy_path = scripted_path(GateDodgeSim(world, 1), 5)
-    pyb = PyBulletWorld(world)
-    try:
-        bullet_path = scripted_path(pyb, 5)
-    finally:
-        pyb.close()
-    assert len(numpy_path) == len(bullet_path) > 24
-    np.testing.assert_allclose(numpy_path, bullet_path, atol=2e-3)
-    np.testing.assert_array_equal(numpy_path, scripted_path(GateDodgeSim(world, 1), 5))  # deterministic for a seed
+    numpy_path = assert_engines_agree(world, 5)
     still = scripted_path(GateDodgeSim(WorldConfig().with_projectiles(False), 1), 5)
     assert np.abs(still[:24] - numpy_path[:24]).max() > 0.01
 
